@@ -36,10 +36,12 @@ import re
 import numpy as np
 from PIL import Image
 
-# "front": a real calibrated camera (OC-VLA++ paper), robot_from_cam. The quaternion is written
-# to cameras.json as given (norm 1.0021) and normalised wherever it is used.
+# "front": a real calibrated camera (OC-VLA++ paper), robot_from_cam. The paper's quaternion has
+# norm 1.0021 (rounded to 5 decimals), beyond the dataset format's 1e-3 tolerance, so it is
+# normalised everywhere, and cameras.json gets the normalised value (8 decimals).
 FRONT_T = [1.14104, 0.64038, 0.87200]
 FRONT_Q = [0.41022, 0.81228, -0.39164, -0.15088]
+FRONT_Q_UNIT = [round(float(x), 8) for x in np.array(FRONT_Q) / np.linalg.norm(FRONT_Q)]
 BASE_W, BASE_H, BASE_F, OVERRIDE_F = 96, 72, 90.0, 99.0  # fixture size, focal, override focal
 PALETTE = {"red": (200, 40, 35), "green": (40, 165, 60), "blue": (45, 75, 210),
            "yellow": (230, 195, 40)}
@@ -262,7 +264,7 @@ def main():
         os.makedirs(os.path.join(a.out, sub), exist_ok=True)
     k, k_override = scaled_k(BASE_F, W, H), scaled_k(OVERRIDE_F, W, H)
     cams = {"front": {"width": W, "height": H, "K": k, "depth_scale": 0.001,
-                      "robot_from_cam": {"translation": FRONT_T, "quaternion_xyzw": FRONT_Q}},
+                      "robot_from_cam": {"translation": FRONT_T, "quaternion_xyzw": FRONT_Q_UNIT}},
             "side": {"width": W, "height": H, "K": k, "depth_scale": 0.0005,
                      "cam_from_robot": SIDE_CAM_FROM_ROBOT.tolist()}}
     cam_from_robot = {"front": np.linalg.inv(FRONT_ROBOT_FROM_CAM), "side": SIDE_CAM_FROM_ROBOT}
