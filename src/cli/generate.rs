@@ -1,0 +1,158 @@
+//! `viewbank generate`.
+
+use super::{EXIT_FRAMES_FAILED, EXIT_OK, print_json};
+use anyhow::Context;
+use clap::Args;
+use std::path::PathBuf;
+use viewbank::geometry::DepthFiles;
+use viewbank::perturb::PerturbationBounds;
+use viewbank::pipeline::{GenerateOptions, Partition, generate};
+
+/// Build a view bank from a dataset directory.
+///
+/// For every frame: unproject its metric depth with the calibrated K, sample camera
+/// perturbations cam_k_from_cam (‖t‖ ≤ --max-translation metres, rotation angle ≤
+/// --max-rotation degrees, uniform over that set), z-buffer-splat the points into each
+/// perturbed camera (nearest point wins; empty pixels black and invalid), keep views whose
+/// coverage reaches --min-coverage, and write sharded safetensors with
+/// cam_k_from_robot = cam_k_from_cam · cam_from_robot.
+///
+/// Running the same command again resumes: complete shards are kept.
+///
+/// Example: viewbank generate fixtures/tabletop --out bank --views 10 --resize 64x48
+///
+/// Exit codes: 0 success, 1 error, 2 usage error, 3 finished but some frames failed.
+#[derive(Args, Debug)]
+pub struct GenerateArgs {
+    /// Dataset directory holding cameras.json and frames.jsonl.
+    pub dataset: PathBuf,
+    /// Output bank directory (created if needed).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Views to keep per frame.
+    #[arg(long, default_value_t = 10)]
+    pub views: u32,
+    /// Minimum coverage (valid pixels / all pixels, in [0, 1]) for a view to be kept.
+    #[arg(long, default_value_t = 0.6)]
+    pub min_coverage: f64,
+    /// Candidate draws per frame before it fails with reason "coverage".
+    #[arg(long, default_value_t = 100)]
+    pub max_attempts: u32,
+    /// Maximum camera translation, metres (the norm of cam_k_from_cam's t).
+    #[arg(long, default_value_t = 0.15, allow_negative_numbers = true)]
+    pub max_translation: f64,
+    /// Minimum camera translation, metres.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub min_translation: f64,
+    /// Maximum camera rotation angle, degrees.
+    #[arg(long, default_value_t = 10.0, allow_negative_numbers = true)]
+    pub max_rotation: f64,
+    /// Minimum camera rotation angle, degrees.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub min_rotation: f64,
+    /// Global seed; each frame's randomness comes from (seed, frame id) only.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Frames per shard: shard s covers manifest frames [s·F, (s+1)·F).
+    #[arg(long, default_value_t = 16)]
+    pub frames_per_shard: u32,
+    /// Render views (and store the source image) at WxH pixels, e.g. 128x128; K is scaled.
+    #[arg(long, value_name = "WxH", value_parser = parse_resize)]
+    pub resize: Option<(u32, u32)>,
+    /// Make only the shards s with s mod N = I ("I/N"), or read SLURM_ARRAY_TASK_ID and
+    /// SLURM_ARRAY_TASK_COUNT ("slurm").
+    #[arg(long, value_name = "I/N|slurm")]
+    pub partition: Option<String>,
+    /// Worker threads (0 = all cores). Output does not depend on it.
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Replace a bank of a different config in --out.
+    #[arg(long)]
+    pub overwrite: bool,
+    /// Abort on the first failed frame (exit 1) instead of recording it and going on.
+    #[arg(long)]
+    pub fail_fast: bool,
+    /// Treat unknown keys in cameras.json and frames.jsonl as errors.
+    #[arg(long)]
+    pub strict_manifest: bool,
+    /// No progress output and no summary line.
+    #[arg(long, short)]
+    pub quiet: bool,
+    /// Print the run summary as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn parse_resize(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("expected WxH (e.g. 128x96), got `{s}`"))?;
+    let w: u32 = w.parse().map_err(|_| format!("bad width in `{s}`"))?;
+    let h: u32 = h.parse().map_err(|_| format!("bad height in `{s}`"))?;
+    if w == 0 || h == 0 || w > 16384 || h > 16384 {
+        return Err(format!("--resize sizes must be 1..16384, got `{s}`"));
+    }
+    Ok((w, h))
+}
+
+impl GenerateArgs {
+    /// Runs the subcommand.
+    pub fn run(self) -> anyhow::Result<u8> {
+        let partition = match self.partition.as_deref() {
+            None => Partition::ALL,
+            Some("slurm") => {
+                Partition::from_slurm(|k| std::env::var(k).ok()).map_err(viewbank::Error::Config)?
+            }
+            Some(p) => Partition::parse(p).map_err(viewbank::Error::Config)?,
+        };
+        let opts = GenerateOptions {
+            bounds: PerturbationBounds {
+                min_translation_m: self.min_translation,
+                max_translation_m: self.max_translation,
+                min_rotation_deg: self.min_rotation,
+                max_rotation_deg: self.max_rotation,
+            },
+            views: self.views,
+            min_coverage: self.min_coverage,
+            max_attempts: self.max_attempts,
+            seed: self.seed,
+            frames_per_shard: self.frames_per_shard,
+            resize: self.resize,
+            partition,
+            threads: self.threads,
+            overwrite: self.overwrite,
+            fail_fast: self.fail_fast,
+            strict_manifest: self.strict_manifest,
+            ..GenerateOptions::new(&self.dataset, &self.out)
+        };
+        let progress = super::progress::reporter(self.quiet);
+        let summary = generate(&opts, &DepthFiles, progress.as_ref())
+            .with_context(|| format!("generating a bank from {}", self.dataset.display()))?;
+        if !self.quiet {
+            eprintln!(
+                "viewbank: {} frames written ({} views), {} failed, {} shards written, {} kept, {:.1} MB in {:.2} s ({:.0} views/s){}",
+                summary.frames_written,
+                summary.views_written,
+                summary.frames_failed,
+                summary.shards_written,
+                summary.shards_kept,
+                summary.bytes_written as f64 / 1e6,
+                summary.elapsed_s,
+                summary.views_per_s,
+                if summary.index_written {
+                    ""
+                } else {
+                    "; run `viewbank index` once all partitions are done"
+                }
+            );
+        }
+        if self.json {
+            print_json(&summary)?;
+        }
+        Ok(if summary.failed.is_empty() {
+            EXIT_OK
+        } else {
+            EXIT_FRAMES_FAILED
+        })
+    }
+}

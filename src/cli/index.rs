@@ -1,0 +1,41 @@
+//! `viewbank index`.
+
+use super::EXIT_OK;
+use anyhow::Context;
+use clap::Args;
+use std::path::PathBuf;
+
+/// Rebuild BANK/index.json from the shards present; this merges the outputs of
+/// `generate --partition I/N` runs into one bank.
+///
+/// Every shard the manifest implies must be present unless --allow-partial.
+#[derive(Args, Debug)]
+pub struct IndexArgs {
+    /// Bank directory.
+    pub bank: PathBuf,
+    /// Index the shards present even if some are missing.
+    #[arg(long)]
+    pub allow_partial: bool,
+    /// No summary line.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+impl IndexArgs {
+    /// Runs the subcommand.
+    pub fn run(self) -> anyhow::Result<u8> {
+        let idx = viewbank::bank::index::build_index(&self.bank, self.allow_partial)
+            .with_context(|| format!("indexing {}", self.bank.display()))?;
+        idx.write(&self.bank)?;
+        if !self.quiet {
+            eprintln!(
+                "viewbank: indexed {} shards, {} frames written, {} failed, in {}",
+                idx.shards.len(),
+                idx.frames_written,
+                idx.failed.len(),
+                self.bank.display()
+            );
+        }
+        Ok(EXIT_OK)
+    }
+}

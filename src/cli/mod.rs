@@ -1,0 +1,95 @@
+//! Subcommands, one file each, and the exit-code policy.
+//!
+//! Exit codes: 0 success; 1 error (bad input, I/O, an invalid bank); 2 usage (bad flags or
+//! settings); 3 finished, but some frames failed (recorded in the bank and the summary).
+
+mod generate;
+mod index;
+mod inspect;
+mod progress;
+mod verify;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// Exit code of a successful run.
+pub const EXIT_OK: u8 = 0;
+/// Exit code of an error.
+pub const EXIT_ERROR: u8 = 1;
+/// Exit code of a usage error.
+pub const EXIT_USAGE: u8 = 2;
+/// Exit code of a run that finished with failed frames.
+pub const EXIT_FRAMES_FAILED: u8 = 3;
+
+/// Bounded-perturbation camera view banks for robot learning (OC-VLA++).
+///
+/// Exit codes: 0 success, 1 error, 2 usage error, 3 finished but some frames failed.
+#[derive(Parser)]
+#[command(name = "viewbank", version, about, long_about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    Generate(generate::GenerateArgs),
+    Inspect(inspect::InspectArgs),
+    Verify(verify::VerifyArgs),
+    Index(index::IndexArgs),
+}
+
+/// Parses the command line, runs the subcommand and maps the outcome to an exit code.
+pub fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            let code = if e.use_stderr() { EXIT_USAGE } else { EXIT_OK };
+            let _ = e.print();
+            return ExitCode::from(code);
+        }
+    };
+    let result = match cli.command {
+        Command::Generate(a) => a.run(),
+        Command::Inspect(a) => a.run(),
+        Command::Verify(a) => a.run(),
+        Command::Index(a) => a.run(),
+    };
+    match result {
+        Ok(code) => ExitCode::from(code),
+        Err(err) => {
+            if is_broken_pipe(&err) {
+                return ExitCode::from(EXIT_OK);
+            }
+            eprintln!("viewbank: error: {err:#}");
+            let usage = err.chain().any(|c| {
+                c.downcast_ref::<viewbank::Error>()
+                    .is_some_and(viewbank::Error::is_usage)
+            });
+            ExitCode::from(if usage { EXIT_USAGE } else { EXIT_ERROR })
+        }
+    }
+}
+
+fn is_broken_pipe(err: &anyhow::Error) -> bool {
+    err.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe)
+    })
+}
+
+/// Prints `value` as pretty JSON on stdout.
+pub fn print_json(value: &impl serde::Serialize) -> anyhow::Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    serde_json::to_writer_pretty(&mut out, value)?;
+    writeln!(out)?;
+    Ok(())
+}
+
+/// Writes text to stdout (a broken pipe surfaces as an error that `main` treats as success).
+pub fn print_text(text: &str) -> anyhow::Result<()> {
+    use std::io::Write;
+    std::io::stdout().lock().write_all(text.as_bytes())?;
+    Ok(())
+}

@@ -1,0 +1,61 @@
+//! The bank's config: every setting that affects the bytes of a bank, as canonical JSON (keys
+//! sorted, no whitespace). It is stored in every shard and in `index.json`; resume and
+//! `--overwrite` decisions compare it. Thread count and partitioning are not in it: they never
+//! change the bytes.
+
+use crate::perturb::PerturbationBounds;
+use serde::{Deserialize, Serialize};
+
+/// Settings that determine a bank's content.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BankConfig {
+    pub format: String,
+    /// sha256 of `cameras.json` followed by `frames.jsonl`.
+    pub dataset_sha256: String,
+    pub views: u32,
+    pub min_coverage: f64,
+    pub max_attempts: u32,
+    #[serde(flatten)]
+    pub bounds: PerturbationBounds,
+    pub seed: u64,
+    pub frames_per_shard: u32,
+    /// `[W, H]` when `--resize` was given.
+    pub resize: Option<[u32; 2]>,
+    /// The geometry source and its settings (e.g. `{"source": "depth"}`).
+    pub geometry: serde_json::Value,
+}
+
+impl BankConfig {
+    /// Canonical JSON: sorted keys, compact.
+    pub fn canonical_json(&self) -> String {
+        let v = serde_json::to_value(self).unwrap_or(serde_json::Value::Null);
+        serde_json::to_string(&v).unwrap_or_default()
+    }
+
+    /// Parses a config from JSON text.
+    pub fn from_json(text: &str) -> Result<Self, String> {
+        serde_json::from_str(text).map_err(|e| format!("bad config JSON ({e})"))
+    }
+
+    /// A short description of the settings that differ from `other`, e.g. `seed: 0 vs 1`.
+    pub fn diff(&self, other: &BankConfig) -> String {
+        let a = serde_json::to_value(self).unwrap_or_default();
+        let b = serde_json::to_value(other).unwrap_or_default();
+        let (Some(a), Some(b)) = (a.as_object(), b.as_object()) else {
+            return "unreadable config".into();
+        };
+        let mut keys: Vec<&String> = a.keys().chain(b.keys()).collect();
+        keys.sort();
+        keys.dedup();
+        let diffs: Vec<String> = keys
+            .into_iter()
+            .filter(|k| a.get(*k) != b.get(*k))
+            .map(|k| {
+                let show =
+                    |v: Option<&serde_json::Value>| v.map_or("-".to_string(), |v| v.to_string());
+                format!("{k}: {} there vs {} now", show(b.get(k)), show(a.get(k)))
+            })
+            .collect();
+        diffs.join(", ")
+    }
+}

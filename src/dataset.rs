@@ -1,0 +1,491 @@
+//! The input dataset: a directory with `cameras.json` (calibration per camera) and
+//! `frames.jsonl` (one frame per non-empty line). See docs/FORMAT.md.
+//!
+//! Everything that can be checked without decoding pixels is checked here, up front, so that a
+//! bad manifest fails before any work is done and before anything is written.
+
+use crate::camera::Intrinsics;
+use crate::error::{Error, Result};
+use crate::transform::{parse_pose, rigid_inverse};
+use nalgebra::Matrix4;
+use serde_json::{Map, Value};
+use sha2::{Digest, Sha256};
+use std::collections::{BTreeMap, HashSet};
+use std::path::{Component, Path, PathBuf};
+
+/// Default metres per 16-bit depth unit.
+pub const DEFAULT_DEPTH_SCALE: f64 = 0.001;
+
+const CAMERA_KEYS: &[&str] = &[
+    "width",
+    "height",
+    "K",
+    "robot_from_cam",
+    "cam_from_robot",
+    "depth_scale",
+];
+const FRAME_KEYS: &[&str] = &[
+    "id",
+    "image",
+    "camera",
+    "depth",
+    "K",
+    "robot_from_cam",
+    "cam_from_robot",
+    "episode",
+    "instruction",
+    "actions",
+    "state",
+];
+
+/// One calibrated camera of `cameras.json`.
+#[derive(Clone, Debug)]
+pub struct Camera {
+    pub name: String,
+    pub width: u32,
+    pub height: u32,
+    pub k: Intrinsics,
+    pub cam_from_robot: Matrix4<f64>,
+    pub depth_scale: f64,
+}
+
+/// One frame of `frames.jsonl`, with per-frame overrides applied.
+#[derive(Clone, Debug)]
+pub struct Frame {
+    /// 0-based index among the manifest's non-empty lines.
+    pub index: usize,
+    /// 1-based line number in `frames.jsonl`.
+    pub line: usize,
+    pub id: String,
+    pub camera: String,
+    /// Resolved image path.
+    pub image: PathBuf,
+    /// Resolved depth path, if any.
+    pub depth: Option<PathBuf>,
+    pub width: u32,
+    pub height: u32,
+    pub k: Intrinsics,
+    pub cam_from_robot: Matrix4<f64>,
+    pub depth_scale: f64,
+    pub episode: Option<String>,
+    pub instruction: Option<String>,
+    /// Actions `T×D`, robot frame.
+    pub actions: Option<Actions>,
+    pub state: Option<Vec<f32>>,
+}
+
+/// A frame's action chunk: `steps × dims` numbers, row-major, robot frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Actions {
+    pub steps: usize,
+    pub dims: usize,
+    pub data: Vec<f32>,
+}
+
+/// A loaded and validated dataset.
+#[derive(Clone, Debug)]
+pub struct Dataset {
+    pub root: PathBuf,
+    pub cameras: BTreeMap<String, Camera>,
+    pub frames: Vec<Frame>,
+    /// `(T, D)` of the actions when the manifest has them.
+    pub actions_shape: Option<(usize, usize)>,
+    /// `S` of the state when the manifest has it.
+    pub state_len: Option<usize>,
+    /// sha256 of `cameras.json` followed by `frames.jsonl`, hex.
+    pub digest: String,
+}
+
+/// Options of [`Dataset::load`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct LoadOptions {
+    /// Unknown keys are an error (`--strict-manifest`).
+    pub strict: bool,
+}
+
+impl Dataset {
+    /// Loads and validates `root/cameras.json` and `root/frames.jsonl`.
+    pub fn load(root: &Path, opts: LoadOptions) -> Result<Dataset> {
+        let cameras_path = root.join("cameras.json");
+        let frames_path = root.join("frames.jsonl");
+        let cameras_bytes = std::fs::read(&cameras_path)
+            .map_err(|e| Error::io("reading cameras", &cameras_path, e))?;
+        let frames_bytes = std::fs::read(&frames_path)
+            .map_err(|e| Error::io("reading manifest", &frames_path, e))?;
+        let cameras = parse_cameras(&cameras_bytes, &cameras_path, opts)?;
+        let frames_text = std::str::from_utf8(&frames_bytes).map_err(|_| Error::Dataset {
+            msg: "manifest is not UTF-8".into(),
+            path: frames_path.clone(),
+        })?;
+
+        let mut frames = Vec::new();
+        let mut ids = HashSet::new();
+        for (line_no, line) in frames_text.lines().enumerate() {
+            if line.trim().is_empty() {
+                continue;
+            }
+            let frame = parse_frame(
+                line,
+                line_no + 1,
+                frames.len(),
+                root,
+                &frames_path,
+                &cameras,
+                opts,
+            )?;
+            if !ids.insert(frame.id.clone()) {
+                return Err(Error::Manifest {
+                    line: line_no + 1,
+                    frame_id: Some(frame.id),
+                    msg: "duplicate frame id".into(),
+                    path: frames_path,
+                });
+            }
+            frames.push(frame);
+        }
+        if frames.is_empty() {
+            return Err(Error::Dataset {
+                msg: "empty manifest: no frames".into(),
+                path: frames_path,
+            });
+        }
+
+        let actions_shape = consistent(&frames, &frames_path, "actions", |f| {
+            f.actions.as_ref().map(|a| vec![a.steps, a.dims])
+        })?
+        .map(|s| (s[0], s[1]));
+        let state_len = consistent(&frames, &frames_path, "state", |f| {
+            f.state.as_ref().map(|s| vec![s.len()])
+        })?
+        .map(|s| s[0]);
+
+        let mut h = Sha256::new();
+        h.update(&cameras_bytes);
+        h.update(&frames_bytes);
+        Ok(Dataset {
+            root: root.to_path_buf(),
+            cameras,
+            frames,
+            actions_shape,
+            state_len,
+            digest: hex(&h.finalize()),
+        })
+    }
+}
+
+/// Lowercase hex of bytes.
+pub fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// All frames have the field, with equal shape, or none has it.
+fn consistent(
+    frames: &[Frame],
+    path: &Path,
+    what: &str,
+    get: impl Fn(&Frame) -> Option<Vec<usize>>,
+) -> Result<Option<Vec<usize>>> {
+    let show = |s: &Option<Vec<usize>>| match s {
+        None => "missing".to_owned(),
+        Some(d) => d.iter().map(usize::to_string).collect::<Vec<_>>().join("x"),
+    };
+    let first = get(&frames[0]);
+    for f in frames {
+        let this = get(f);
+        if this != first {
+            return Err(Error::Manifest {
+                line: f.line,
+                frame_id: Some(f.id.clone()),
+                msg: format!(
+                    "`{what}` is {} here but {} on the first frame; all frames of a bank must agree",
+                    show(&this),
+                    show(&first)
+                ),
+                path: path.to_path_buf(),
+            });
+        }
+    }
+    Ok(first)
+}
+
+fn parse_cameras(bytes: &[u8], path: &Path, opts: LoadOptions) -> Result<BTreeMap<String, Camera>> {
+    let value: Value = serde_json::from_slice(bytes).map_err(|e| Error::Dataset {
+        msg: format!(
+            "invalid JSON in cameras table (line {}, column {}: {e})",
+            e.line(),
+            e.column()
+        ),
+        path: path.to_path_buf(),
+    })?;
+    let obj = value.as_object().ok_or_else(|| Error::Dataset {
+        msg: "cameras table must be a JSON object keyed by camera name".into(),
+        path: path.to_path_buf(),
+    })?;
+    if obj.is_empty() {
+        return Err(Error::Dataset {
+            msg: "cameras table is empty".into(),
+            path: path.to_path_buf(),
+        });
+    }
+    let mut cameras = BTreeMap::new();
+    for (name, v) in obj {
+        let err = |msg: String| Error::Camera {
+            camera: name.clone(),
+            msg,
+            path: path.to_path_buf(),
+        };
+        let m = v
+            .as_object()
+            .ok_or_else(|| err("expected an object".into()))?;
+        if opts.strict {
+            check_keys(m, CAMERA_KEYS).map_err(err)?;
+        }
+        let dim = |key: &str| -> std::result::Result<u32, String> {
+            m.get(key)
+                .and_then(Value::as_u64)
+                .filter(|&x| x > 0 && x <= 65_535)
+                .map(|x| x as u32)
+                .ok_or_else(|| format!("`{key}` must be a positive integer (pixels)"))
+        };
+        let width = dim("width").map_err(err)?;
+        let height = dim("height").map_err(err)?;
+        let k = Intrinsics::from_json(m.get("K").ok_or_else(|| err("missing `K`".into()))?)
+            .map_err(err)?;
+        let cam_from_robot = pose_from(m).map_err(err)?.ok_or_else(|| {
+            err(
+                "exactly one of `robot_from_cam` or `cam_from_robot` is required, found neither"
+                    .into(),
+            )
+        })?;
+        let depth_scale = match m.get("depth_scale") {
+            None => DEFAULT_DEPTH_SCALE,
+            Some(v) => v
+                .as_f64()
+                .filter(|x| x.is_finite() && *x > 0.0)
+                .ok_or_else(|| {
+                    err(format!(
+                        "`depth_scale` must be a positive number (metres per depth unit), found {v}"
+                    ))
+                })?,
+        };
+        cameras.insert(
+            name.clone(),
+            Camera {
+                name: name.clone(),
+                width,
+                height,
+                k,
+                cam_from_robot,
+                depth_scale,
+            },
+        );
+    }
+    Ok(cameras)
+}
+
+fn check_keys(m: &Map<String, Value>, allowed: &[&str]) -> std::result::Result<(), String> {
+    let mut unknown: Vec<&String> = m
+        .keys()
+        .filter(|k| !allowed.contains(&k.as_str()))
+        .collect();
+    unknown.sort();
+    match unknown.first() {
+        None => Ok(()),
+        Some(k) => Err(format!(
+            "unknown key `{k}` (--strict-manifest; allowed: {})",
+            allowed.join(", ")
+        )),
+    }
+}
+
+/// `cam_from_robot` from exactly one of the two pose keys, `None` when neither is present.
+fn pose_from(m: &Map<String, Value>) -> std::result::Result<Option<Matrix4<f64>>, String> {
+    match (m.get("robot_from_cam"), m.get("cam_from_robot")) {
+        (Some(_), Some(_)) => {
+            Err("exactly one of `robot_from_cam` or `cam_from_robot` is allowed, found both".into())
+        }
+        (Some(v), None) => parse_pose(v)
+            .map(|robot_from_cam| Some(rigid_inverse(&robot_from_cam)))
+            .map_err(|e| format!("robot_from_cam: {e}")),
+        (None, Some(v)) => parse_pose(v)
+            .map(Some)
+            .map_err(|e| format!("cam_from_robot: {e}")),
+        (None, None) => Ok(None),
+    }
+}
+
+/// Resolves a dataset-relative path; absolute paths and paths that leave the directory are errors.
+fn resolve(root: &Path, rel: &str) -> std::result::Result<PathBuf, String> {
+    let p = Path::new(rel);
+    let mut depth = 0i32;
+    for c in p.components() {
+        match c {
+            Component::Prefix(_) | Component::RootDir => {
+                return Err(format!(
+                    "path `{rel}` is absolute; paths must be relative to the dataset directory"
+                ));
+            }
+            Component::ParentDir => {
+                depth -= 1;
+                if depth < 0 {
+                    return Err(format!("path `{rel}` leaves the dataset directory"));
+                }
+            }
+            Component::Normal(_) => depth += 1,
+            Component::CurDir => {}
+        }
+    }
+    if rel.is_empty() || depth == 0 {
+        return Err(format!("path `{rel}` names no file"));
+    }
+    Ok(root.join(p))
+}
+
+fn parse_frame(
+    line: &str,
+    line_no: usize,
+    index: usize,
+    root: &Path,
+    path: &Path,
+    cameras: &BTreeMap<String, Camera>,
+    opts: LoadOptions,
+) -> Result<Frame> {
+    let mk = |msg: String, id: Option<&str>| Error::Manifest {
+        line: line_no,
+        frame_id: id.map(str::to_owned),
+        msg,
+        path: path.to_path_buf(),
+    };
+    let value: Value =
+        serde_json::from_str(line).map_err(|e| mk(format!("invalid JSON ({e})"), None))?;
+    let m = value
+        .as_object()
+        .ok_or_else(|| mk("expected a JSON object".into(), None))?;
+    let id = m
+        .get("id")
+        .and_then(Value::as_str)
+        .filter(|s| !s.is_empty())
+        .ok_or_else(|| mk("`id` must be a non-empty string".into(), None))?
+        .to_owned();
+    let e = |msg: String| mk(msg, Some(&id));
+    if opts.strict {
+        check_keys(m, FRAME_KEYS).map_err(e)?;
+    }
+    let str_field = |key: &str| -> std::result::Result<Option<String>, String> {
+        match m.get(key) {
+            None | Some(Value::Null) => Ok(None),
+            Some(Value::String(s)) => Ok(Some(s.clone())),
+            Some(v) => Err(format!("`{key}` must be a string, found {v}")),
+        }
+    };
+    let image_rel = str_field("image")
+        .map_err(e)?
+        .ok_or_else(|| e("missing `image`".into()))?;
+    let image = resolve(root, &image_rel).map_err(e)?;
+    let camera_name = str_field("camera")
+        .map_err(e)?
+        .ok_or_else(|| e("missing `camera`".into()))?;
+    let camera = cameras.get(&camera_name).ok_or_else(|| {
+        e(format!(
+            "unknown camera `{camera_name}` (cameras.json has: {})",
+            cameras.keys().cloned().collect::<Vec<_>>().join(", ")
+        ))
+    })?;
+    let depth = match str_field("depth").map_err(e)? {
+        None => None,
+        Some(rel) => Some(resolve(root, &rel).map_err(e)?),
+    };
+    let k = match m.get("K") {
+        None => camera.k,
+        Some(v) => Intrinsics::from_json(v).map_err(e)?,
+    };
+    let cam_from_robot = pose_from(m).map_err(e)?.unwrap_or(camera.cam_from_robot);
+    let actions = match m.get("actions") {
+        None | Some(Value::Null) => None,
+        Some(v) => {
+            let rows = v
+                .as_array()
+                .filter(|r| !r.is_empty())
+                .ok_or_else(|| e("`actions` must be a non-empty T×D array of numbers".into()))?;
+            let d = rows[0].as_array().map_or(0, Vec::len);
+            if d == 0 {
+                return Err(e(
+                    "`actions` must be a non-empty T×D array of numbers".into()
+                ));
+            }
+            let mut flat = Vec::with_capacity(rows.len() * d);
+            for (t, row) in rows.iter().enumerate() {
+                let row = row.as_array().filter(|r| r.len() == d).ok_or_else(|| {
+                    e(format!(
+                        "`actions` row {t} must have {d} numbers like row 0"
+                    ))
+                })?;
+                for x in row {
+                    flat.push(
+                        crate::transform::finite_number(x)
+                            .map_err(|m| e(format!("`actions`: {m}")))?
+                            as f32,
+                    );
+                }
+            }
+            Some(Actions {
+                steps: rows.len(),
+                dims: d,
+                data: flat,
+            })
+        }
+    };
+    let state = match m.get("state") {
+        None | Some(Value::Null) => None,
+        Some(v) => {
+            let arr = v
+                .as_array()
+                .ok_or_else(|| e("`state` must be an array of numbers".into()))?;
+            Some(
+                arr.iter()
+                    .map(|x| crate::transform::finite_number(x).map(|x| x as f32))
+                    .collect::<std::result::Result<Vec<_>, _>>()
+                    .map_err(|m| e(format!("`state`: {m}")))?,
+            )
+        }
+    };
+    let episode = str_field("episode").map_err(e)?;
+    let instruction = str_field("instruction").map_err(e)?;
+    Ok(Frame {
+        index,
+        line: line_no,
+        id: id.clone(),
+        camera: camera_name.clone(),
+        image,
+        depth,
+        width: camera.width,
+        height: camera.height,
+        k,
+        cam_from_robot,
+        depth_scale: camera.depth_scale,
+        episode,
+        instruction,
+        actions,
+        state,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resolve_rejects_escapes() {
+        let root = Path::new("/data");
+        assert!(resolve(root, "a/b.png").is_ok());
+        assert!(resolve(root, "a/../b.png").is_ok());
+        assert!(resolve(root, "../b.png").unwrap_err().contains("leaves"));
+        assert!(resolve(root, "a/../../b.png").is_err());
+        assert!(
+            resolve(root, "/etc/passwd")
+                .unwrap_err()
+                .contains("absolute")
+        );
+        assert!(resolve(root, "").is_err());
+    }
+}

@@ -1,0 +1,84 @@
+//! Typed errors of the viewbank library. Every variant carries the context a user needs to find
+//! the problem: the file, the manifest line or the frame id, and what was expected.
+
+use std::path::PathBuf;
+
+/// Result alias of the library.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// An error of the viewbank library.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// Reading or writing a file failed.
+    #[error("{op} failed: {source}: {}", path.display())]
+    Io {
+        op: &'static str,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The camera table is malformed.
+    #[error("camera `{camera}`: {msg}: {}", path.display())]
+    Camera {
+        camera: String,
+        msg: String,
+        path: PathBuf,
+    },
+    /// A manifest line is malformed (line is 1-based).
+    #[error("line {line}{}: {msg}: {}", frame_id.as_ref().map(|id| format!(" (frame {id})")).unwrap_or_default(), path.display())]
+    Manifest {
+        line: usize,
+        frame_id: Option<String>,
+        msg: String,
+        path: PathBuf,
+    },
+    /// The dataset as a whole is unusable (empty manifest, mixed sizes, ...).
+    #[error("{msg}: {}", path.display())]
+    Dataset { msg: String, path: PathBuf },
+    /// A frame's image or depth could not be used.
+    #[error("frame {frame_id}: {msg}: {}", path.display())]
+    Frame {
+        frame_id: String,
+        msg: String,
+        path: PathBuf,
+    },
+    /// A frame failed and `--fail-fast` was given.
+    #[error("frame {frame_id} failed ({reason}) and --fail-fast is set")]
+    FrameFailed { frame_id: String, reason: String },
+    /// A setting is out of range (a usage error).
+    #[error("invalid setting: {0}")]
+    Config(String),
+    /// The output directory holds a bank made with other settings.
+    #[error("{} holds a bank made with a different config ({diff}); pass --overwrite to replace it", path.display())]
+    ConfigMismatch { path: PathBuf, diff: String },
+    /// A bank file violates the format.
+    #[error("{msg}: {}", path.display())]
+    Bank { msg: String, path: PathBuf },
+    /// The geometry source failed for a frame.
+    #[error("frame {frame_id}: geometry: {msg}")]
+    Geometry { frame_id: String, msg: String },
+}
+
+impl Error {
+    /// Wraps an I/O error with the operation and the path.
+    pub fn io(op: &'static str, path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            op,
+            path: path.into(),
+            source,
+        }
+    }
+
+    /// A bank format error.
+    pub fn bank(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
+        Error::Bank {
+            msg: msg.into(),
+            path: path.into(),
+        }
+    }
+
+    /// Whether this error is a usage error (exit code 2) rather than a run error (exit code 1).
+    pub fn is_usage(&self) -> bool {
+        matches!(self, Error::Config(_))
+    }
+}

@@ -1,0 +1,73 @@
+//! Where the metric depth of a frame comes from.
+//!
+//! A [`GeometrySource`] turns a frame (and its decoded RGB image) into a metric depth map
+//! (z in metres, OpenCV camera frame, 0 = missing). The pipeline unprojects it with the frame's
+//! calibrated K — at the source size, or at the output size when the source returns depth at
+//! that size (a model run at `--resize`) — and splats as usual.
+
+use crate::dataset::Frame;
+use crate::error::{Error, Result};
+use crate::imageio::{DepthMap, Rgb8};
+
+/// A source of metric depth for frames.
+pub trait GeometrySource: Send + Sync {
+    /// The settings of this source that affect the bank's bytes (stored in the config).
+    fn describe(&self) -> serde_json::Value;
+
+    /// Checks, before any work, that `frame` can get geometry from this source.
+    fn check_frame(&self, frame: &Frame) -> Result<()>;
+
+    /// Metric depth for `frame`, at the frame's source size or at `out_size` (W, H).
+    fn metric_depth(&self, frame: &Frame, image: &Rgb8, out_size: (u32, u32)) -> Result<DepthMap>;
+}
+
+/// Depth from the frame's `depth` file: 16-bit PNG × `depth_scale`, or `.npy` metres.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct DepthFiles;
+
+impl GeometrySource for DepthFiles {
+    fn describe(&self) -> serde_json::Value {
+        serde_json::json!({ "source": "depth" })
+    }
+
+    fn check_frame(&self, frame: &Frame) -> Result<()> {
+        if frame.depth.is_none() {
+            return Err(Error::Frame {
+                frame_id: frame.id.clone(),
+                msg: format!(
+                    "manifest line {} has no `depth` and no geometry model was given (--model)",
+                    frame.line
+                ),
+                path: frame.image.clone(),
+            });
+        }
+        Ok(())
+    }
+
+    fn metric_depth(
+        &self,
+        frame: &Frame,
+        _image: &Rgb8,
+        _out_size: (u32, u32),
+    ) -> Result<DepthMap> {
+        self.check_frame(frame)?;
+        let path = frame.depth.clone().unwrap_or_default();
+        let map =
+            crate::imageio::read_depth(&path, frame.depth_scale).map_err(|msg| Error::Frame {
+                frame_id: frame.id.clone(),
+                msg,
+                path: path.clone(),
+            })?;
+        if (map.width, map.height) != (frame.width, frame.height) {
+            return Err(Error::Frame {
+                frame_id: frame.id.clone(),
+                msg: format!(
+                    "depth is {}x{}, camera `{}` is {}x{}",
+                    map.width, map.height, frame.camera, frame.width, frame.height
+                ),
+                path,
+            });
+        }
+        Ok(map)
+    }
+}

@@ -1,0 +1,97 @@
+//! Decoding of RGB images (PNG or JPEG) and depth maps (16-bit PNG in depth units, or `.npy`
+//! float32/float64 in metres). Depth 0, negative or non-finite means missing.
+
+use image::{DynamicImage, ImageReader};
+use std::path::Path;
+
+/// A decoded RGB8 image (row-major, 3 bytes a pixel).
+#[derive(Clone, Debug)]
+pub struct Rgb8 {
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<u8>,
+}
+
+/// A metric depth map (row-major metres; `0.0` marks a missing pixel).
+#[derive(Clone, Debug)]
+pub struct DepthMap {
+    pub width: u32,
+    pub height: u32,
+    pub depth_m: Vec<f32>,
+}
+
+/// Decodes a PNG or JPEG into RGB8 (grey or alpha channels are converted).
+pub fn read_rgb(path: &Path) -> Result<Rgb8, String> {
+    let img = ImageReader::open(path)
+        .map_err(|e| format!("cannot open image ({e})"))?
+        .with_guessed_format()
+        .map_err(|e| format!("cannot read image ({e})"))?
+        .decode()
+        .map_err(|e| format!("cannot decode image ({e})"))?;
+    let rgb = img.to_rgb8();
+    Ok(Rgb8 {
+        width: rgb.width(),
+        height: rgb.height(),
+        data: rgb.into_raw(),
+    })
+}
+
+/// Reads a depth map: `.npy` (float32/float64 metres) or a 16-bit grayscale PNG scaled by
+/// `depth_scale` metres per unit. Invalid values become 0.
+pub fn read_depth(path: &Path, depth_scale: f64) -> Result<DepthMap, String> {
+    let is_npy = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("npy"));
+    let mut map = if is_npy {
+        let bytes = std::fs::read(path).map_err(|e| format!("cannot read depth ({e})"))?;
+        let a = crate::npy::read_f32_2d(&bytes).map_err(|e| format!("bad depth .npy: {e}"))?;
+        DepthMap {
+            width: a.cols as u32,
+            height: a.rows as u32,
+            depth_m: a.data,
+        }
+    } else {
+        let img = ImageReader::open(path)
+            .map_err(|e| format!("cannot open depth ({e})"))?
+            .with_guessed_format()
+            .map_err(|e| format!("cannot read depth ({e})"))?
+            .decode()
+            .map_err(|e| format!("cannot decode depth ({e})"))?;
+        let DynamicImage::ImageLuma16(luma) = img else {
+            return Err(format!(
+                "depth PNG must be 16-bit grayscale (depth units), found {:?}",
+                img.color()
+            ));
+        };
+        DepthMap {
+            width: luma.width(),
+            height: luma.height(),
+            depth_m: luma
+                .as_raw()
+                .iter()
+                .map(|&d| (f64::from(d) * depth_scale) as f32)
+                .collect(),
+        }
+    };
+    for d in &mut map.depth_m {
+        if !(d.is_finite() && *d > 0.0) {
+            *d = 0.0;
+        }
+    }
+    Ok(map)
+}
+
+/// Resizes RGB8 to `width×height` with a triangle (bilinear) filter.
+pub fn resize_rgb(img: &Rgb8, width: u32, height: u32) -> Rgb8 {
+    if img.width == width && img.height == height {
+        return img.clone();
+    }
+    let buf = image::RgbImage::from_raw(img.width, img.height, img.data.clone())
+        .unwrap_or_else(|| image::RgbImage::new(img.width, img.height));
+    let out = image::imageops::resize(&buf, width, height, image::imageops::FilterType::Triangle);
+    Rgb8 {
+        width,
+        height,
+        data: out.into_raw(),
+    }
+}

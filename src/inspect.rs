@@ -1,0 +1,134 @@
+//! `inspect`: a summary of a bank — frames, shards, views, size, coverage histogram, failures.
+
+use crate::bank::index::read_coverage;
+use crate::bank::{BankIndex, CoverageSummary, FailedFrame, read_shard_header};
+use crate::error::Result;
+use serde::Serialize;
+use std::fmt::Write as _;
+use std::path::Path;
+
+/// Number of coverage histogram bins over [0, 1].
+pub const HISTOGRAM_BINS: usize = 10;
+
+/// What `inspect` reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct InspectReport {
+    pub format: String,
+    pub tool_version: String,
+    pub manifest_frames: usize,
+    pub frames_written: usize,
+    pub frames_failed: usize,
+    pub shards: usize,
+    pub views_per_frame: u32,
+    pub views: usize,
+    pub width: u32,
+    pub height: u32,
+    pub bytes: u64,
+    pub coverage: Option<CoverageSummary>,
+    /// Counts of views with coverage in `[i/10, (i+1)/10)` (the last bin includes 1.0).
+    pub coverage_histogram: Vec<usize>,
+    pub failed: Vec<FailedFrame>,
+    pub config: crate::config::BankConfig,
+}
+
+/// Reads `index.json` and the shards' coverage.
+pub fn inspect_bank(bank: &Path) -> Result<InspectReport> {
+    let index = BankIndex::read(bank)?;
+    let mut hist = vec![0usize; HISTOGRAM_BINS];
+    for s in &index.shards {
+        let path = bank.join(&s.file);
+        let header = read_shard_header(&path)?;
+        for c in read_coverage(&path, &header)? {
+            let bin = ((c * HISTOGRAM_BINS as f32) as usize).min(HISTOGRAM_BINS - 1);
+            hist[bin] += 1;
+        }
+    }
+    Ok(InspectReport {
+        format: index.format.clone(),
+        tool_version: index.tool_version.clone(),
+        manifest_frames: index.manifest_frames,
+        frames_written: index.frames_written,
+        frames_failed: index.failed.len(),
+        shards: index.shards.len(),
+        views_per_frame: index.views,
+        views: index.frames_written * index.views as usize,
+        width: index.width,
+        height: index.height,
+        bytes: index.shards.iter().map(|s| s.bytes).sum(),
+        coverage: index.coverage.clone(),
+        coverage_histogram: hist,
+        failed: index.failed.clone(),
+        config: index.config,
+    })
+}
+
+impl InspectReport {
+    /// The human-readable text of `viewbank inspect`.
+    pub fn to_text(&self) -> String {
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "format        {} (written by viewbank {})",
+            self.format, self.tool_version
+        );
+        let _ = writeln!(
+            s,
+            "frames        {} written, {} failed, {} in the manifest",
+            self.frames_written, self.frames_failed, self.manifest_frames
+        );
+        let _ = writeln!(
+            s,
+            "shards        {} ({:.1} MB)",
+            self.shards,
+            self.bytes as f64 / 1e6
+        );
+        let _ = writeln!(
+            s,
+            "views         {} ({} per frame, {}x{})",
+            self.views, self.views_per_frame, self.width, self.height
+        );
+        let b = &self.config.bounds;
+        let _ = writeln!(
+            s,
+            "perturbation  translation {}..{} m, rotation {}..{} deg, min coverage {}, seed {}",
+            b.min_translation_m,
+            b.max_translation_m,
+            b.min_rotation_deg,
+            b.max_rotation_deg,
+            self.config.min_coverage,
+            self.config.seed
+        );
+        if let Some(c) = &self.coverage {
+            let _ = writeln!(
+                s,
+                "coverage      mean {:.4}, min {:.4}, p5 {:.4}",
+                c.mean, c.min, c.p5
+            );
+        }
+        let max = self
+            .coverage_histogram
+            .iter()
+            .copied()
+            .max()
+            .unwrap_or(0)
+            .max(1);
+        for (i, n) in self.coverage_histogram.iter().enumerate() {
+            let bar = "#".repeat((40 * n).div_ceil(max).min(40) * usize::from(*n > 0));
+            let _ = writeln!(
+                s,
+                "  {:.1}-{:.1}  {n:>8}  {bar}",
+                i as f64 / 10.0,
+                (i + 1) as f64 / 10.0
+            );
+        }
+        if self.failed.is_empty() {
+            let _ = writeln!(s, "failures      none");
+        } else {
+            let _ = writeln!(s, "failures      {}", self.failed.len());
+            for f in &self.failed {
+                let _ = writeln!(s, "  {} (frame {}): {}", f.id, f.frame_index, f.reason);
+            }
+        }
+        s
+    }
+}
