@@ -54,6 +54,15 @@ pub enum Error {
     /// A bank file violates the format.
     #[error("{msg}: {}", path.display())]
     Bank { msg: String, path: PathBuf },
+    /// The ONNX Runtime library could not be found or loaded.
+    #[error("{msg}")]
+    Runtime { msg: String },
+    /// A model file is unusable (not MoGe-2, missing outputs, not metric, ...).
+    #[error("{msg}: {}", path.display())]
+    Model { msg: String, path: PathBuf },
+    /// The requested execution device is unavailable.
+    #[error("{msg}")]
+    Device { msg: String },
     /// The geometry source failed for a frame.
     #[error("frame {frame_id}: geometry: {msg}")]
     Geometry { frame_id: String, msg: String },

@@ -17,8 +17,18 @@ pub trait GeometrySource: Send + Sync {
     /// Checks, before any work, that `frame` can get geometry from this source.
     fn check_frame(&self, frame: &Frame) -> Result<()>;
 
-    /// Metric depth for `frame`, at the frame's source size or at `out_size` (W, H).
-    fn metric_depth(&self, frame: &Frame, image: &Rgb8, out_size: (u32, u32)) -> Result<DepthMap>;
+    /// Frames per call that this source prefers (a model's batch size).
+    fn batch_size(&self) -> usize {
+        1
+    }
+
+    /// Metric depth for each `(frame, decoded source image)`, in order, each at the frame's
+    /// source size or at `out_size` (W, H). A frame without any geometry gets an all-zero map.
+    fn metric_depth_batch(
+        &self,
+        items: &[(&Frame, &Rgb8)],
+        out_size: (u32, u32),
+    ) -> Result<Vec<DepthMap>>;
 }
 
 /// Depth from the frame's `depth` file: 16-bit PNG × `depth_scale`, or `.npy` metres.
@@ -44,30 +54,37 @@ impl GeometrySource for DepthFiles {
         Ok(())
     }
 
-    fn metric_depth(
+    fn metric_depth_batch(
         &self,
-        frame: &Frame,
-        _image: &Rgb8,
+        items: &[(&Frame, &Rgb8)],
         _out_size: (u32, u32),
-    ) -> Result<DepthMap> {
-        self.check_frame(frame)?;
-        let path = frame.depth.clone().unwrap_or_default();
-        let map =
-            crate::imageio::read_depth(&path, frame.depth_scale).map_err(|msg| Error::Frame {
-                frame_id: frame.id.clone(),
-                msg,
-                path: path.clone(),
-            })?;
-        if (map.width, map.height) != (frame.width, frame.height) {
-            return Err(Error::Frame {
-                frame_id: frame.id.clone(),
-                msg: format!(
-                    "depth is {}x{}, camera `{}` is {}x{}",
-                    map.width, map.height, frame.camera, frame.width, frame.height
-                ),
-                path,
-            });
-        }
-        Ok(map)
+    ) -> Result<Vec<DepthMap>> {
+        use rayon::prelude::*;
+        items
+            .par_iter()
+            .map(|(frame, _)| read_depth_file(frame))
+            .collect()
     }
+}
+
+/// Reads a frame's depth file and checks its size against the camera.
+fn read_depth_file(frame: &Frame) -> Result<DepthMap> {
+    DepthFiles.check_frame(frame)?;
+    let path = frame.depth.clone().unwrap_or_default();
+    let map = crate::imageio::read_depth(&path, frame.depth_scale).map_err(|msg| Error::Frame {
+        frame_id: frame.id.clone(),
+        msg,
+        path: path.clone(),
+    })?;
+    if (map.width, map.height) != (frame.width, frame.height) {
+        return Err(Error::Frame {
+            frame_id: frame.id.clone(),
+            msg: format!(
+                "depth is {}x{}, camera `{}` is {}x{}",
+                map.width, map.height, frame.camera, frame.width, frame.height
+            ),
+            path,
+        });
+    }
+    Ok(map)
 }

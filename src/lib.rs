@@ -22,6 +22,7 @@ pub mod error;
 pub mod geometry;
 pub mod imageio;
 pub mod inspect;
+pub mod moge;
 pub mod npy;
 pub mod perturb;
 pub mod pipeline;

@@ -356,15 +356,74 @@ pub fn generate(
             }
             Ok(done)
         });
+        // Stage 1 (own thread): decode frames in parallel and get their geometry, in manifest
+        // order, in chunks of the geometry source's batch size. A model runs here, overlapping
+        // the rendering of earlier frames. The bounded channel keeps memory bounded.
+        let chunk = geometry
+            .batch_size()
+            .max(2 * pool.current_num_threads())
+            .max(1);
+        let (ptx, prx) = std::sync::mpsc::sync_channel::<Result<Prepared>>(chunk.max(fps));
+        let todo_frames: Vec<&Frame> = todo
+            .iter()
+            .flat_map(|&s| &plan.dataset.frames[s * fps..((s + 1) * fps).min(n_frames)])
+            .collect();
+        let pool_ref = &pool;
+        let out_size = (plan.out_w, plan.out_h);
+        scope.spawn(move || {
+            for frames in todo_frames.chunks(chunk) {
+                let decoded: Vec<Result<Rgb8>> =
+                    pool_ref.install(|| frames.par_iter().map(|f| decode_frame(f)).collect());
+                let mut images = Vec::with_capacity(frames.len());
+                for d in decoded {
+                    match d {
+                        Ok(img) => images.push(img),
+                        Err(e) => {
+                            let _ = ptx.send(Err(e));
+                            return;
+                        }
+                    }
+                }
+                let items: Vec<(&Frame, &Rgb8)> =
+                    frames.iter().copied().zip(images.iter()).collect();
+                let depths = match geometry.metric_depth_batch(&items, out_size) {
+                    Ok(d) => d,
+                    Err(e) => {
+                        let _ = ptx.send(Err(e));
+                        return;
+                    }
+                };
+                progress.geometry_done(frames.len() as u64);
+                for (image, depth) in images.into_iter().zip(depths) {
+                    if ptx.send(Ok(Prepared { image, depth })).is_err() {
+                        return; // the render stage stopped; its error is reported
+                    }
+                }
+            }
+        });
+        // Stage 2 (this thread, parallel on the pool): render each shard's frames; stage 3
+        // (the writer thread) writes the previous shard meanwhile.
         let compute = || -> Result<()> {
             for &s in &todo {
                 let range = s * fps..((s + 1) * fps).min(n_frames);
                 let frames = &plan.dataset.frames[range.clone()];
+                let mut prepared = Vec::with_capacity(frames.len());
+                for _ in frames {
+                    match prx.recv() {
+                        Ok(p) => prepared.push(p?),
+                        Err(_) => {
+                            return Err(Error::Config(
+                                "internal: the geometry stage stopped early".into(),
+                            ));
+                        }
+                    }
+                }
                 let outcomes: Vec<Result<FrameOutcome>> = pool.install(|| {
                     frames
                         .par_iter()
-                        .map(|f| {
-                            let r = process_frame(&plan, geometry, f);
+                        .zip(prepared.into_par_iter())
+                        .map(|(f, p)| {
+                            let r = render_frame(&plan, f, p);
                             match &r {
                                 Ok(FrameOutcome::Written(_)) => {
                                     progress.frame_done(u64::from(opts.views), false)
@@ -406,6 +465,7 @@ pub fn generate(
         };
         let computed = compute();
         drop(tx);
+        drop(prx);
         let done = writer
             .join()
             .map_err(|_| Error::Config("writer thread panicked".into()))?;
@@ -592,12 +652,14 @@ fn shard_is_complete(out: &Path, s: usize, config: &BankConfig) -> bool {
     }
 }
 
-/// Decodes, gets geometry, samples and renders one frame.
-fn process_frame(
-    plan: &Plan<'_>,
-    geometry: &dyn GeometrySource,
-    frame: &Frame,
-) -> Result<FrameOutcome> {
+/// A decoded frame with its geometry.
+struct Prepared {
+    image: Rgb8,
+    depth: crate::imageio::DepthMap,
+}
+
+/// Decodes a frame's image and checks its size against the camera.
+fn decode_frame(frame: &Frame) -> Result<Rgb8> {
     let image = read_rgb(&frame.image).map_err(|msg| Error::Frame {
         frame_id: frame.id.clone(),
         msg,
@@ -613,10 +675,15 @@ fn process_frame(
             path: frame.image.clone(),
         });
     }
+    Ok(image)
+}
+
+/// Samples perturbations and renders one frame's views from its image and metric depth.
+fn render_frame(plan: &Plan<'_>, frame: &Frame, prepared: Prepared) -> Result<FrameOutcome> {
+    let Prepared { image, depth } = prepared;
     let (ow, oh) = (plan.out_w, plan.out_h);
     let k_out = frame.k.scaled(frame.width, frame.height, ow, oh);
     let source_out: Rgb8 = resize_rgb(&image, ow, oh);
-    let depth = geometry.metric_depth(frame, &image, (ow, oh))?;
     let cloud = if (depth.width, depth.height) == (frame.width, frame.height) {
         PointCloud::from_depth(
             &depth.depth_m,

@@ -5,6 +5,8 @@
 pub trait Progress: Send + Sync {
     /// The run starts: `frames` to process (already-complete shards excluded).
     fn start(&self, _frames: u64) {}
+    /// The geometry stage (decoding and depth or model inference) finished `frames` more frames.
+    fn geometry_done(&self, _frames: u64) {}
     /// A frame is finished: `views` kept, or failed.
     fn frame_done(&self, _views: u64, _failed: bool) {}
     /// A shard file is complete (`kept` = found complete from an earlier run).

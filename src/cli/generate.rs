@@ -1,10 +1,11 @@
 //! `viewbank generate`.
 
+use super::model_args::{GeometryKind, ModelArgs};
 use super::{EXIT_FRAMES_FAILED, EXIT_OK, print_json};
 use anyhow::Context;
 use clap::Args;
 use std::path::PathBuf;
-use viewbank::geometry::DepthFiles;
+use viewbank::geometry::{DepthFiles, GeometrySource};
 use viewbank::perturb::PerturbationBounds;
 use viewbank::pipeline::{GenerateOptions, Partition, generate};
 
@@ -18,6 +19,9 @@ use viewbank::pipeline::{GenerateOptions, Partition, generate};
 /// cam_k_from_robot = cam_k_from_cam · cam_from_robot.
 ///
 /// Running the same command again resumes: complete shards are kept.
+///
+/// Geometry comes from each frame's depth file, or from a MoGe-2 ONNX model (--model) run on
+/// the image with the calibrated K.
 ///
 /// Example: viewbank generate fixtures/tabletop --out bank --views 10 --resize 64x48
 ///
@@ -75,6 +79,12 @@ pub struct GenerateArgs {
     /// Treat unknown keys in cameras.json and frames.jsonl as errors.
     #[arg(long)]
     pub strict_manifest: bool,
+    /// Geometry source: `depth` (the frames' depth files) or `moge` (needs --model). Default:
+    /// moge when --model is given, else depth.
+    #[arg(long, value_enum)]
+    pub geometry: Option<GeometryKind>,
+    #[command(flatten)]
+    pub model: ModelArgs,
     /// No progress output and no summary line.
     #[arg(long, short)]
     pub quiet: bool,
@@ -83,7 +93,7 @@ pub struct GenerateArgs {
     pub json: bool,
 }
 
-fn parse_resize(s: &str) -> Result<(u32, u32), String> {
+pub fn parse_resize(s: &str) -> Result<(u32, u32), String> {
     let (w, h) = s
         .split_once(['x', 'X'])
         .ok_or_else(|| format!("expected WxH (e.g. 128x96), got `{s}`"))?;
@@ -125,8 +135,35 @@ impl GenerateArgs {
             strict_manifest: self.strict_manifest,
             ..GenerateOptions::new(&self.dataset, &self.out)
         };
+        opts.validate()?;
+        let kind = match (self.geometry, &self.model.model) {
+            (Some(GeometryKind::Depth), Some(_)) => {
+                return Err(viewbank::Error::Config(
+                    "--geometry depth conflicts with --model (which selects MoGe geometry)".into(),
+                )
+                .into());
+            }
+            (Some(GeometryKind::Moge), None) => {
+                return Err(viewbank::Error::Config(
+                    "--geometry moge needs --model PATH.onnx".into(),
+                )
+                .into());
+            }
+            (_, Some(_)) => GeometryKind::Moge,
+            (_, None) => GeometryKind::Depth,
+        };
+        let moge;
+        let geometry: &dyn GeometrySource = match kind {
+            GeometryKind::Depth => &DepthFiles,
+            GeometryKind::Moge => {
+                moge = self
+                    .model
+                    .load(self.model.model.clone().unwrap_or_default())?;
+                &moge
+            }
+        };
         let progress = super::progress::reporter(self.quiet);
-        let summary = generate(&opts, &DepthFiles, progress.as_ref())
+        let summary = generate(&opts, geometry, progress.as_ref())
             .with_context(|| format!("generating a bank from {}", self.dataset.display()))?;
         if !self.quiet {
             eprintln!(

@@ -3,9 +3,12 @@
 //! Exit codes: 0 success; 1 error (bad input, I/O, an invalid bank); 2 usage (bad flags or
 //! settings); 3 finished, but some frames failed (recorded in the bank and the summary).
 
+mod doctor;
 mod generate;
+mod geometry;
 mod index;
 mod inspect;
+mod model_args;
 mod progress;
 mod verify;
 
@@ -37,6 +40,8 @@ enum Command {
     Inspect(inspect::InspectArgs),
     Verify(verify::VerifyArgs),
     Index(index::IndexArgs),
+    Geometry(geometry::GeometryArgs),
+    Doctor(doctor::DoctorArgs),
 }
 
 /// Parses the command line, runs the subcommand and maps the outcome to an exit code.
@@ -54,6 +59,8 @@ pub fn main() -> ExitCode {
         Command::Inspect(a) => a.run(),
         Command::Verify(a) => a.run(),
         Command::Index(a) => a.run(),
+        Command::Geometry(a) => a.run(),
+        Command::Doctor(a) => a.run(),
     };
     match result {
         Ok(code) => ExitCode::from(code),

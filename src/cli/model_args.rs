@@ -1,0 +1,70 @@
+//! MoGe-2 model flags shared by `generate` and `geometry`.
+
+use clap::{Args, ValueEnum};
+use std::path::PathBuf;
+use viewbank::moge::{Device, MogeOptions, MogeSource, tokens_for_level};
+
+/// Where a frame's metric depth comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum GeometryKind {
+    /// The frame's `depth` file (16-bit PNG × depth_scale, or .npy metres).
+    Depth,
+    /// A MoGe-2 ONNX model (--model), with the calibrated K.
+    Moge,
+}
+
+/// MoGe-2 geometry options.
+#[derive(Args, Debug, Clone)]
+pub struct ModelArgs {
+    /// MoGe-2 ONNX model (e.g. moge-2-vitl-normal's model.onnx); selects MoGe geometry.
+    #[arg(long, value_name = "PATH.onnx")]
+    pub model: Option<PathBuf>,
+    /// ONNX Runtime shared library (default: $ORT_DYLIB_PATH, then .venv, then python3's
+    /// onnxruntime package).
+    #[arg(long, value_name = "PATH")]
+    pub ort_lib: Option<PathBuf>,
+    /// Inference device: cpu, cuda or cuda:N (CUDA needs the onnxruntime-gpu wheel; never
+    /// falls back to CPU silently).
+    #[arg(long, default_value = "cpu", value_parser = Device::parse)]
+    pub device: Device,
+    /// Tokens of MoGe's ViT (cost grows with it); overrides --resolution-level.
+    #[arg(long, value_name = "N")]
+    pub num_tokens: Option<i64>,
+    /// MoGe resolution level 0..9: tokens = 1200 + level/9 · 2400.
+    #[arg(long, default_value_t = 9, value_parser = clap::value_parser!(u32).range(0..=9))]
+    pub resolution_level: u32,
+    /// Frames of one size per inference run.
+    #[arg(long, default_value_t = 1)]
+    pub batch: usize,
+    /// ONNX Runtime intra-op threads (0 = its default: all cores).
+    #[arg(long, default_value_t = 0)]
+    pub intra_threads: usize,
+    /// Drop flying pixels at depth discontinuities: a pixel whose 3×3 neighbourhood max/min
+    /// depth ratio exceeds 1 + R. Off by default.
+    #[arg(long, value_name = "R")]
+    pub edge_rtol: Option<f64>,
+}
+
+impl ModelArgs {
+    /// The MoGe options when a model is selected.
+    pub fn options(&self, model: PathBuf) -> MogeOptions {
+        MogeOptions {
+            model,
+            ort_lib: self.ort_lib.clone(),
+            device: self.device,
+            num_tokens: self
+                .num_tokens
+                .unwrap_or_else(|| tokens_for_level(self.resolution_level)),
+            batch: self.batch,
+            intra_threads: self.intra_threads,
+            edge_rtol: self.edge_rtol,
+        }
+    }
+
+    /// Loads the model source.
+    pub fn load(&self, model: PathBuf) -> anyhow::Result<MogeSource> {
+        use anyhow::Context;
+        MogeSource::load(self.options(model.clone()))
+            .with_context(|| format!("loading the MoGe-2 model {}", model.display()))
+    }
+}
