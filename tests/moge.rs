@@ -1,0 +1,424 @@
+//! MoGe-2 geometry end to end, with the tiny ONNX models of fixtures/models (built by
+//! scripts/onnx/make_test_models.py, whose docstrings give their exact formulas).
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn model(name: &str) -> String {
+    root()
+        .join("fixtures/models")
+        .join(name)
+        .display()
+        .to_string()
+}
+
+fn viewbank(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_viewbank"))
+        .args(args)
+        .current_dir(root())
+        .env_remove("ORT_DYLIB_PATH")
+        .output()
+        .unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// A dataset for plane.onnx: cameras of two sizes with fx = fy = 0.9·W, centred principal point;
+/// RGB only (no depth).
+fn plane_dataset(dir: &Path) {
+    let sizes = [("a", 64u32, 48u32), ("b", 40, 30)];
+    let mut cams = serde_json::Map::new();
+    for (name, w, h) in sizes {
+        let fx = 0.9 * f64::from(w);
+        cams.insert(
+            name.into(),
+            serde_json::json!({
+                "width": w, "height": h,
+                "K": [[fx, 0.0, (f64::from(w) - 1.0) / 2.0], [0.0, fx, (f64::from(h) - 1.0) / 2.0], [0.0, 0.0, 1.0]],
+                "cam_from_robot": {"translation": [0.0, 0.0, 0.0], "quaternion_xyzw": [0.0, 0.0, 0.0, 1.0]}
+            }),
+        );
+    }
+    std::fs::write(
+        dir.join("cameras.json"),
+        serde_json::to_string_pretty(&cams).unwrap(),
+    )
+    .unwrap();
+    let mut lines = String::new();
+    // Sizes alternate a a b a so that a batch of 4 holds two sizes and must be split.
+    for (i, cam) in ["a", "a", "b", "a"].iter().enumerate() {
+        let (_, w, h) = sizes.iter().find(|s| s.0 == *cam).unwrap();
+        let img = image::RgbImage::from_fn(*w, *h, |x, y| {
+            image::Rgb([(x * 3) as u8, (y * 5) as u8, (i * 40) as u8])
+        });
+        img.save(dir.join(format!("f{i}.png"))).unwrap();
+        lines.push_str(&format!(
+            "{{\"id\": \"f{i}\", \"image\": \"f{i}.png\", \"camera\": \"{cam}\"}}\n"
+        ));
+    }
+    std::fs::write(dir.join("frames.jsonl"), lines).unwrap();
+}
+
+/// Ground truth of plane.onnx: the plane 0.1X + 0.3Y + Z = 2 seen with the K above; the
+/// 1-pixel border has mask 0.25 (invalid).
+fn plane_truth(w: usize, h: usize) -> Vec<f64> {
+    let fx = 0.9 * w as f64;
+    let (cx, cy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
+    let mut t = Vec::new();
+    for r in 0..h {
+        for c in 0..w {
+            let border = r == 0 || c == 0 || r == h - 1 || c == w - 1;
+            let (xh, yh) = ((c as f64 - cx) / fx, (r as f64 - cy) / fx);
+            t.push(if border {
+                0.0
+            } else {
+                2.0 / (1.0 + 0.3 * yh + 0.1 * xh)
+            });
+        }
+    }
+    t
+}
+
+#[test]
+fn plane_model_recovers_metric_depth_across_sizes_in_one_batch() {
+    let ds = tempfile::tempdir().unwrap();
+    let out = tempfile::tempdir().unwrap();
+    plane_dataset(ds.path());
+    let o = viewbank(&[
+        "geometry",
+        ds.path().to_str().unwrap(),
+        "--model",
+        &model("plane.onnx"),
+        "--out",
+        out.path().to_str().unwrap(),
+        "--batch",
+        "4",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let stats: Vec<serde_json::Value> = std::fs::read_to_string(out.path().join("geometry.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(stats.len(), 4);
+    for s in &stats {
+        let (w, h) = (
+            s["width"].as_u64().unwrap() as usize,
+            s["height"].as_u64().unwrap() as usize,
+        );
+        let bytes = std::fs::read(out.path().join(s["depth"].as_str().unwrap())).unwrap();
+        let depth = viewbank::npy::read_f32_2d(&bytes).unwrap();
+        assert_eq!((depth.cols, depth.rows), (w, h));
+        let truth = plane_truth(w, h);
+        for (d, t) in depth.data.iter().zip(&truth) {
+            if *t == 0.0 {
+                assert_eq!(*d, 0.0);
+            } else {
+                assert!(
+                    (f64::from(*d) - t).abs() / t <= 1e-4,
+                    "{} vs {t} in {}",
+                    d,
+                    s["id"]
+                );
+            }
+        }
+        assert!(out.path().join(s["mask"].as_str().unwrap()).is_file());
+        assert!(out.path().join(s["preview"].as_str().unwrap()).is_file());
+    }
+    assert_eq!(stats[2]["width"], 40, "the third frame has the other size");
+}
+
+/// One-frame copy of the fixtures (frame ep0/000), for the model baked from its depth.
+fn one_frame_dataset(dir: &Path) {
+    let src = root().join("fixtures/tabletop");
+    copy_dir(&src, dir);
+    let first = std::fs::read_to_string(src.join("frames.jsonl"))
+        .unwrap()
+        .lines()
+        .next()
+        .unwrap()
+        .to_string();
+    std::fs::write(dir.join("frames.jsonl"), first + "\n").unwrap();
+}
+
+fn copy_dir(src: &Path, dst: &Path) {
+    std::fs::create_dir_all(dst).unwrap();
+    for e in std::fs::read_dir(src).unwrap() {
+        let e = e.unwrap();
+        let to = dst.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &to);
+        } else {
+            std::fs::copy(e.path(), to).unwrap();
+        }
+    }
+}
+
+#[test]
+fn bank_from_baked_model_matches_bank_from_true_depth() {
+    let ds = tempfile::tempdir().unwrap();
+    one_frame_dataset(ds.path());
+    let (bm, bd) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let d = ds.path().to_str().unwrap();
+    let o = viewbank(&[
+        "generate",
+        d,
+        "--out",
+        bm.path().to_str().unwrap(),
+        "--model",
+        &model("baked_tabletop_ep0_000.onnx"),
+        "-q",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = viewbank(&["generate", d, "--out", bd.path().to_str().unwrap(), "-q"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = viewbank(&["verify", bm.path().to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let read = |p: &Path| std::fs::read(p.join("shard-00000.safetensors")).unwrap();
+    let (a, b) = (read(bm.path()), read(bd.path()));
+    let (ta, tb) = (
+        safetensors::SafeTensors::deserialize(&a).unwrap(),
+        safetensors::SafeTensors::deserialize(&b).unwrap(),
+    );
+    let mut names = ta.names();
+    names.sort();
+    assert_eq!(names.len(), 11);
+    for name in names {
+        let (x, y) = (ta.tensor(name).unwrap(), tb.tensor(name).unwrap());
+        assert_eq!(x.shape(), y.shape(), "{name}");
+        let differing = x
+            .data()
+            .iter()
+            .zip(y.data())
+            .filter(|(p, q)| p != q)
+            .count();
+        // Views are splatted from depth that agrees to float rounding: allow 0.1 % of bytes.
+        assert!(
+            differing * 1000 <= x.data().len(),
+            "{name}: {differing} of {} bytes differ",
+            x.data().len()
+        );
+    }
+    let ia: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(bm.path().join("index.json")).unwrap()).unwrap();
+    assert_eq!(ia["config"]["geometry"]["source"], "moge");
+    assert_eq!(ia["config"]["geometry"]["num_tokens"], 3600);
+}
+
+fn generate_with_model(name: &str, extra: &[&str]) -> Output {
+    let ds = tempfile::tempdir().unwrap();
+    one_frame_dataset(ds.path());
+    let out = tempfile::tempdir().unwrap();
+    let m = model(name);
+    let mut args = vec![
+        "generate",
+        ds.path().to_str().unwrap(),
+        "--out",
+        out.path().to_str().unwrap(),
+        "--model",
+        &m,
+        "-q",
+    ];
+    args.extend_from_slice(extra);
+    let o = viewbank(&args);
+    assert!(
+        std::fs::read_dir(out.path()).unwrap().next().is_none(),
+        "nothing may be written on a model error"
+    );
+    o
+}
+
+#[test]
+fn model_without_metric_scale_is_refused_as_not_metric() {
+    let o = generate_with_model("no_metric_scale.onnx", &[]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = stderr(&o);
+    assert!(
+        e.contains("metric_scale")
+            && e.contains("not metric")
+            && e.contains("no_metric_scale.onnx"),
+        "{e}"
+    );
+}
+
+#[test]
+fn model_missing_an_output_is_refused() {
+    let o = generate_with_model("missing_mask.onnx", &[]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = stderr(&o);
+    assert!(
+        e.contains("lacks output `mask`") && e.contains("missing_mask.onnx"),
+        "{e}"
+    );
+}
+
+#[test]
+fn non_moge_model_is_refused() {
+    let o = generate_with_model("not_moge.onnx", &[]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = stderr(&o);
+    assert!(
+        e.contains("not a MoGe model") && e.contains("logits"),
+        "{e}"
+    );
+}
+
+#[test]
+fn cuda_on_a_cpu_only_runtime_is_an_error_not_a_fallback() {
+    let o = generate_with_model("plane.onnx", &["--device", "cuda:0"]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = stderr(&o);
+    assert!(
+        e.contains("no CUDA execution provider") && e.contains("onnxruntime-gpu"),
+        "{e}"
+    );
+}
+
+#[test]
+fn missing_library_lists_places_tried_and_the_install_command() {
+    let o = generate_with_model(
+        "plane.onnx",
+        &["--ort-lib", "/nonexistent/libonnxruntime.so.1.31.1"],
+    );
+    assert_eq!(o.status.code(), Some(1));
+    let e = stderr(&o);
+    assert!(
+        e.contains("places tried")
+            && e.contains("/nonexistent/libonnxruntime.so.1.31.1")
+            && e.contains("scripts/setup-venv.sh"),
+        "{e}"
+    );
+    // A bad ORT_DYLIB_PATH is an error too, never a panic.
+    let o = Command::new(env!("CARGO_BIN_EXE_viewbank"))
+        .args(["doctor"])
+        .env("ORT_DYLIB_PATH", "/nonexistent/lib.so")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let e = stderr(&o);
+    assert!(
+        e.contains("ORT_DYLIB_PATH") && !e.contains("panicked"),
+        "{e}"
+    );
+    // A file that is not ONNX Runtime at all.
+    let o = viewbank(&["doctor", "--ort-lib", &model("plane.onnx")]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("not a usable ONNX Runtime"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn doctor_reports_library_version_and_providers() {
+    let o = viewbank(&["doctor", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["version"], "1.31.1");
+    assert!(
+        v["library"]
+            .as_str()
+            .unwrap()
+            .ends_with("libonnxruntime.so.1.31.1")
+    );
+    let providers = v["providers"].as_array().unwrap();
+    assert!(
+        providers
+            .iter()
+            .any(|p| p[0] == "CPUExecutionProvider" && p[1] == true)
+    );
+    let o = viewbank(&["doctor"]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        text.contains("version              1.31.1") && text.contains("CPUExecutionProvider"),
+        "{text}"
+    );
+}
+
+#[test]
+fn geometry_flag_conflicts_are_usage_errors() {
+    let ds = root().join("fixtures/tabletop");
+    let out = tempfile::tempdir().unwrap();
+    let (d, o_) = (ds.to_str().unwrap(), out.path().to_str().unwrap());
+    let o = viewbank(&["generate", d, "--out", o_, "--geometry", "moge"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let m = model("plane.onnx");
+    let o = viewbank(&[
+        "generate",
+        d,
+        "--out",
+        o_,
+        "--geometry",
+        "depth",
+        "--model",
+        &m,
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let o = viewbank(&[
+        "generate",
+        d,
+        "--out",
+        o_,
+        "--model",
+        &m,
+        "--resolution-level",
+        "10",
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+}
+
+#[test]
+fn frame_without_depth_or_model_is_an_error() {
+    let ds = tempfile::tempdir().unwrap();
+    plane_dataset(ds.path());
+    let out = tempfile::tempdir().unwrap();
+    let o = viewbank(&[
+        "generate",
+        ds.path().to_str().unwrap(),
+        "--out",
+        out.path().to_str().unwrap(),
+        "--resize",
+        "32x24",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = stderr(&o);
+    assert!(
+        e.contains("frame f0") && e.contains("no `depth`") && e.contains("--model"),
+        "{e}"
+    );
+    assert_eq!(e.trim().lines().count(), 1, "{e}");
+}
+
+#[test]
+fn plane_model_bank_with_resize_verifies() {
+    let ds = tempfile::tempdir().unwrap();
+    plane_dataset(ds.path());
+    let out = tempfile::tempdir().unwrap();
+    let o = viewbank(&[
+        "generate",
+        ds.path().to_str().unwrap(),
+        "--out",
+        out.path().to_str().unwrap(),
+        "--model",
+        &model("plane.onnx"),
+        "--resize",
+        "32x24",
+        "--batch",
+        "3",
+        "--edge-rtol",
+        "0.05",
+        "-q",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = viewbank(&["verify", out.path().to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}
