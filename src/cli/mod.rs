@@ -68,7 +68,7 @@ pub fn main() -> ExitCode {
             if is_broken_pipe(&err) {
                 return ExitCode::from(EXIT_OK);
             }
-            eprintln!("viewbank: error: {err:#}");
+            eprintln!("viewbank: error: {}", one_line(&format!("{err:#}")));
             let usage = err.chain().any(|c| {
                 c.downcast_ref::<viewbank::Error>()
                     .is_some_and(viewbank::Error::is_usage)
@@ -76,6 +76,16 @@ pub fn main() -> ExitCode {
             ExitCode::from(if usage { EXIT_USAGE } else { EXIT_ERROR })
         }
     }
+}
+
+/// Joins the lines of a message (some decoders' errors span several) so that every error is
+/// one line on stderr.
+fn one_line(msg: &str) -> String {
+    msg.lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 fn is_broken_pipe(err: &anyhow::Error) -> bool {
