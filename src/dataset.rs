@@ -227,11 +227,19 @@ fn parse_cameras(bytes: &[u8], path: &Path, opts: LoadOptions) -> Result<BTreeMa
             path: path.to_path_buf(),
         });
     }
+    // serde_json's `Value` keeps no positions: find each camera's line for error messages.
+    let key_lines = std::str::from_utf8(bytes)
+        .map(top_level_key_lines)
+        .unwrap_or_default();
     let mut cameras = BTreeMap::new();
     for (name, v) in obj {
+        let line = key_lines.get(name).copied();
         let err = |msg: String| Error::Camera {
             camera: name.clone(),
-            msg,
+            msg: match line {
+                Some(l) => format!("line {l}: {msg}"),
+                None => msg,
+            },
             path: path.to_path_buf(),
         };
         let m = v
@@ -281,6 +289,38 @@ fn parse_cameras(bytes: &[u8], path: &Path, opts: LoadOptions) -> Result<BTreeMa
         );
     }
     Ok(cameras)
+}
+
+/// The 1-based line of each key of the top-level JSON object in `text` (the last occurrence
+/// when a key repeats, as serde_json keeps the last value). Assumes `text` is valid JSON.
+fn top_level_key_lines(text: &str) -> BTreeMap<String, usize> {
+    let bytes = text.as_bytes();
+    let mut lines = BTreeMap::new();
+    let (mut depth, mut line, mut i) = (0usize, 1usize, 0usize);
+    while i < bytes.len() {
+        match bytes[i] {
+            b'\n' => line += 1,
+            b'{' | b'[' => depth += 1,
+            b'}' | b']' => depth = depth.saturating_sub(1),
+            b'"' => {
+                let start = i;
+                i += 1;
+                while i < bytes.len() && bytes[i] != b'"' {
+                    i += if bytes[i] == b'\\' { 2 } else { 1 };
+                }
+                if i < bytes.len()
+                    && depth == 1
+                    && text[i + 1..].trim_start().starts_with(':')
+                    && let Ok(key) = serde_json::from_str::<String>(&text[start..=i])
+                {
+                    lines.insert(key, line);
+                }
+            }
+            _ => {}
+        }
+        i += 1;
+    }
+    lines
 }
 
 fn check_keys(m: &Map<String, Value>, allowed: &[&str]) -> std::result::Result<(), String> {
@@ -473,6 +513,15 @@ fn parse_frame(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn finds_the_lines_of_top_level_keys() {
+        let text = "{\n  \"front\": {\"K\": [1, {\"a\": 2}],\n \"x\": \"}\"},\n\n  \"s\\\"ide\"\n  : {\"front\": 1}\n}";
+        let lines = top_level_key_lines(text);
+        assert_eq!(lines.len(), 2, "{lines:?}");
+        assert_eq!(lines["front"], 2);
+        assert_eq!(lines["s\"ide"], 5);
+    }
 
     #[test]
     fn resolve_rejects_escapes() {
