@@ -3,8 +3,9 @@
 //! For each shard listed in `index.json`: size and sha256; the file parses as safetensors (with
 //! the `safetensors` crate, independently of our own reader); format and config match the index;
 //! the tensor set, dtypes and shapes are exactly the schema's; frame indices are increasing and
-//! inside the shard's range; every `cam_from_robot` and `cam_k_from_cam` is rigid; every ΔT is
-//! within the config's translation and rotation bounds; `cam_k_from_robot = cam_k_from_cam ·
+//! inside the shard's range; every `cam_k_from_cam` is rigid, and every `cam_from_robot` rigid
+//! within the tolerance the input was accepted at ([`ROTATION_TOL`]); every ΔT is within the
+//! config's translation and rotation bounds; `cam_k_from_robot = cam_k_from_cam ·
 //! cam_from_robot`; coverage equals the mask mean and reaches the minimum; masks are 0/1 and
 //! invalid pixels are black. Then the index's totals and coverage summary are recomputed.
 
@@ -14,7 +15,9 @@ use crate::bank::{BankIndex, read_shard_header};
 use crate::error::{Error, Result};
 use crate::schema::{self, ShardDims, meta, tensor};
 use crate::splat::coverage;
-use crate::transform::{orthonormality_error, rotation_angle_deg, rotation_of, translation_of};
+use crate::transform::{
+    ROTATION_TOL, orthonormality_error, rotation_angle_deg, rotation_of, translation_of,
+};
 use nalgebra::Matrix4;
 use serde::Serialize;
 use std::path::Path;
@@ -252,13 +255,14 @@ fn check_shard(
             ));
         }
         let c_r = mat4(&cam_from_robot, fi);
-        if let Some(msg) = rigid_problem(&c_r) {
+        // The calibration is stored as given, and input is accepted within ROTATION_TOL.
+        if let Some(msg) = rigid_problem(&c_r, ROTATION_TOL) {
             p.push(format!("frame {id}: cam_from_robot {msg}"));
         }
         for v in 0..k {
             let j = fi * k + v;
             let d = mat4(&cam_k_from_cam, j);
-            if let Some(msg) = rigid_problem(&d) {
+            if let Some(msg) = rigid_problem(&d, MATRIX_TOL) {
                 p.push(format!("frame {id} view {v}: cam_k_from_cam {msg}"));
             }
             let t = translation_of(&d).norm();
@@ -325,10 +329,12 @@ fn check_shard(
     p
 }
 
-fn rigid_problem(m: &Matrix4<f64>) -> Option<String> {
+/// What is wrong when `m` is not rigid within `tol` (`|RᵀR − I| ≤ tol`, `det R > 0`, bottom
+/// row `[0, 0, 0, 1]`).
+fn rigid_problem(m: &Matrix4<f64>, tol: f64) -> Option<String> {
     let (err, det) = orthonormality_error(&rotation_of(m));
     let bottom = [m[(3, 0)], m[(3, 1)], m[(3, 2)], m[(3, 3)] - 1.0];
-    if err > MATRIX_TOL || det <= 0.0 || bottom.iter().any(|x| x.abs() > MATRIX_TOL) {
+    if err > tol || det <= 0.0 || bottom.iter().any(|x| x.abs() > tol) {
         Some(format!(
             "is not rigid (|RᵀR−I| = {err:.2e}, det = {det:.6})"
         ))
