@@ -114,12 +114,12 @@ impl InspectReport {
             .max(1);
         for (i, n) in self.coverage_histogram.iter().enumerate() {
             let bar = "#".repeat((40 * n).div_ceil(max).min(40) * usize::from(*n > 0));
-            let _ = writeln!(
-                s,
+            let line = format!(
                 "  {:.1}-{:.1}  {n:>8}  {bar}",
                 i as f64 / 10.0,
                 (i + 1) as f64 / 10.0
             );
+            let _ = writeln!(s, "{}", line.trim_end());
         }
         if self.failed.is_empty() {
             let _ = writeln!(s, "failures      none");
