@@ -62,7 +62,7 @@ fn check_golden(name: &str, actual: &str) {
              the diff.",
             path.display(),
             window(&expected),
-            window(&actual)
+            window(actual)
         );
     }
 }

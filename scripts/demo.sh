@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# The main job on the committed fixtures, from a fresh clone: builds viewbank (release), makes a
+# view bank from fixtures/tabletop (RGB-D), verifies and summarizes it, then makes a second bank
+# from RGB only through a MoGe-2-contract ONNX model baked from the scene's geometry.
+#
+#   bash scripts/demo.sh [DATASET] [OUT]      (defaults: fixtures/tabletop, bank/)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DATASET=${1:-fixtures/tabletop}
+OUT=${2:-bank}
+bash scripts/setup-venv.sh
+cargo build --release --locked -p viewbank
+VB=target/release/viewbank
+
+echo "== generate: $DATASET -> $OUT"
+"$VB" generate "$DATASET" --out "$OUT" --overwrite
+"$VB" verify "$OUT"
+"$VB" inspect "$OUT"
+
+echo "== doctor: the ONNX Runtime MoGe-2 inference would use"
+"$VB" doctor
+if [ "$DATASET" = fixtures/tabletop ]; then
+  echo "== generate with MoGe-2 geometry (model baked from frame ep0/000's geometry)"
+  tmp=$(mktemp -d)
+  trap 'rm -rf "$tmp"' EXIT
+  cp -r fixtures/tabletop/. "$tmp/"
+  head -n 1 fixtures/tabletop/frames.jsonl | sed 's/, "depth": "[^"]*"//' > "$tmp/frames.jsonl"
+  "$VB" generate "$tmp" --out "$OUT-moge" --model fixtures/models/baked_tabletop_ep0_000.onnx --overwrite
+  "$VB" verify "$OUT-moge"
+fi
