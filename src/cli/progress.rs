@@ -22,6 +22,7 @@ pub fn reporter(quiet: bool) -> Box<dyn Progress> {
 struct Bar {
     bar: ProgressBar,
     views: AtomicU64,
+    geometry: AtomicU64,
     started: Instant,
 }
 
@@ -37,8 +38,21 @@ impl Bar {
         Bar {
             bar,
             views: AtomicU64::new(0),
+            geometry: AtomicU64::new(0),
             started: Instant::now(),
         }
+    }
+}
+
+impl Bar {
+    fn update(&self) {
+        let v = self.views.load(Ordering::Relaxed);
+        let rate = v as f64 / self.started.elapsed().as_secs_f64().max(1e-6);
+        let g = self.geometry.load(Ordering::Relaxed);
+        self.bar.set_message(format!(
+            "geometry {g}/{}  {rate:.0} views/s",
+            self.bar.length().unwrap_or(0)
+        ));
     }
 }
 
@@ -46,10 +60,13 @@ impl Progress for Bar {
     fn start(&self, frames: u64) {
         self.bar.set_length(frames);
     }
+    fn geometry_done(&self, frames: u64) {
+        self.geometry.fetch_add(frames, Ordering::Relaxed);
+        self.update();
+    }
     fn frame_done(&self, views: u64, _failed: bool) {
-        let v = self.views.fetch_add(views, Ordering::Relaxed) + views;
-        let rate = v as f64 / self.started.elapsed().as_secs_f64().max(1e-6);
-        self.bar.set_message(format!("{rate:.0} views/s"));
+        self.views.fetch_add(views, Ordering::Relaxed);
+        self.update();
         self.bar.inc(1);
     }
     fn note(&self, msg: &str) {
