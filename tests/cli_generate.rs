@@ -1078,3 +1078,65 @@ fn index_rebuilds_the_same_index_json() {
     viewbank([OsStr::new("verify"), empty.as_os_str()]).expect_code(1);
     viewbank([OsStr::new("inspect"), empty.as_os_str()]).expect_code(1);
 }
+
+#[test]
+fn blank_lines_are_not_frames() {
+    // frame_index counts the manifest's non-empty lines only.
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = copy_fixtures(tmp.path());
+    let lines = manifest_lines(&ds);
+    let spaced: Vec<String> = lines
+        .iter()
+        .flat_map(|l| ["".into(), l.clone(), "  ".into()])
+        .collect();
+    std::fs::write(ds.join("frames.jsonl"), spaced.join("\n") + "\n\n").unwrap();
+    let bank = tmp.path().join("bank");
+    generate_ok(
+        &ds,
+        &bank,
+        &["-q", "--views", "1", "--frames-per-shard", "4"],
+    );
+    assert_eq!(read_index(&bank)["manifest_frames"], 6);
+    assert_eq!(Shard::of(&bank, 0).i64s("frame_index"), vec![0, 1, 2, 3]);
+    assert_eq!(Shard::of(&bank, 1).i64s("frame_index"), vec![4, 5]);
+    assert_verifies(&bank);
+}
+
+#[test]
+fn a_killed_run_leaves_only_complete_shards_and_resumes() {
+    // Large views so the run takes a while; it is killed (SIGKILL) part-way. Whatever is under a
+    // final shard name must be complete; running again finishes the bank exactly.
+    let tmp = tempfile::tempdir().unwrap();
+    let flags = [
+        "--resize",
+        "640x480",
+        "--min-coverage",
+        "0",
+        "--frames-per-shard",
+        "1",
+        "--quiet",
+    ];
+    let bank = tmp.path().join("bank");
+    for delay_ms in [300u64, 600, 900] {
+        let mut child = std::process::Command::new(BIN)
+            .arg("generate")
+            .arg(fixtures())
+            .arg("--out")
+            .arg(&bank)
+            .args(flags)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(delay_ms));
+        let _ = child.kill();
+        child.wait().unwrap();
+        for name in shard_names(&bank) {
+            Shard::open(&bank.join(name)); // panics on a truncated shard
+        }
+    }
+    generate_ok(&fixtures(), &bank, &flags);
+    let clean = tmp.path().join("clean");
+    generate_ok(&fixtures(), &clean, &flags);
+    assert_same_bank(&clean, &bank);
+}
