@@ -70,14 +70,15 @@ impl PointCloud {
     }
 }
 
-/// Reusable per-worker buffers of the z-buffer.
+/// Reusable per-worker z-buffer. Each pixel holds one `u64` key: the depth's f32 bits (which
+/// order like the values for positive z) in the high half and the point index in the low half,
+/// so one compare-and-store keeps the nearest point and, on an exact depth tie, the first one.
 #[derive(Default)]
 pub struct SplatScratch {
-    zbuf: Vec<f32>,
-    winner: Vec<u32>,
+    keys: Vec<u64>,
 }
 
-const NO_POINT: u32 = u32::MAX;
+const EMPTY: u64 = u64::MAX;
 
 /// Renders `cloud` into the camera `cam_k_from_cam` (relative to the cloud's camera) with
 /// intrinsics `k` at `width×height`, writing RGB (row-major, 3 bytes a pixel) into `rgb_out` and
@@ -96,13 +97,11 @@ pub fn splat_view(
     let n_pix = (width as usize) * (height as usize);
     assert_eq!(rgb_out.len(), 3 * n_pix, "rgb_out has the wrong size");
     assert_eq!(mask_out.len(), n_pix, "mask_out has the wrong size");
-    scratch.zbuf.clear();
-    scratch.zbuf.resize(n_pix, f32::INFINITY);
-    scratch.winner.clear();
-    scratch.winner.resize(n_pix, NO_POINT);
+    scratch.keys.clear();
+    scratch.keys.resize(n_pix, EMPTY);
 
     // P = K · [R | t]: one 3×4 product per point. Rows 0 and 1 are offset by +0.5 · row 2 so
-    // that (P0·p)/z = u + 0.5 and the pixel is floor of that.
+    // that (P0·p)/z = u + 0.5, and the pixel index is the floor of that.
     let kk = k.matrix();
     let rt = cam_k_from_cam.fixed_view::<3, 4>(0, 0).into_owned();
     let mut p = kk * rt;
@@ -113,35 +112,35 @@ pub fn splat_view(
     let pf: [[f32; 4]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| p[(i, j)] as f32));
     let (wf, hf) = (width as f32, height as f32);
     let w = width as usize;
-    let zbuf = &mut scratch.zbuf[..];
-    let winner = &mut scratch.winner[..];
+    let keys = &mut scratch.keys[..];
 
     for (i, q) in cloud.xyz.iter().enumerate() {
         let z = pf[2][0] * q[0] + pf[2][1] * q[1] + pf[2][2] * q[2] + pf[2][3];
-        // Rejects z ≤ 0 and NaN.
-        if z.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
+        // Rejects z ≤ 0 and NaN; z = +inf cannot win against a finite z and is dropped too.
+        if !(z > 0.0 && z < f32::INFINITY) {
             continue;
         }
         let inv_z = 1.0 / z;
-        let uf = ((pf[0][0] * q[0] + pf[0][1] * q[1] + pf[0][2] * q[2] + pf[0][3]) * inv_z).floor();
-        let vf = ((pf[1][0] * q[0] + pf[1][1] * q[1] + pf[1][2] * q[2] + pf[1][3]) * inv_z).floor();
-        if !(uf >= 0.0 && uf < wf && vf >= 0.0 && vf < hf) {
+        let uh = (pf[0][0] * q[0] + pf[0][1] * q[1] + pf[0][2] * q[2] + pf[0][3]) * inv_z;
+        let vh = (pf[1][0] * q[0] + pf[1][1] * q[1] + pf[1][2] * q[2] + pf[1][3]) * inv_z;
+        // uh = u + 0.5 ≥ 0 here, so truncation is floor (and avoids a libm call per point).
+        if !(uh >= 0.0 && uh < wf && vh >= 0.0 && vh < hf) {
             continue;
         }
-        let pix = vf as usize * w + uf as usize;
-        if z < zbuf[pix] {
-            zbuf[pix] = z;
-            winner[pix] = i as u32;
+        let pix = vh as usize * w + uh as usize;
+        let key = (u64::from(z.to_bits()) << 32) | i as u64;
+        if key < keys[pix] {
+            keys[pix] = key;
         }
     }
 
     let mut valid = 0u64;
-    for (pix, &idx) in winner.iter().enumerate() {
-        if idx == NO_POINT {
+    for (pix, &key) in keys.iter().enumerate() {
+        if key == EMPTY {
             rgb_out[3 * pix..3 * pix + 3].fill(0);
             mask_out[pix] = 0;
         } else {
-            rgb_out[3 * pix..3 * pix + 3].copy_from_slice(&cloud.rgb[idx as usize]);
+            rgb_out[3 * pix..3 * pix + 3].copy_from_slice(&cloud.rgb[(key & 0xffff_ffff) as usize]);
             mask_out[pix] = 1;
             valid += 1;
         }

@@ -1,0 +1,146 @@
+//! Kernel benchmarks: unproject, one view's splat and a 10-view splat (640×480 source),
+//! coverage, resize and shard encode. Run: `cargo bench -p viewbank --bench kernels`.
+//! Throughput is reported in points (or point-views, or pixels) per second; criterion prints
+//! time per iteration, so ns per point = time / elements.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use std::borrow::Cow;
+use std::hint::black_box;
+use viewbank::camera::Intrinsics;
+use viewbank::imageio::{Rgb8, resize_rgb};
+use viewbank::perturb::{PerturbationBounds, frame_rng};
+use viewbank::schema::{ShardDims, shard_tensors};
+use viewbank::splat::{PointCloud, SplatScratch, coverage, splat_view};
+
+const W: u32 = 640;
+const H: u32 = 480;
+
+fn scene() -> (Vec<f32>, Vec<u8>, Intrinsics) {
+    let k = Intrinsics {
+        fx: 600.0,
+        fy: 600.0,
+        cx: 319.5,
+        cy: 239.5,
+        skew: 0.0,
+    };
+    let n = (W * H) as usize;
+    // A tilted plane 0.8–1.6 m away with a few boxes' worth of depth steps.
+    let depth: Vec<f32> = (0..n)
+        .map(|i| {
+            let (c, r) = ((i % W as usize) as f32, (i / W as usize) as f32);
+            let step = if (c as u32 / 80 + r as u32 / 60) % 3 == 0 {
+                -0.1
+            } else {
+                0.0
+            };
+            0.8 + 0.8 * r / H as f32 + step
+        })
+        .collect();
+    let rgb: Vec<u8> = (0..3 * n).map(|i| (i * 7 % 251) as u8).collect();
+    (depth, rgb, k)
+}
+
+fn benches(c: &mut Criterion) {
+    let (depth, rgb, k) = scene();
+    let n = (W * H) as u64;
+    let mut g = c.benchmark_group("kernels");
+    g.throughput(Throughput::Elements(n));
+    g.bench_function("unproject_640x480", |b| {
+        b.iter(|| PointCloud::from_depth(black_box(&depth), &rgb, W, H, &k))
+    });
+
+    let cloud = PointCloud::from_depth(&depth, &rgb, W, H, &k);
+    let bounds = PerturbationBounds::default();
+    let mut rng = frame_rng(0, "bench");
+    let views: Vec<_> = (0..10).map(|_| bounds.sample(&mut rng)).collect();
+    let mut scratch = SplatScratch::default();
+    let mut out = vec![0u8; 3 * n as usize];
+    let mut mask = vec![0u8; n as usize];
+    g.throughput(Throughput::Elements(cloud.len() as u64));
+    g.bench_function("splat_one_view_640x480", |b| {
+        b.iter(|| {
+            splat_view(
+                black_box(&cloud),
+                &views[0],
+                &k,
+                W,
+                H,
+                &mut scratch,
+                &mut out,
+                &mut mask,
+            )
+        })
+    });
+    g.throughput(Throughput::Elements(10 * cloud.len() as u64));
+    g.bench_function("splat_10_views_640x480_one_core", |b| {
+        b.iter(|| {
+            for v in &views {
+                black_box(splat_view(
+                    &cloud,
+                    v,
+                    &k,
+                    W,
+                    H,
+                    &mut scratch,
+                    &mut out,
+                    &mut mask,
+                ));
+            }
+        })
+    });
+
+    g.throughput(Throughput::Elements(n));
+    g.bench_function("coverage_640x480", |b| {
+        b.iter(|| {
+            coverage(
+                black_box(&mask).iter().filter(|&&m| m == 1).count() as u64,
+                W,
+                H,
+            )
+        })
+    });
+
+    let img = Rgb8 {
+        width: W,
+        height: H,
+        data: rgb.clone(),
+    };
+    g.bench_function("resize_640x480_to_128x128", |b| {
+        b.iter(|| resize_rgb(black_box(&img), 128, 128))
+    });
+
+    // Shard encode: 16 frames × 10 views at 128×128, written to a temp dir (with sha256, sync).
+    let dims = ShardDims {
+        frames: 16,
+        views: 10,
+        height: 128,
+        width: 128,
+        actions: Some((8, 8)),
+        state: Some(8),
+    };
+    let specs = shard_tensors(&dims);
+    let blobs: Vec<Vec<u8>> = specs.iter().map(|s| vec![0u8; s.bytes()]).collect();
+    let total: usize = blobs.iter().map(Vec::len).sum();
+    let dir = tempfile::tempdir().unwrap();
+    let meta = std::collections::BTreeMap::from([("format".to_string(), "viewbank/1".to_string())]);
+    g.throughput(Throughput::Bytes(total as u64));
+    g.sample_size(10);
+    g.bench_function("shard_encode_16x10x128x128", |b| {
+        b.iter(|| {
+            let tensors: Vec<_> = specs
+                .iter()
+                .zip(&blobs)
+                .map(|(s, d)| viewbank::bank::TensorData {
+                    spec: s.clone(),
+                    chunks: vec![Cow::Borrowed(&d[..])],
+                })
+                .collect();
+            viewbank::bank::write_shard(dir.path(), "bench.safetensors", &meta, &tensors).unwrap()
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(kernels, benches);
+criterion_main!(kernels);
