@@ -29,7 +29,7 @@ fn scene() -> (Vec<f32>, Vec<u8>, Intrinsics) {
     let depth: Vec<f32> = (0..n)
         .map(|i| {
             let (c, r) = ((i % W as usize) as f32, (i / W as usize) as f32);
-            let step = if (c as u32 / 80 + r as u32 / 60) % 3 == 0 {
+            let step = if (c as u32 / 80 + r as u32 / 60).is_multiple_of(3) {
                 -0.1
             } else {
                 0.0
