@@ -1,0 +1,2 @@
+//! Loader throughput bench: added with the data loader.
+fn main() {}
