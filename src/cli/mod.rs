@@ -97,16 +97,23 @@ fn is_broken_pipe(err: &anyhow::Error) -> bool {
 
 /// Prints `value` as pretty JSON on stdout.
 pub fn print_json(value: &impl serde::Serialize) -> anyhow::Result<()> {
-    use std::io::Write;
-    let mut out = std::io::stdout().lock();
-    serde_json::to_writer_pretty(&mut out, value)?;
-    writeln!(out)?;
-    Ok(())
+    // Serialized first and written as bytes: through serde_json's writer a broken pipe would be
+    // a serde_json::Error, whose source chain skips the io::Error `main` looks for.
+    let mut text = serde_json::to_vec_pretty(value)?;
+    text.push(b'\n');
+    print_bytes(&text)
 }
 
 /// Writes text to stdout (a broken pipe surfaces as an error that `main` treats as success).
 pub fn print_text(text: &str) -> anyhow::Result<()> {
+    print_bytes(text.as_bytes())
+}
+
+/// Writes and flushes bytes to stdout; an I/O error (e.g. a broken pipe) is returned as is.
+fn print_bytes(bytes: &[u8]) -> anyhow::Result<()> {
     use std::io::Write;
-    std::io::stdout().lock().write_all(text.as_bytes())?;
+    let mut out = std::io::stdout().lock();
+    out.write_all(bytes)?;
+    out.flush()?;
     Ok(())
 }
