@@ -1140,3 +1140,144 @@ fn a_killed_run_leaves_only_complete_shards_and_resumes() {
     generate_ok(&fixtures(), &clean, &flags);
     assert_same_bank(&clean, &bank);
 }
+
+#[test]
+fn frames_of_different_sizes_need_resize() {
+    // The side camera at half size: its images and depth maps downsampled (nearest).
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = copy_fixtures(tmp.path());
+    edit_camera(&ds, "side", |m| {
+        m.insert("width".into(), json!(48));
+        m.insert("height".into(), json!(36));
+        m.insert(
+            "K".into(),
+            json!([[45.0, 0.0, 23.5], [0.0, 45.0, 17.5], [0.0, 0.0, 1.0]]),
+        );
+    });
+    let nearest = image::imageops::FilterType::Nearest;
+    for rel in ["rgb/ep1_000.png", "rgb/ep1_002.jpg"] {
+        let img = image::open(ds.join(rel)).unwrap().into_rgb8();
+        image::imageops::resize(&img, 48, 36, nearest)
+            .save(ds.join(rel))
+            .unwrap();
+    }
+    let depth = read_depth_png(&ds.join("depth/ep1_002.png"));
+    image::imageops::resize(&depth, 48, 36, nearest)
+        .save(ds.join("depth/ep1_002.png"))
+        .unwrap();
+    let a =
+        viewbank::npy::read_f32_2d(&std::fs::read(ds.join("depth/ep1_000.npy")).unwrap()).unwrap();
+    let small: Vec<f32> = (0..36 * 48)
+        .map(|i| a.data[(i / 48) * 2 * 96 + (i % 48) * 2])
+        .collect();
+    std::fs::write(
+        ds.join("depth/ep1_000.npy"),
+        viewbank::npy::write_f32_2d(36, 48, &small),
+    )
+    .unwrap();
+
+    let bank = tmp.path().join("bank");
+    let run = generate(&ds, &bank, &["-q"]);
+    run.expect_code(1);
+    assert_eq!(run.stderr_lines().len(), 1, "{}", run.stderr);
+    assert!(run.stderr.contains("--resize"), "{}", run.stderr);
+    assert!(
+        run.stderr
+            .contains(&ds.join("frames.jsonl").display().to_string())
+    );
+    assert!(shard_names(&bank).is_empty());
+
+    generate_ok(
+        &ds,
+        &bank,
+        &[
+            "-q",
+            "--resize",
+            "64x48",
+            "--views",
+            "2",
+            "--min-coverage",
+            "0.3",
+        ],
+    );
+    assert_verifies(&bank);
+    let intr = Shard::of(&bank, 0).f64s("intrinsics");
+    // ep0/000 (front, 96x72 → 64x48) and ep1/000 (side, 48x36 → 64x48).
+    let (s96, s48) = (64.0 / 96.0, 64.0 / 48.0);
+    assert!((intr[0] - 90.0 * s96).abs() < 1e-12 && (intr[2] - (48.0 * s96 - 0.5)).abs() < 1e-12);
+    assert!((intr[27] - 45.0 * s48).abs() < 1e-12);
+    assert!((intr[29] - (24.0 * s48 - 0.5)).abs() < 1e-12);
+}
+
+#[test]
+fn index_refuses_shards_of_mixed_configs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    generate_ok(&fixtures(), &a, &["-q", "--frames-per-shard", "2"]);
+    generate_ok(
+        &fixtures(),
+        &b,
+        &["-q", "--frames-per-shard", "2", "--seed", "1"],
+    );
+    std::fs::copy(
+        b.join("shard-00001.safetensors"),
+        a.join("shard-00001.safetensors"),
+    )
+    .unwrap();
+    let run = viewbank([OsStr::new("index"), a.as_os_str()]);
+    run.expect_code(1);
+    assert!(
+        run.stderr.contains("shard-00001.safetensors") && run.stderr.contains("seed"),
+        "{}",
+        run.stderr
+    );
+    // A shard beyond the manifest's range.
+    let c = tmp.path().join("c");
+    copy_dir(&b, &c);
+    std::fs::copy(
+        c.join("shard-00002.safetensors"),
+        c.join("shard-00007.safetensors"),
+    )
+    .unwrap();
+    let run = viewbank([OsStr::new("index"), c.as_os_str()]);
+    run.expect_code(1);
+    assert!(
+        run.stderr.contains("shard-00007.safetensors"),
+        "{}",
+        run.stderr
+    );
+}
+
+#[test]
+fn a_closed_stdout_is_not_an_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bank = tmp.path().join("bank");
+    generate_ok(&fixtures(), &bank, &["-q"]);
+    for args in [
+        vec!["inspect", "--json"],
+        vec!["inspect"],
+        vec!["verify", "--json"],
+    ] {
+        let mut child = std::process::Command::new(BIN)
+            .args(&args[..1])
+            .arg(&bank)
+            .args(&args[1..])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        drop(child.stdout.take()); // the reader goes away before anything is written
+        let out = child.wait_with_output().unwrap();
+        assert_eq!(
+            out.status.code(),
+            Some(0),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(
+            out.stderr.is_empty(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+}
