@@ -1281,3 +1281,66 @@ fn a_closed_stdout_is_not_an_error() {
         );
     }
 }
+
+/// Runs `viewbank ARGS` on a pseudo-terminal (util-linux `script`) and returns what it showed.
+#[cfg(target_os = "linux")]
+fn on_a_terminal(args: &[&str]) -> String {
+    let script = Path::new("/usr/bin/script");
+    assert!(
+        script.exists(),
+        "this test needs util-linux `script` for a pseudo-terminal"
+    );
+    let mut cmd = vec![BIN.to_string()];
+    cmd.extend(args.iter().map(|a| format!("'{a}'")));
+    let out = std::process::Command::new(script)
+        .args(["-qfec", &cmd.join(" "), "/dev/null"])
+        .stdin(std::process::Stdio::null())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+#[cfg(target_os = "linux")]
+#[test]
+fn a_progress_bar_on_a_terminal_plain_lines_otherwise() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = fixtures();
+    let (ds, a, b) = (
+        ds.to_str().unwrap(),
+        tmp.path().join("a"),
+        tmp.path().join("b"),
+    );
+    let flags = ["--resize", "320x240", "--min-coverage", "0"];
+    let mut args = vec!["generate", ds, "--out", a.to_str().unwrap()];
+    args.extend(flags);
+    let shown = on_a_terminal(&args);
+    for needle in [
+        "frames",
+        "views/s",
+        "ETA",
+        "\x1b[",
+        "6 frames written (60 views)",
+    ] {
+        assert!(
+            shown.contains(needle),
+            "terminal output lacks {needle:?}: {shown:?}"
+        );
+    }
+    args.push("--quiet");
+    args[3] = b.to_str().unwrap();
+    assert_eq!(on_a_terminal(&args), "");
+    // Not a terminal: plain lines, no escape sequences.
+    let run = generate_ok(&fixtures(), &tmp.path().join("c"), &flags);
+    assert!(!run.stderr.contains('\x1b'), "{:?}", run.stderr);
+    assert!(
+        run.stderr
+            .contains("viewbank: wrote shard-00000.safetensors"),
+        "{}",
+        run.stderr
+    );
+}
