@@ -13,6 +13,16 @@
 
 pub mod acos;
 pub mod actions;
+pub mod bank;
+pub mod data;
+pub mod error;
+pub mod loader;
 pub mod objectives;
 pub mod pose;
+pub mod rng;
+pub mod sampler;
 pub mod schedule;
+#[cfg(test)]
+pub(crate) mod testutil;
+
+pub use error::{Result, TrainError};

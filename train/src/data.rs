@@ -1,0 +1,226 @@
+//! What a training example is: its targets (robot or camera frame, absolute or delta), the
+//! validity mask, per-dimension normalization and the train / held-out split.
+
+use crate::actions::{ACTION_DIM, ActionRepr, FrameChange, absolute_to_delta};
+use crate::bank::Bank;
+use crate::error::{Result, TrainError};
+use serde::{Deserialize, Serialize};
+
+/// The frame targets are expressed in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TargetFrame {
+    /// The robot base frame (the baseline).
+    Robot,
+    /// The observing camera's frame (OC-VLA).
+    Camera,
+}
+
+/// Row-major 4×4 identity.
+pub const IDENTITY: [f64; 16] = [
+    1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+];
+
+/// How targets are made from a bank frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TargetSpec {
+    pub frame: TargetFrame,
+    pub repr: ActionRepr,
+}
+
+impl TargetSpec {
+    /// The matrix Ψ and the targets use for a view with this `cam_from_robot`: itself for
+    /// camera-frame targets, the identity for robot-frame ones.
+    pub fn view_matrix(&self, cam_from_robot: &[f64; 16]) -> [f64; 16] {
+        match self.frame {
+            TargetFrame::Robot => IDENTITY,
+            TargetFrame::Camera => *cam_from_robot,
+        }
+    }
+
+    /// Robot-frame chunk of frame `i` in this representation (delta needs an 8-value state).
+    pub fn robot_chunk(&self, bank: &Bank, i: usize) -> Result<Vec<[f64; ACTION_DIM]>> {
+        let abs = bank.actions(i);
+        match self.repr {
+            ActionRepr::Absolute => Ok(abs),
+            ActionRepr::Delta => Ok(absolute_to_delta(&abs, &pose_state(bank, i)?)),
+        }
+    }
+
+    /// Targets of frame `i` seen by the camera `cam_from_robot` (un-normalized).
+    pub fn targets(
+        &self,
+        robot_chunk: &[[f64; ACTION_DIM]],
+        cam_from_robot: &[f64; 16],
+    ) -> Vec<[f64; ACTION_DIM]> {
+        FrameChange::robot_to_camera(&self.view_matrix(cam_from_robot), self.repr)
+            .apply_chunk(robot_chunk)
+    }
+}
+
+/// The state of frame `i` as a pose `[x, y, z, qx, qy, qz, qw, gripper]`.
+pub fn pose_state(bank: &Bank, i: usize) -> Result<[f64; ACTION_DIM]> {
+    match bank.state(i) {
+        Some(s) if s.len() == ACTION_DIM => Ok(std::array::from_fn(|j| f64::from(s[j]))),
+        _ => Err(TrainError::Config(format!(
+            "delta actions need an 8-value pose `state` per frame; the bank has {}",
+            bank.state_dim
+                .map_or("none".to_string(), |s| format!("{s} values"))
+        ))),
+    }
+}
+
+/// Validity of each chunk position of frame `i` (1 valid, 0 padding).
+///
+/// Rule: banks of format `viewbank/1` store no per-position mask, and their chunks are complete
+/// expert plans (the fixtures' expert holds its final pose after the grasp, which is a real
+/// target, not padding), so every position is valid. Datasets that pad chunks past an episode's
+/// end must say so with a mask; when the schema gains one, this is the one place to read it.
+pub fn valid_mask(bank: &Bank, _i: usize) -> Vec<f32> {
+    vec![1.0; bank.horizon]
+}
+
+/// Standard deviations below this are raised to it (a constant dimension normalizes to 0).
+pub const STD_FLOOR: f64 = 1e-3;
+
+/// Per-dimension normalization `(x − mean) / std` of the targets and the state, fit on the
+/// training frames (targets of the original and all synthesized views). Saved with checkpoints.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Normalizer {
+    pub action_mean: [f64; ACTION_DIM],
+    pub action_std: [f64; ACTION_DIM],
+    pub state_mean: Vec<f64>,
+    pub state_std: Vec<f64>,
+}
+
+impl Normalizer {
+    /// Fits the statistics over `frames` of `bank`.
+    pub fn fit(bank: &Bank, frames: &[usize], spec: &TargetSpec) -> Result<Normalizer> {
+        let mut acc = Moments::new(ACTION_DIM);
+        let mut st = Moments::new(bank.state_dim.unwrap_or(0));
+        for &i in frames {
+            let chunk = spec.robot_chunk(bank, i)?;
+            let valid = valid_mask(bank, i);
+            let mut views = vec![bank.cam_from_robot(i)];
+            views.extend((0..bank.views()).map(|k| bank.cam_k_from_robot(i, k)));
+            for m in &views {
+                for (a, v) in spec.targets(&chunk, m).iter().zip(&valid) {
+                    if *v > 0.0 {
+                        acc.add(a.iter().copied());
+                    }
+                }
+            }
+            if let Some(s) = bank.state(i) {
+                st.add(s.iter().map(|&x| f64::from(x)));
+            }
+        }
+        let (am, asd) = acc.finish();
+        let (sm, ssd) = st.finish();
+        Ok(Normalizer {
+            action_mean: std::array::from_fn(|j| am[j]),
+            action_std: std::array::from_fn(|j| asd[j]),
+            state_mean: sm,
+            state_std: ssd,
+        })
+    }
+
+    /// Normalizes one position.
+    pub fn normalize(&self, a: &[f64; ACTION_DIM]) -> [f32; ACTION_DIM] {
+        std::array::from_fn(|j| ((a[j] - self.action_mean[j]) / self.action_std[j]) as f32)
+    }
+
+    /// Normalizes a state vector (values beyond the fitted size pass through).
+    pub fn normalize_state(&self, s: &[f32]) -> Vec<f32> {
+        s.iter()
+            .enumerate()
+            .map(
+                |(j, &x)| match (self.state_mean.get(j), self.state_std.get(j)) {
+                    (Some(m), Some(sd)) => ((f64::from(x) - m) / sd) as f32,
+                    _ => x,
+                },
+            )
+            .collect()
+    }
+}
+
+struct Moments {
+    n: f64,
+    sum: Vec<f64>,
+    sq: Vec<f64>,
+}
+
+impl Moments {
+    fn new(d: usize) -> Moments {
+        Moments {
+            n: 0.0,
+            sum: vec![0.0; d],
+            sq: vec![0.0; d],
+        }
+    }
+    fn add(&mut self, x: impl Iterator<Item = f64>) {
+        self.n += 1.0;
+        for (j, v) in x.enumerate().take(self.sum.len()) {
+            self.sum[j] += v;
+            self.sq[j] += v * v;
+        }
+    }
+    /// Mean and population std (floored at [`STD_FLOOR`]); 0 and 1 with no samples.
+    fn finish(&self) -> (Vec<f64>, Vec<f64>) {
+        if self.n == 0.0 {
+            return (vec![0.0; self.sum.len()], vec![1.0; self.sum.len()]);
+        }
+        let mean: Vec<f64> = self.sum.iter().map(|s| s / self.n).collect();
+        let std = self
+            .sq
+            .iter()
+            .zip(&mean)
+            .map(|(q, m)| (q / self.n - m * m).max(0.0).sqrt().max(STD_FLOOR))
+            .collect();
+        (mean, std)
+    }
+}
+
+/// Which frames train and which are held out for `eval`.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Split {
+    pub train: Vec<usize>,
+    pub heldout: Vec<usize>,
+    /// The held-out episodes (frames without an episode count as their own, named by frame id).
+    pub heldout_groups: Vec<String>,
+}
+
+impl Split {
+    /// Rule: group frames by episode, sort the groups by name, hold out the last
+    /// ⌈fraction · groups⌉ (at most all but one; none when `fraction` is 0).
+    pub fn new(bank: &Bank, fraction: f64) -> Result<Split> {
+        if !(0.0..1.0).contains(&fraction) {
+            return Err(TrainError::Config(format!(
+                "--holdout must be in [0, 1), got {fraction}"
+            )));
+        }
+        let group = |i: usize| bank.episode(i).unwrap_or(bank.frame_id(i)).to_string();
+        let mut groups: Vec<String> = (0..bank.len()).map(group).collect();
+        groups.sort();
+        groups.dedup();
+        let n = groups.len();
+        let hold = if fraction == 0.0 {
+            0
+        } else {
+            ((fraction * n as f64).ceil() as usize).min(n - 1)
+        };
+        let heldout_groups = groups[n - hold..].to_vec();
+        let (mut train, mut heldout) = (vec![], vec![]);
+        for i in 0..bank.len() {
+            if heldout_groups.contains(&group(i)) {
+                heldout.push(i)
+            } else {
+                train.push(i)
+            }
+        }
+        Ok(Split {
+            train,
+            heldout,
+            heldout_groups,
+        })
+    }
+}

@@ -1,0 +1,280 @@
+//! The prefetching loader: worker threads decode batches (images to f32 CHW, targets for both
+//! views, normalization) ahead of the training loop. Worker w makes batches start + w,
+//! start + w + W, …, each into its own bounded channel, and the loop reads them round robin, so
+//! the batch order never depends on thread timing.
+
+use crate::actions::ACTION_DIM;
+use crate::bank::Bank;
+use crate::data::{Normalizer, TargetSpec, valid_mask};
+use crate::error::{Result, TrainError};
+use crate::sampler::{EpochCache, Item, Sampler};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+use std::thread::JoinHandle;
+
+/// One decoded batch, host-side, row-major.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HostBatch {
+    pub items: Vec<Item>,
+    pub height: usize,
+    pub width: usize,
+    pub horizon: usize,
+    /// Original views c: `[B, 3, H, W]` RGB in [0, 1].
+    pub image_c: Vec<f32>,
+    /// Synthesized views c′: `[B, 3, H, W]`.
+    pub image_s: Vec<f32>,
+    /// Normalized state `[B, S]` (empty when the bank has none).
+    pub state: Vec<f32>,
+    /// Normalized targets `[B, T, 8]` of each view.
+    pub target_c: Vec<f32>,
+    pub target_s: Vec<f32>,
+    /// The view matrices Ψ maps back with, `[B, 16]` row-major (`cam_from_robot` /
+    /// `cam_k_from_robot` for camera-frame targets, the identity for robot-frame ones).
+    pub psi_c: Vec<f64>,
+    pub psi_s: Vec<f64>,
+    /// `[B, T]` of 0/1.
+    pub valid: Vec<f32>,
+}
+
+/// Makes batches from a bank, a sampler, the target spec and the normalizer.
+pub struct BatchMaker {
+    pub bank: Arc<Bank>,
+    pub sampler: Sampler,
+    pub spec: TargetSpec,
+    pub norm: Normalizer,
+}
+
+impl BatchMaker {
+    /// Decodes batch `b`.
+    pub fn make(&self, b: u64, cache: &mut EpochCache) -> Result<HostBatch> {
+        let items = self.sampler.batch(b, cache);
+        let (h, w) = self.bank.image_size();
+        let t = self.bank.horizon;
+        let n = items.len();
+        let mut hb = HostBatch {
+            items: items.clone(),
+            height: h,
+            width: w,
+            horizon: t,
+            image_c: Vec::with_capacity(n * 3 * h * w),
+            image_s: Vec::with_capacity(n * 3 * h * w),
+            state: Vec::new(),
+            target_c: Vec::with_capacity(n * t * ACTION_DIM),
+            target_s: Vec::with_capacity(n * t * ACTION_DIM),
+            psi_c: Vec::with_capacity(n * 16),
+            psi_s: Vec::with_capacity(n * 16),
+            valid: Vec::with_capacity(n * t),
+        };
+        for it in &items {
+            let bank = &self.bank;
+            push_chw(bank.source_image(it.frame), h, w, &mut hb.image_c);
+            push_chw(bank.view(it.frame, it.view), h, w, &mut hb.image_s);
+            if let Some(s) = bank.state(it.frame) {
+                hb.state.extend(self.norm.normalize_state(&s));
+            }
+            let chunk = self.spec.robot_chunk(bank, it.frame)?;
+            for (m, target, psi) in [
+                (
+                    bank.cam_from_robot(it.frame),
+                    &mut hb.target_c,
+                    &mut hb.psi_c,
+                ),
+                (
+                    bank.cam_k_from_robot(it.frame, it.view),
+                    &mut hb.target_s,
+                    &mut hb.psi_s,
+                ),
+            ] {
+                for a in self.spec.targets(&chunk, &m) {
+                    target.extend(self.norm.normalize(&a));
+                }
+                psi.extend(self.spec.view_matrix(&m));
+            }
+            hb.valid.extend(valid_mask(bank, it.frame));
+        }
+        Ok(hb)
+    }
+}
+
+/// RGB8 `[H, W, 3]` → appended `[3, H, W]` f32 in [0, 1].
+pub fn push_chw(src: &[u8], h: usize, w: usize, out: &mut Vec<f32>) {
+    let start = out.len();
+    out.resize(start + 3 * h * w, 0.0);
+    let dst = &mut out[start..];
+    for (p, px) in src.chunks_exact(3).take(h * w).enumerate() {
+        for c in 0..3 {
+            dst[c * h * w + p] = f32::from(px[c]) / 255.0;
+        }
+    }
+}
+
+struct Worker {
+    rx: Option<Receiver<Result<HostBatch>>>,
+    handle: Option<JoinHandle<()>>,
+}
+
+/// Batches `start, start + 1, …` in order, decoded by `workers` threads (0: on the caller's
+/// thread), each at most `prefetch` batches ahead.
+pub struct Loader {
+    maker: Arc<BatchMaker>,
+    start: u64,
+    next: u64,
+    workers: Vec<Worker>,
+    stop: Arc<AtomicBool>,
+    cache: EpochCache,
+}
+
+impl Loader {
+    pub fn new(maker: Arc<BatchMaker>, start: u64, workers: usize, prefetch: usize) -> Loader {
+        let stop = Arc::new(AtomicBool::new(false));
+        let nw = workers as u64;
+        let workers = (0..nw)
+            .map(|w| {
+                let (tx, rx): (SyncSender<Result<HostBatch>>, _) = sync_channel(prefetch.max(1));
+                let (maker, stop) = (Arc::clone(&maker), Arc::clone(&stop));
+                let handle = std::thread::spawn(move || {
+                    let mut cache = EpochCache::default();
+                    let mut b = start + w;
+                    while !stop.load(Ordering::Relaxed) {
+                        if tx.send(maker.make(b, &mut cache)).is_err() {
+                            break;
+                        }
+                        b += nw;
+                    }
+                });
+                Worker {
+                    rx: Some(rx),
+                    handle: Some(handle),
+                }
+            })
+            .collect();
+        Loader {
+            maker,
+            start,
+            next: start,
+            workers,
+            stop,
+            cache: EpochCache::default(),
+        }
+    }
+
+    /// The next batch.
+    pub fn next_batch(&mut self) -> Result<HostBatch> {
+        let b = self.next;
+        self.next += 1;
+        if self.workers.is_empty() {
+            return self.maker.make(b, &mut self.cache);
+        }
+        let w = ((b - self.start) % self.workers.len() as u64) as usize;
+        let rx = self.workers[w]
+            .rx
+            .as_ref()
+            .ok_or(TrainError::LoaderStopped)?;
+        rx.recv().map_err(|_| TrainError::LoaderStopped)?
+    }
+}
+
+impl Drop for Loader {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        for w in &mut self.workers {
+            w.rx.take(); // unblocks a worker waiting to send
+        }
+        for w in &mut self.workers {
+            if let Some(h) = w.handle.take() {
+                let _ = h.join();
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::actions::{ActionRepr, FrameChange};
+    use crate::data::{Split, TargetFrame};
+    use crate::testutil::make_bank;
+
+    fn maker(dir: &std::path::Path, frame: TargetFrame, seed: u64) -> Result<BatchMaker> {
+        let bank = Arc::new(Bank::open(dir)?);
+        let split = Split::new(&bank, 0.0)?;
+        let spec = TargetSpec {
+            frame,
+            repr: ActionRepr::Absolute,
+        };
+        let norm = Normalizer::fit(&bank, &split.train, &spec)?;
+        let sampler = Sampler::new(split.train, 4, bank.views(), seed)?;
+        Ok(BatchMaker {
+            bank,
+            sampler,
+            spec,
+            norm,
+        })
+    }
+
+    #[test]
+    fn workers_give_the_same_batches_in_order() -> Result<()> {
+        let d = tempfile::tempdir().map_err(|e| TrainError::io("tempdir", "/tmp", e))?;
+        make_bank(d.path());
+        let m = Arc::new(maker(d.path(), TargetFrame::Camera, 7)?);
+        let mut serial = Loader::new(Arc::clone(&m), 3, 0, 1);
+        let mut par = Loader::new(Arc::clone(&m), 3, 3, 2);
+        for _ in 0..7 {
+            assert_eq!(serial.next_batch()?, par.next_batch()?);
+        }
+        drop(par); // joins its workers
+        let again = Arc::new(maker(d.path(), TargetFrame::Camera, 7)?);
+        assert_eq!(
+            again.make(5, &mut EpochCache::default())?,
+            m.make(5, &mut EpochCache::default())?
+        );
+        Ok(())
+    }
+
+    #[test]
+    fn a_pair_holds_both_views_and_their_targets() -> Result<()> {
+        let d = tempfile::tempdir().map_err(|e| TrainError::io("tempdir", "/tmp", e))?;
+        make_bank(d.path());
+        let m = maker(d.path(), TargetFrame::Camera, 1)?;
+        let hb = m.make(0, &mut EpochCache::default())?;
+        let (h, w, t) = (48, 64, 8);
+        assert_eq!(
+            (hb.image_c.len(), hb.target_s.len(), hb.valid.len()),
+            (4 * 3 * h * w, 4 * t * 8, 4 * t)
+        );
+        let it = hb.items[1];
+        // Pixel (row 5, col 7), green channel, of the synthesized view.
+        let px = m.bank.view(it.frame, it.view)[(5 * w + 7) * 3 + 1];
+        assert_eq!(
+            hb.image_s[3 * h * w + h * w + 5 * w + 7],
+            f32::from(px) / 255.0
+        );
+        // Target of position 2 for view c′: the camera-frame target, normalized.
+        let mk = m.bank.cam_k_from_robot(it.frame, it.view);
+        let a = FrameChange::robot_to_camera(&mk, ActionRepr::Absolute)
+            .apply(&m.bank.actions(it.frame)[2]);
+        let want = m.norm.normalize(&a);
+        assert_eq!(&hb.target_s[(t + 2) * 8..(t + 3) * 8], &want[..]);
+        assert_eq!(&hb.psi_s[16..32], &mk[..]);
+        // Over the fitted data the normalized targets have mean ≈ 0 (checked on the first dim).
+        let mut sum = 0.0;
+        let mut n = 0.0;
+        for i in 0..m.bank.len() {
+            let mut mats = vec![m.bank.cam_from_robot(i)];
+            mats.extend((0..10).map(|k| m.bank.cam_k_from_robot(i, k)));
+            for mm in mats {
+                for a in m.spec.targets(&m.bank.actions(i), &mm) {
+                    sum += f64::from(m.norm.normalize(&a)[0]);
+                    n += 1.0;
+                }
+            }
+        }
+        assert!((sum / n).abs() < 1e-6);
+        // Robot-frame targets ignore the view: both views share one target, Ψ is the identity.
+        let r = maker(d.path(), TargetFrame::Robot, 1)?.make(0, &mut EpochCache::default())?;
+        assert_eq!(r.target_c, r.target_s);
+        assert_eq!(&r.psi_s[..16], &crate::data::IDENTITY[..]);
+        Ok(())
+    }
+}
