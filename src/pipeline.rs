@@ -196,6 +196,9 @@ pub struct GenerateSummary {
     pub elapsed_s: f64,
     pub frames_per_s: f64,
     pub views_per_s: f64,
+    /// Seconds spent inside the geometry source (depth-file reads, or model inference and
+    /// post-processing), on its own thread, overlapping the rest.
+    pub geometry_s: f64,
 }
 
 /// A frame's finished views.
@@ -334,6 +337,8 @@ pub fn generate(
         .map_err(|e| Error::Config(format!("cannot start {} threads ({e})", opts.threads)))?;
 
     let (tx, rx) = std::sync::mpsc::sync_channel::<ShardJob>(1);
+    let geometry_ns = std::sync::atomic::AtomicU64::new(0);
+    let geometry_ns_ref = &geometry_ns;
     let written = std::thread::scope(|scope| -> Result<Vec<ShardWritten>> {
         let plan_ref = &plan;
         let writer = scope.spawn(move || -> Result<Vec<ShardWritten>> {
@@ -386,6 +391,7 @@ pub fn generate(
                 }
                 let items: Vec<(&Frame, &Rgb8)> =
                     frames.iter().copied().zip(images.iter()).collect();
+                let t0 = Instant::now();
                 let depths = match geometry.metric_depth_batch(&items, out_size) {
                     Ok(d) => d,
                     Err(e) => {
@@ -393,6 +399,10 @@ pub fn generate(
                         return;
                     }
                 };
+                geometry_ns_ref.fetch_add(
+                    t0.elapsed().as_nanos() as u64,
+                    std::sync::atomic::Ordering::Relaxed,
+                );
                 progress.geometry_done(frames.len() as u64);
                 for (image, depth) in images.into_iter().zip(depths) {
                     if ptx.send(Ok(Prepared { image, depth })).is_err() {
@@ -407,23 +417,29 @@ pub fn generate(
             for &s in &todo {
                 let range = s * fps..((s + 1) * fps).min(n_frames);
                 let frames = &plan.dataset.frames[range.clone()];
-                let mut prepared = Vec::with_capacity(frames.len());
-                for _ in frames {
-                    match prx.recv() {
-                        Ok(p) => prepared.push(p?),
-                        Err(_) => {
-                            return Err(Error::Config(
-                                "internal: the geometry stage stopped early".into(),
-                            ));
-                        }
-                    }
-                }
-                let outcomes: Vec<Result<FrameOutcome>> = pool.install(|| {
-                    frames
-                        .par_iter()
-                        .zip(prepared.into_par_iter())
-                        .map(|(f, p)| {
-                            let r = render_frame(&plan, f, p);
+                // Each frame is rendered on the pool as soon as its geometry arrives, so the
+                // model (stage 1) and rendering overlap frame by frame, not shard by shard.
+                let mut slots: Vec<Option<Result<FrameOutcome>>> =
+                    (0..frames.len()).map(|_| None).collect();
+                let mut stage1_error = None;
+                let plan_ref = &plan;
+                pool.in_place_scope(|sc| {
+                    for (f, slot) in frames.iter().zip(slots.iter_mut()) {
+                        let p = match prx.recv() {
+                            Ok(Ok(p)) => p,
+                            Ok(Err(e)) => {
+                                stage1_error = Some(e);
+                                break;
+                            }
+                            Err(_) => {
+                                stage1_error = Some(Error::Config(
+                                    "internal: the geometry stage stopped early".into(),
+                                ));
+                                break;
+                            }
+                        };
+                        sc.spawn(move |_| {
+                            let r = render_frame(plan_ref, f, p);
                             match &r {
                                 Ok(FrameOutcome::Written(_)) => {
                                     progress.frame_done(u64::from(opts.views), false)
@@ -435,10 +451,21 @@ pub fn generate(
                                 }
                                 Err(_) => {}
                             }
-                            r
-                        })
-                        .collect()
+                            *slot = Some(r);
+                        });
+                    }
                 });
+                if let Some(e) = stage1_error {
+                    return Err(e);
+                }
+                let outcomes: Vec<Result<FrameOutcome>> = slots
+                    .into_iter()
+                    .map(|s| {
+                        s.unwrap_or_else(|| {
+                            Err(Error::Config("internal: a frame was not rendered".into()))
+                        })
+                    })
+                    .collect();
                 let mut ok = Vec::with_capacity(outcomes.len());
                 for o in outcomes {
                     let o = o?;
@@ -526,6 +553,7 @@ pub fn generate(
         elapsed_s,
         frames_per_s: frames_processed as f64 / elapsed_s.max(1e-9),
         views_per_s: views_written as f64 / elapsed_s.max(1e-9),
+        geometry_s: geometry_ns.load(std::sync::atomic::Ordering::Relaxed) as f64 / 1e9,
     })
 }
 

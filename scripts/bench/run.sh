@@ -1,0 +1,108 @@
+#!/usr/bin/env bash
+# Whole-process benchmark, one command:  bash scripts/bench/run.sh [FRAMES] [--rss-check]
+#
+# Builds release, makes a synthetic 640x480 RGB-D dataset of FRAMES frames (default 100) with
+# the fixture generator, and times on the same frames: viewbank generate --threads 1 and with
+# all cores; the NumPy baseline (scripts/bench/numpy_baseline.py); the I/O floor (decode the same
+# inputs, write the same bytes: examples/io_floor.rs). With --rss-check it also runs 1000 frames
+# to compare peak RSS. Then a slow geometry model (fixtures/models/slow_plane.onnx, >= 50 ms a
+# frame) to check that decode, splat and write hide behind inference. Runs the criterion kernel
+# benches, and writes everything to docs/PERFORMANCE.md with the machine and the command.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+FRAMES=${1:-100}
+RSS_CHECK=0
+for a in "$@"; do [ "$a" = --rss-check ] && RSS_CHECK=1; done
+CMD="bash scripts/bench/run.sh $*"
+bash scripts/setup-venv.sh
+cargo build --release --locked -p viewbank --examples --bins -q
+PY=.venv/bin/python
+VB=target/release/viewbank
+WORK=target/bench
+mkdir -p "$WORK"
+
+dataset() { # N -> path (cached)
+  local n=$1 d="$WORK/data-640x480-$1"
+  if [ ! -f "$d/frames.jsonl" ]; then
+    echo "making $n synthetic 640x480 frames in $d" >&2
+    $PY scripts/make_fixtures.py --out "$d" --frames "$n" --episodes $(( (n + 9) / 10 )) --width 640 --height 480 >/dev/null
+  fi
+  echo "$d"
+}
+measure() { $PY scripts/bench/measure.py "$@"; }
+
+DS=$(dataset "$FRAMES")
+rm -rf "$WORK"/out-*
+echo "generate --threads 1" >&2
+G1=$(measure "$VB" generate "$DS" --out "$WORK/out-t1" --threads 1 --quiet --json)
+echo "generate (all cores)" >&2
+GN=$(measure "$VB" generate "$DS" --out "$WORK/out-tn" --quiet --json)
+BYTES=$($PY -c "import json,sys; print(json.loads(json.loads(sys.argv[1])['stdout'])['bytes_written'])" "$GN")
+SHARDS=$($PY -c "import json,sys; print(json.loads(json.loads(sys.argv[1])['stdout'])['shards_written'])" "$GN")
+echo "numpy baseline" >&2
+NP=$(measure "$PY" scripts/bench/numpy_baseline.py "$DS" "$WORK/out-np")
+echo "I/O floor" >&2
+FL=$(measure target/release/examples/io_floor "$DS" "$WORK/out-floor" "$BYTES" "$SHARDS")
+RSS1000=""
+if [ "$RSS_CHECK" = 1 ]; then
+  DS1000=$(dataset 1000)
+  echo "generate 1000 frames (RSS check)" >&2
+  RSS1000=$(measure "$VB" generate "$DS1000" --out "$WORK/out-1000" --quiet --json)
+fi
+echo "slow model" >&2
+SLOWN=30
+SLOWDS=$(dataset "$SLOWN")
+SM=$(measure "$VB" generate "$SLOWDS" --out "$WORK/out-slow" --model fixtures/models/slow_plane.onnx --intra-threads 1 --min-coverage 0 --quiet --json)
+echo "criterion kernels" >&2
+KERNELS=$(cargo bench -q -p viewbank --bench kernels -- --warm-up-time 1 --measurement-time 4 2>/dev/null | grep -E "^kernels/|time:|thrpt:" || true)
+rm -rf "$WORK"/out-*
+
+$PY - "$FRAMES" "$G1" "$GN" "$NP" "$FL" "$SM" "$SLOWN" "$RSS1000" "$KERNELS" "$CMD" <<'PYEOF'
+import json, os, platform, subprocess, sys, datetime
+frames, g1, gn, np_, fl, sm, slown, rss1000, kernels, cmd = sys.argv[1:]
+frames, slown = int(frames), int(slown)
+g1, gn, np_, fl, sm = (json.loads(x) for x in (g1, gn, np_, fl, sm))
+s1, sn, ssm = (json.loads(x["stdout"]) for x in (g1, gn, sm))
+sfl = json.loads(fl["stdout"])
+cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
+views = s1["views_written"]
+mb = sn["bytes_written"] / 1e6
+def row(name, r, wall):
+    return f"| {name} | {frames / wall:.1f} | {views / wall:.0f} | {mb / wall:.1f} | {r['max_rss_mb']:.0f} | {wall:.2f} |"
+lines = [
+    "# Performance", "",
+    f"Measured {datetime.date.today()} on `{platform.node()}`: {os.cpu_count()} cores (`nproc`), {cpu}.",
+    f"Command: `{cmd}` (everything below comes from that one run; numbers vary with other load on the machine).", "",
+    f"## Whole process: {frames} synthetic 640×480 RGB-D frames, 10 views each, default flags", "",
+    "| run | frames/s | views/s | MB/s written | peak RSS (MB) | wall (s) |", "|---|---|---|---|---|---|",
+    row("viewbank generate --threads 1", g1, g1["wall_s"]),
+    row(f"viewbank generate (all {os.cpu_count()} cores)", gn, gn["wall_s"]),
+    row("NumPy baseline (scripts/bench/numpy_baseline.py)", np_, np_["wall_s"]),
+    row("I/O floor (examples/io_floor.rs: decode + write the same bytes)", fl, fl["wall_s"]), "",
+]
+r_np = np_["wall_s"] / g1["wall_s"]
+r_floor = gn["wall_s"] / fl["wall_s"]
+lines += [f"- viewbank/NumPy speed-up (`--threads 1` vs NumPy, same frames): **{r_np:.1f}×** (target ≥ 30×: {'met' if r_np >= 30 else 'NOT met'}).",
+          f"- viewbank (all cores) / I/O floor wall time: **{r_floor:.2f}×** (target ≤ 1.5×: {'met' if r_floor <= 1.5 else 'NOT met'}); floor = decode {sfl['decode_s']:.2f} s + write {sfl['write_s']:.2f} s."]
+if rss1000:
+    r = json.loads(rss1000)
+    d = abs(r["max_rss_mb"] - gn["max_rss_mb"]) / gn["max_rss_mb"]
+    lines.append(f"- Peak RSS, {frames} vs 1000 frames (all cores): {gn['max_rss_mb']:.0f} MB vs {r['max_rss_mb']:.0f} MB, differ by {100 * d:.1f} % (target < 10 %: {'met' if d < 0.10 else 'NOT met'}).")
+else:
+    lines.append("- Peak RSS 100 vs 1000 frames: not run (pass `--rss-check`).")
+ratio = sm["wall_s"] / max(ssm["geometry_s"], 1e-9)
+per = ssm["geometry_s"] / slown * 1000
+lines += [f"- Slow geometry model (`slow_plane.onnx`, `--intra-threads 1`, {slown} frames): model stage {ssm['geometry_s']:.2f} s ({per:.0f} ms a frame), wall {sm['wall_s']:.2f} s: **{ratio:.2f}×** the model's own time (target ≤ 1.15×: {'met' if ratio <= 1.15 else 'NOT met'}).", "",
+          "## Kernels (criterion, `cargo bench -p viewbank --bench kernels`)", "",
+          "Elements are points (or point-views for the 10-view splat, pixels for coverage and resize, bytes for the shard encode); ns per point = time / elements.", "", "```text", kernels, "```", ""]
+text = "\n".join(lines)
+# Keep hand-written sections (after the marker) across reruns.
+path = "docs/PERFORMANCE.md"
+keep = ""
+if os.path.exists(path):
+    old = open(path).read()
+    if "<!-- notes -->" in old:
+        keep = old[old.index("<!-- notes -->"):]
+open(path, "w").write(text + "\n" + (keep or "<!-- notes -->\n"))
+print(text)
+PYEOF
