@@ -7,7 +7,7 @@
 //! [`crate::perturb::frame_rng`]`(seed, id)`, and view selection takes, in draw order, the first
 //! `views` candidates whose coverage reaches the minimum.
 
-use crate::bank::index::{FailedFrame, build_index, shards_present};
+use crate::bank::index::{FailedFrame, build_index_with_hashes, shards_present};
 use crate::bank::shard::{TensorData, f32_bytes, f64_bytes};
 use crate::bank::{BankIndex, read_shard_header, write_shard};
 use crate::camera::Intrinsics;
@@ -206,8 +206,10 @@ struct FrameViews {
     frame_index: usize,
     id: String,
     source_image: Vec<u8>,
-    views: Vec<u8>,
-    masks: Vec<u8>,
+    /// One RGB buffer per kept view (written without concatenating).
+    views: Vec<Vec<u8>>,
+    /// One 0/1 mask buffer per kept view.
+    masks: Vec<Vec<u8>>,
     coverage: Vec<f32>,
     cam_k_from_cam: Vec<Matrix4<f64>>,
     cam_k_from_robot: Vec<Matrix4<f64>>,
@@ -229,6 +231,8 @@ struct ShardJob {
 
 /// What the writer reports of one shard.
 struct ShardWritten {
+    file: String,
+    sha256: String,
     frames: usize,
     views: u64,
     bytes: u64,
@@ -350,9 +354,12 @@ pub fn generate(
                     .filter(|o| matches!(o, FrameOutcome::Written(_)))
                     .count();
                 let views = (frames * plan_ref.config.views as usize) as u64;
-                let (bytes, failures) = write_shard_job(plan_ref, &job)?;
+                let (written, failures) = write_shard_job(plan_ref, &job)?;
+                let bytes = written.bytes;
                 progress.shard_done(&schema::shard_file_name(job.shard), frames, false);
                 done.push(ShardWritten {
+                    file: schema::shard_file_name(job.shard),
+                    sha256: written.sha256,
                     frames,
                     views,
                     bytes,
@@ -508,6 +515,7 @@ pub fn generate(
         views,
         bytes,
         failures,
+        ..
     } in &written
     {
         frames_written += frames;
@@ -522,7 +530,11 @@ pub fn generate(
     let present = shards_present(&plan.out())?;
     let index_written = if present.len() == n_shards && (0..n_shards).all(|s| present.contains(&s))
     {
-        let idx: BankIndex = build_index(&plan.out(), false)?;
+        let known: BTreeMap<String, (u64, String)> = written
+            .iter()
+            .map(|w| (w.file.clone(), (w.bytes, w.sha256.clone())))
+            .collect();
+        let idx: BankIndex = build_index_with_hashes(&plan.out(), false, &known)?;
         idx.write(&plan.out())?;
         true
     } else {
@@ -783,8 +795,8 @@ fn render_frame(plan: &Plan<'_>, frame: &Frame, prepared: Prepared) -> Result<Fr
         frame_index: frame.index,
         id: frame.id.clone(),
         source_image: source_out.data,
-        views: Vec::with_capacity(views * 3 * n_pix),
-        masks: Vec::with_capacity(views * n_pix),
+        views: Vec::with_capacity(views),
+        masks: Vec::with_capacity(views),
         coverage: Vec::with_capacity(views),
         cam_k_from_cam: Vec::with_capacity(views),
         cam_k_from_robot: Vec::with_capacity(views),
@@ -792,8 +804,8 @@ fn render_frame(plan: &Plan<'_>, frame: &Frame, prepared: Prepared) -> Result<Fr
         intrinsics: k_out,
     };
     for (cam_k_from_cam, rgb, mask, cov) in kept {
-        out.views.extend_from_slice(&rgb);
-        out.masks.extend_from_slice(&mask);
+        out.views.push(rgb);
+        out.masks.push(mask);
         out.coverage.push(cov);
         out.cam_k_from_robot
             .push(cam_k_from_cam * frame.cam_from_robot);
@@ -811,7 +823,10 @@ fn row_major4(m: &Matrix4<f64>) -> impl Iterator<Item = f64> + '_ {
 }
 
 /// Writes one shard; returns its size and its failures.
-fn write_shard_job(plan: &Plan<'_>, job: &ShardJob) -> Result<(u64, Vec<FailedFrame>)> {
+fn write_shard_job(
+    plan: &Plan<'_>,
+    job: &ShardJob,
+) -> Result<(crate::bank::shard::Written, Vec<FailedFrame>)> {
     let ds = &plan.dataset;
     let written: Vec<&FrameViews> = job
         .outcomes
@@ -890,7 +905,7 @@ fn write_shard_job(plan: &Plan<'_>, job: &ShardJob) -> Result<(u64, Vec<FailedFr
                 .collect(),
             tensor::MASKS => written
                 .iter()
-                .map(|v| Cow::Borrowed(&v.masks[..]))
+                .flat_map(|v| v.masks.iter().map(|m| Cow::Borrowed(&m[..])))
                 .collect(),
             tensor::SOURCE_IMAGE => written
                 .iter()
@@ -898,7 +913,7 @@ fn write_shard_job(plan: &Plan<'_>, job: &ShardJob) -> Result<(u64, Vec<FailedFr
                 .collect(),
             tensor::VIEWS => written
                 .iter()
-                .map(|v| Cow::Borrowed(&v.views[..]))
+                .flat_map(|v| v.views.iter().map(|m| Cow::Borrowed(&m[..])))
                 .collect(),
             other => {
                 return Err(Error::bank(
@@ -960,7 +975,7 @@ fn write_shard_job(plan: &Plan<'_>, job: &ShardJob) -> Result<(u64, Vec<FailedFr
         &metadata,
         &tensors,
     )?;
-    Ok((w.bytes, failures))
+    Ok((w, failures))
 }
 
 #[cfg(test)]

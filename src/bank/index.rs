@@ -8,6 +8,7 @@ use crate::error::{Error, Result};
 use crate::schema::{self, meta, tensor};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
 use std::io::Read;
 use std::path::Path;
 
@@ -127,6 +128,16 @@ pub fn file_sha256(path: &Path) -> Result<String> {
 /// Builds the index from the shards in `bank`. All shards the config implies must be present
 /// unless `allow_partial`; all must share one config.
 pub fn build_index(bank: &Path, allow_partial: bool) -> Result<BankIndex> {
+    build_index_with_hashes(bank, allow_partial, &BTreeMap::new())
+}
+
+/// [`build_index`], taking the sha256 of shards this process has just written (file name →
+/// (bytes, sha256)) instead of reading them again; other shards are hashed from disk.
+pub fn build_index_with_hashes(
+    bank: &Path,
+    allow_partial: bool,
+    known: &BTreeMap<String, (u64, String)>,
+) -> Result<BankIndex> {
     let present = shards_present(bank)?;
     if present.is_empty() {
         return Err(Error::bank(
@@ -196,11 +207,14 @@ pub fn build_index(bank: &Path, allow_partial: bool) -> Result<BankIndex> {
         }
         coverage_all.extend(read_coverage(&path, &header)?);
         shards.push(ShardEntry {
-            file: name,
+            file: name.clone(),
             frames,
             first_frame_index: first,
             bytes: header.file_bytes,
-            sha256: file_sha256(&path)?,
+            sha256: match known.get(&name) {
+                Some((bytes, sha)) if *bytes == header.file_bytes => sha.clone(),
+                _ => file_sha256(&path)?,
+            },
         });
     }
     let config = config.ok_or_else(|| Error::bank(bank, "no shards"))?;
