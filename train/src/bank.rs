@@ -7,7 +7,7 @@ use crate::error::{Result, TrainError};
 use memmap2::Mmap;
 use std::path::{Path, PathBuf};
 use viewbank::bank::{BankIndex, ShardHeader, read_shard_header};
-use viewbank::schema::{self, DType, ShardDims, meta, tensor};
+use viewbank::schema::{self, ShardDims, meta, tensor};
 
 /// One memory-mapped shard.
 struct Shard {
@@ -312,12 +312,6 @@ fn check_tensors(header: &ShardHeader, dims: &ShardDims, path: &Path) -> Result<
             });
         }
     }
-    debug_assert!(
-        header
-            .tensors
-            .get(tensor::ACTIONS)
-            .is_some_and(|t| t.dtype == DType::F32)
-    );
     Ok(())
 }
 

@@ -74,6 +74,9 @@ pub enum TrainError {
     /// A tensor operation failed.
     #[error("tensor op: {0}")]
     Candle(#[from] candle_core::Error),
+    /// The loss became NaN or infinite.
+    #[error("loss is not finite at step {step} (lower --lr, or check the bank's actions)")]
+    NonFinite { step: u64 },
     /// A loader worker thread died.
     #[error("loader worker stopped unexpectedly")]
     LoaderStopped,

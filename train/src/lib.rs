@@ -14,15 +14,22 @@
 pub mod acos;
 pub mod actions;
 pub mod bank;
+pub mod checkpoint;
+pub mod config;
 pub mod data;
 pub mod error;
+pub mod eval;
 pub mod loader;
+pub mod model;
 pub mod objectives;
+pub mod optim;
 pub mod pose;
 pub mod rng;
+pub mod run;
 pub mod sampler;
 pub mod schedule;
 #[cfg(test)]
 pub(crate) mod testutil;
+pub mod trainer;
 
 pub use error::{Result, TrainError};

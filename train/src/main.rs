@@ -1,6 +1,27 @@
-//! `viewbank-train`: train and evaluate policies on view banks (commands land in later commits).
+//! `viewbank-train`: train OC-VLA++ policies on view banks and evaluate them open-loop.
 
-fn main() -> std::process::ExitCode {
-    eprintln!("viewbank-train: the train and eval commands are not implemented yet");
-    std::process::ExitCode::FAILURE
+mod cli;
+
+use clap::Parser;
+use std::process::ExitCode;
+
+fn main() -> ExitCode {
+    let args = cli::Cli::parse();
+    match args.run() {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            if e.chain().any(|c| {
+                c.downcast_ref::<std::io::Error>()
+                    .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+            }) {
+                return ExitCode::SUCCESS;
+            }
+            eprintln!("viewbank-train: error: {e:#}");
+            let usage = e.chain().any(|c| {
+                c.downcast_ref::<viewbank_train::TrainError>()
+                    .is_some_and(|t| t.is_usage())
+            });
+            ExitCode::from(if usage { 2 } else { 1 })
+        }
+    }
 }

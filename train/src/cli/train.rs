@@ -1,0 +1,198 @@
+//! `viewbank-train train`.
+
+use anyhow::Context;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use viewbank_train::actions::ActionRepr;
+use viewbank_train::config::{Generator, TrainConfig, Variant};
+use viewbank_train::run::{RunOptions, train};
+use viewbank_train::schedule::BetaSchedule;
+
+/// Train the reference policy on a bank.
+///
+/// Example: `viewbank-train train --bank bank --variant oc-vla++ --generator ddpm --steps 200
+/// --batch 8 --lr 1e-3 --out runs/ocvla`. Writes RUN/log.jsonl (one JSON object per step with
+/// every loss term), RUN/step-NNNNNNNN/ checkpoints and RUN/latest. Rerun the same command
+/// with --resume to continue an interrupted run exactly.
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// The bank directory (with index.json).
+    #[arg(long)]
+    bank: PathBuf,
+    /// The run directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// robot-frame, oc-vla, oc-vla+synth, oc-vla+equiv or oc-vla++.
+    #[arg(long, default_value = "oc-vla++")]
+    variant: Variant,
+    /// ddpm (predicts ε) or flow (predicts the velocity).
+    #[arg(long, default_value = "ddpm")]
+    generator: Generator,
+    /// Optimizer steps in total.
+    #[arg(long, default_value_t = 1000)]
+    steps: u64,
+    /// Pairs (original + synthesized view) per batch.
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Peak learning rate (after one epoch of linear warm-up; cosine to 1% of it).
+    #[arg(long, default_value_t = 1e-4)]
+    lr: f64,
+    /// Seed of the initialisation, sampler, views and noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// absolute (end-effector targets) or delta (motion per step).
+    #[arg(long, default_value = "absolute")]
+    actions: ActionRepr,
+    /// DDPM ᾱ schedule: cosine or linear.
+    #[arg(long, default_value = "cosine")]
+    beta_schedule: BetaSchedule,
+    /// DDPM training timesteps.
+    #[arg(long, default_value_t = 100)]
+    ddpm_steps: usize,
+    /// Fraction of episodes held out for eval (the last ones by name).
+    #[arg(long, default_value_t = 0.2)]
+    holdout: f64,
+    /// λ_syn, weight of the synthesized view's generative loss (default: the variant's).
+    #[arg(long)]
+    lambda_syn: Option<f64>,
+    /// λ_eq, weight of the equivariance loss (default: the variant's).
+    #[arg(long)]
+    lambda_eq: Option<f64>,
+    /// λ_p, translation weight inside L_eq.
+    #[arg(long, default_value_t = 1.0)]
+    lambda_p: f64,
+    /// λ_R, rotation weight inside L_eq.
+    #[arg(long, default_value_t = 0.2)]
+    lambda_r: f64,
+    /// λ_g, gripper weight inside L_eq.
+    #[arg(long, default_value_t = 0.1)]
+    lambda_g: f64,
+    /// β_p, smooth-L1 width of translation differences (metres).
+    #[arg(long, default_value_t = 0.01)]
+    beta_p: f64,
+    /// β_R, smooth-L1 width of the rotation angle (radians).
+    #[arg(long, default_value_t = 0.05)]
+    beta_r: f64,
+    /// β_g, smooth-L1 width of gripper differences.
+    #[arg(long, default_value_t = 1.0)]
+    beta_g: f64,
+    /// κ_p, cap of the translation term.
+    #[arg(long, default_value_t = 0.5)]
+    kappa_p: f64,
+    /// κ_R, cap of the rotation term.
+    #[arg(long, default_value_t = 0.5)]
+    kappa_r: f64,
+    /// Checkpoint every this many steps (and after the last).
+    #[arg(long, default_value_t = 100)]
+    checkpoint_every: u64,
+    /// Loader worker threads (0: decode on the training thread).
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
+    /// Batches each worker decodes ahead.
+    #[arg(long, default_value_t = 2)]
+    prefetch: usize,
+    /// Continue the run in --out from its latest checkpoint (same settings), if it has one.
+    #[arg(long)]
+    resume: bool,
+    /// cpu, or cuda (builds with the `cuda` feature only).
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Print the run summary as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+impl TrainArgs {
+    fn config(&self) -> TrainConfig {
+        let mut c = TrainConfig::new(self.variant, self.generator);
+        c.steps = self.steps;
+        c.batch = self.batch;
+        c.lr = self.lr;
+        c.seed = self.seed;
+        c.actions = self.actions;
+        c.beta_schedule = self.beta_schedule;
+        c.ddpm_steps = self.ddpm_steps;
+        c.holdout = self.holdout;
+        c.lambda_syn = self.lambda_syn.unwrap_or(c.lambda_syn);
+        c.lambda_eq = self.lambda_eq.unwrap_or(c.lambda_eq);
+        let e = &mut c.equivariance;
+        (e.lambda_p, e.lambda_r, e.lambda_g) = (self.lambda_p, self.lambda_r, self.lambda_g);
+        (e.beta_p, e.beta_r, e.beta_g) = (self.beta_p, self.beta_r, self.beta_g);
+        (e.kappa_p, e.kappa_r) = (self.kappa_p, self.kappa_r);
+        c
+    }
+
+    pub fn run(self) -> anyhow::Result<()> {
+        let cfg = self.config();
+        cfg.validate()?;
+        let device = super::device(&self.device)?;
+        let opts = RunOptions {
+            workers: self.workers,
+            prefetch: self.prefetch,
+            checkpoint_every: self.checkpoint_every,
+            resume: self.resume,
+        };
+        let bar = std::io::stderr().is_terminal().then(|| {
+            let b = ProgressBar::new(cfg.steps);
+            b.set_style(
+                ProgressStyle::with_template(
+                    "{bar:30} {pos}/{len} steps {msg} [{elapsed} < {eta}]",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            );
+            b
+        });
+        let every = (cfg.steps / 10).max(1);
+        let mut on_step = |s: &viewbank_train::trainer::StepLog| match &bar {
+            Some(b) => {
+                b.set_position(s.step);
+                b.set_message(format!("loss {:.4}", s.loss));
+            }
+            None if s.step.is_multiple_of(every) || s.step == cfg.steps => {
+                eprintln!(
+                    "viewbank-train: step {}/{} loss {:.5} lr {:.3e} ({:.0} ms/step)",
+                    s.step, cfg.steps, s.loss, s.lr, s.step_ms
+                );
+            }
+            None => {}
+        };
+        let summary = train(
+            &self.bank,
+            &self.out,
+            cfg.clone(),
+            device,
+            &opts,
+            &mut on_step,
+        )
+        .with_context(|| {
+            format!(
+                "training on {} into {}",
+                self.bank.display(),
+                self.out.display()
+            )
+        })?;
+        if let Some(b) = &bar {
+            b.finish_and_clear();
+        }
+        let loss = summary.last.as_ref().map(|l| l.loss);
+        eprintln!(
+            "viewbank-train: {} steps ({} this run), final loss {}, checkpoint {}",
+            summary.steps,
+            summary.steps - summary.started_at,
+            loss.map_or("-".into(), |l| format!("{l:.5}")),
+            summary.checkpoint.display()
+        );
+        if self.json {
+            let j = serde_json::json!({
+                "steps": summary.steps,
+                "started_at": summary.started_at,
+                "checkpoint": summary.checkpoint,
+                "last": summary.last,
+            });
+            println!("{j}");
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,179 @@
+//! Training settings: the variant (which targets, which objectives), the generator, and every
+//! weight of the OC-VLA++ loss `L = L_gen^c + λ_syn·L_gen^{c′} + λ_eq·L_eq`.
+
+use crate::actions::ActionRepr;
+use crate::data::TargetFrame;
+use crate::error::{Result, TrainError};
+use crate::objectives::EquivarianceConfig;
+use crate::optim::AdamWConfig;
+use crate::schedule::BetaSchedule;
+use serde::{Deserialize, Serialize};
+
+/// The method variants of the paper's comparisons.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Variant {
+    /// Robot-frame targets, original view only (the base-frame baseline).
+    #[serde(rename = "robot-frame")]
+    RobotFrame,
+    /// Camera-frame targets, original view only.
+    #[serde(rename = "oc-vla")]
+    OcVla,
+    /// Camera-frame targets, both views' generative losses (λ_eq = 0).
+    #[serde(rename = "oc-vla+synth")]
+    OcVlaSynth,
+    /// Camera-frame targets, original view's generative loss and equivariance (λ_syn = 0).
+    #[serde(rename = "oc-vla+equiv")]
+    OcVlaEquiv,
+    /// Both (the method).
+    #[serde(rename = "oc-vla++")]
+    OcVlaPlusPlus,
+}
+
+impl Variant {
+    pub const ALL: [&'static str; 5] = [
+        "robot-frame",
+        "oc-vla",
+        "oc-vla+synth",
+        "oc-vla+equiv",
+        "oc-vla++",
+    ];
+
+    /// The frame the targets are in.
+    pub fn frame(self) -> TargetFrame {
+        match self {
+            Variant::RobotFrame => TargetFrame::Robot,
+            _ => TargetFrame::Camera,
+        }
+    }
+
+    /// Default `(λ_syn, λ_eq)`.
+    pub fn lambdas(self) -> (f64, f64) {
+        match self {
+            Variant::RobotFrame | Variant::OcVla => (0.0, 0.0),
+            Variant::OcVlaSynth => (0.5, 0.0),
+            Variant::OcVlaEquiv => (0.0, 0.5),
+            Variant::OcVlaPlusPlus => (0.5, 0.5),
+        }
+    }
+}
+
+impl std::str::FromStr for Variant {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        serde_json::from_value(serde_json::Value::String(s.to_string()))
+            .map_err(|_| format!("unknown variant `{s}` ({})", Variant::ALL.join(", ")))
+    }
+}
+
+/// The generative model family.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Generator {
+    /// DDPM (Dita-style): the model predicts ε.
+    Ddpm,
+    /// Flow matching (π0-style): the model predicts the velocity U = A − Z.
+    Flow,
+}
+
+impl std::str::FromStr for Generator {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "ddpm" => Ok(Generator::Ddpm),
+            "flow" => Ok(Generator::Flow),
+            _ => Err(format!("unknown generator `{s}` (ddpm, flow)")),
+        }
+    }
+}
+
+/// Everything that determines a training run's numbers (saved in every checkpoint; a resumed
+/// run must have the same).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub variant: Variant,
+    pub generator: Generator,
+    /// DDPM ᾱ schedule (ignored by flow matching).
+    pub beta_schedule: BetaSchedule,
+    /// DDPM training timesteps.
+    pub ddpm_steps: usize,
+    pub actions: ActionRepr,
+    /// Optimizer steps in total.
+    pub steps: u64,
+    /// Pairs per batch.
+    pub batch: usize,
+    /// Peak learning rate.
+    pub lr: f64,
+    pub seed: u64,
+    /// Fraction of episodes held out for eval.
+    pub holdout: f64,
+    pub lambda_syn: f64,
+    pub lambda_eq: f64,
+    pub equivariance: EquivarianceConfig,
+    pub adamw: AdamWConfig,
+}
+
+impl TrainConfig {
+    /// The defaults of a variant and generator (the paper's weights).
+    pub fn new(variant: Variant, generator: Generator) -> TrainConfig {
+        let (lambda_syn, lambda_eq) = variant.lambdas();
+        TrainConfig {
+            variant,
+            generator,
+            beta_schedule: BetaSchedule::Cosine,
+            ddpm_steps: crate::schedule::DDPM_STEPS,
+            actions: ActionRepr::Absolute,
+            steps: 1000,
+            batch: 32,
+            lr: 1e-4,
+            seed: 0,
+            holdout: 0.2,
+            lambda_syn,
+            lambda_eq,
+            equivariance: EquivarianceConfig::default(),
+            adamw: AdamWConfig::default(),
+        }
+    }
+
+    /// Whether the synthesized-view branch runs at all.
+    pub fn uses_synth(&self) -> bool {
+        self.lambda_syn != 0.0 || self.lambda_eq != 0.0
+    }
+
+    /// Checks ranges (usage errors).
+    pub fn validate(&self) -> Result<()> {
+        let e = &self.equivariance;
+        let bad = |m: String| Err(TrainError::Config(m));
+        if self.steps == 0 || self.batch == 0 {
+            return bad("--steps and --batch must be at least 1".into());
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return bad(format!("--lr must be a positive number, got {}", self.lr));
+        }
+        if self.ddpm_steps < 2 {
+            return bad("--ddpm-steps must be at least 2".into());
+        }
+        for (name, v) in [
+            ("lambda-syn", self.lambda_syn),
+            ("lambda-eq", self.lambda_eq),
+            ("lambda-p", e.lambda_p),
+            ("lambda-r", e.lambda_r),
+            ("lambda-g", e.lambda_g),
+            ("kappa-p", e.kappa_p),
+            ("kappa-r", e.kappa_r),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return bad(format!("--{name} must be ≥ 0, got {v}"));
+            }
+        }
+        for (name, v) in [
+            ("beta-p", e.beta_p),
+            ("beta-r", e.beta_r),
+            ("beta-g", e.beta_g),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return bad(format!("--{name} must be > 0, got {v}"));
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,218 @@
+//! The reference policy: a small CNN image encoder, the robot state, a sinusoidal timestep
+//! embedding and the noisy chunk, concatenated into an MLP that predicts ε (DDPM) or the velocity
+//! U (flow matching) for every chunk position. The same network serves both views.
+//!
+//! Weights are initialised from the seeded ChaCha stream (PyTorch's default ranges:
+//! U(±1/√fan_in) for weights and biases) and saved in PyTorch layout (conv `[out, in, kh, kw]`,
+//! linear `[out, in]`) under PyTorch-style names, so `torch.load`-free safetensors readers and
+//! PyTorch modules of the same shape can use them directly.
+
+use crate::actions::ACTION_DIM;
+use crate::error::{Result, TrainError};
+use crate::rng::{self, rng_for};
+use candle_core::{D, DType, Device, Tensor, Var};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+/// Shapes of the reference policy.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PolicyConfig {
+    /// Input image size (the bank's).
+    pub height: usize,
+    pub width: usize,
+    /// State size (0 when the bank has none).
+    pub state_dim: usize,
+    /// Chunk length T.
+    pub horizon: usize,
+    /// Channels of the three stride-2 convolutions (kernels 5, 3, 3).
+    pub channels: [usize; 3],
+    /// Width of the timestep embedding.
+    pub time_dim: usize,
+    /// Width of the MLP's two hidden layers.
+    pub hidden: usize,
+}
+
+impl PolicyConfig {
+    /// The defaults for a bank's sizes.
+    pub fn new(height: usize, width: usize, state_dim: usize, horizon: usize) -> PolicyConfig {
+        PolicyConfig {
+            height,
+            width,
+            state_dim,
+            horizon,
+            channels: [16, 32, 64],
+            time_dim: 64,
+            hidden: 256,
+        }
+    }
+
+    /// Every parameter: name and shape, in a fixed order.
+    pub fn param_shapes(&self) -> Vec<(String, Vec<usize>)> {
+        let [c1, c2, c3] = self.channels;
+        let chunk = self.horizon * ACTION_DIM;
+        let mlp_in = c3 + self.time_dim + self.state_dim + chunk;
+        let mut v = Vec::new();
+        let mut add = |name: &str, w: Vec<usize>| {
+            let out = w[0];
+            v.push((format!("{name}.weight"), w));
+            v.push((format!("{name}.bias"), vec![out]));
+        };
+        add("encoder.conv1", vec![c1, 3, 5, 5]);
+        add("encoder.conv2", vec![c2, c1, 3, 3]);
+        add("encoder.conv3", vec![c3, c2, 3, 3]);
+        add("time.fc", vec![self.time_dim, self.time_dim]);
+        add("head.fc1", vec![self.hidden, mlp_in]);
+        add("head.fc2", vec![self.hidden, self.hidden]);
+        add("head.fc3", vec![chunk, self.hidden]);
+        v
+    }
+}
+
+/// The trainable parameters, by name.
+pub struct Params {
+    pub vars: BTreeMap<String, Var>,
+}
+
+impl Params {
+    /// Seeded initialisation: U(±1/√fan_in), fan_in = in · kh · kw.
+    pub fn init(cfg: &PolicyConfig, seed: u64, device: &Device) -> Result<Params> {
+        let mut vars = BTreeMap::new();
+        for (idx, (name, shape)) in cfg.param_shapes().into_iter().enumerate() {
+            let weight_shape = if name.ends_with(".bias") {
+                None
+            } else {
+                Some(shape.clone())
+            };
+            let fan_in: usize = match &weight_shape {
+                Some(w) => w[1..].iter().product(),
+                None => cfg.param_shapes()[idx - 1].1[1..].iter().product(),
+            };
+            let bound = 1.0 / (fan_in as f64).sqrt();
+            let mut r = rng_for(seed, rng::INIT, idx as u64);
+            let n: usize = shape.iter().product();
+            let data: Vec<f32> = (0..n)
+                .map(|_| r.random_range(-bound..bound) as f32)
+                .collect();
+            vars.insert(
+                name,
+                Var::from_tensor(&Tensor::from_vec(data, shape, device)?)?,
+            );
+        }
+        Ok(Params { vars })
+    }
+
+    fn get(&self, name: &str) -> Result<&Tensor> {
+        self.vars
+            .get(name)
+            .map(Var::as_tensor)
+            .ok_or_else(|| TrainError::Config(format!("model has no parameter `{name}`")))
+    }
+
+    /// Writes `model.safetensors`.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let map: HashMap<String, Tensor> = self
+            .vars
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect();
+        candle_core::safetensors::save(&map, path)?;
+        Ok(())
+    }
+
+    /// Reads `model.safetensors`, checking every name and shape against `cfg`.
+    pub fn load(path: &Path, cfg: &PolicyConfig, device: &Device) -> Result<Params> {
+        let mut map =
+            candle_core::safetensors::load(path, device).map_err(|e| TrainError::Checkpoint {
+                msg: format!("reading weights ({e})"),
+                path: path.into(),
+            })?;
+        let mut vars = BTreeMap::new();
+        for (name, shape) in cfg.param_shapes() {
+            let t = map.remove(&name).ok_or_else(|| TrainError::Checkpoint {
+                msg: format!("weights lack `{name}`"),
+                path: path.into(),
+            })?;
+            if t.dims() != shape.as_slice() || t.dtype() != DType::F32 {
+                return Err(TrainError::Checkpoint {
+                    msg: format!(
+                        "`{name}` is {:?} {:?}, the model needs F32 {shape:?}",
+                        t.dtype(),
+                        t.dims()
+                    ),
+                    path: path.into(),
+                });
+            }
+            vars.insert(name, Var::from_tensor(&t)?);
+        }
+        if let Some(extra) = map.keys().next() {
+            return Err(TrainError::Checkpoint {
+                msg: format!("unexpected tensor `{extra}`"),
+                path: path.into(),
+            });
+        }
+        Ok(Params { vars })
+    }
+
+    /// Number of scalars.
+    pub fn count(&self) -> usize {
+        self.vars.values().map(|v| v.elem_count()).sum()
+    }
+}
+
+/// The policy's forward pass: `image` `[B, 3, H, W]` in [0, 1], `state` `[B, S]` (normalized;
+/// `None` when S = 0), `time` `[B]` in [0, 1] (t/T for DDPM, τ for flow), `noisy` `[B, T, 8]`
+/// → `[B, T, 8]`.
+pub fn forward(
+    p: &Params,
+    cfg: &PolicyConfig,
+    image: &Tensor,
+    state: Option<&Tensor>,
+    time: &Tensor,
+    noisy: &Tensor,
+) -> Result<Tensor> {
+    let b = noisy.dim(0)?;
+    let conv = |x: &Tensor, name: &str, stride: usize, pad: usize| -> Result<Tensor> {
+        let w = p.get(&format!("{name}.weight"))?;
+        let bias = p.get(&format!("{name}.bias"))?.reshape((1, (), 1, 1))?;
+        Ok(x.conv2d(w, pad, stride, 1, 1)?
+            .broadcast_add(&bias)?
+            .silu()?)
+    };
+    let linear = |x: &Tensor, name: &str| -> Result<Tensor> {
+        let w = p.get(&format!("{name}.weight"))?;
+        let bias = p.get(&format!("{name}.bias"))?;
+        Ok(x.matmul(&w.t()?)?.broadcast_add(bias)?)
+    };
+    let x = image.affine(2.0, -1.0)?;
+    let x = conv(&x, "encoder.conv1", 2, 2)?;
+    let x = conv(&x, "encoder.conv2", 2, 1)?;
+    let x = conv(&x, "encoder.conv3", 2, 1)?;
+    let img = x.mean(D::Minus1)?.mean(D::Minus1)?; // global average pool → [B, C]
+    let temb = linear(&timestep_embedding(time, cfg.time_dim)?, "time.fc")?.silu()?;
+    let mut parts = vec![img, temb];
+    if let Some(s) = state {
+        parts.push(s.clone());
+    }
+    parts.push(noisy.reshape((b, ()))?);
+    let h = Tensor::cat(&parts, 1)?;
+    let h = linear(&h, "head.fc1")?.silu()?;
+    let h = linear(&h, "head.fc2")?.silu()?;
+    Ok(linear(&h, "head.fc3")?.reshape((b, cfg.horizon, ACTION_DIM))?)
+}
+
+/// Sinusoidal embedding of `1000 · time`: `[sin(s·f_k), cos(s·f_k)]`, f_k = 10000^(−k/(dim/2)).
+pub fn timestep_embedding(time: &Tensor, dim: usize) -> Result<Tensor> {
+    let half = dim / 2;
+    let freqs: Vec<f32> = (0..half)
+        .map(|k| (-(k as f64) / half as f64 * 10000f64.ln()).exp() as f32)
+        .collect();
+    let freqs = Tensor::from_vec(freqs, (1, half), time.device())?;
+    let s = time
+        .to_dtype(DType::F32)?
+        .affine(1000.0, 0.0)?
+        .unsqueeze(1)?
+        .broadcast_mul(&freqs)?;
+    Ok(Tensor::cat(&[s.sin()?, s.cos()?], 1)?)
+}

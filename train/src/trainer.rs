@@ -1,0 +1,313 @@
+//! One OC-VLA++ training step and the state that carries across steps.
+//!
+//! Per pair: one generative time for both views (DDPM t ~ U{0..T−1}, or flow τ ~ Beta(1.5, 1)),
+//! independent noise per view, the same network on each view, the generative MSE on each view's
+//! own target, and — when λ_eq > 0 — the equivariance loss between the robot-frame recoveries
+//! Ψ_c(Â^c) (stop-gradient inside the loss) and Ψ_{c′}(Â^{c′}).
+
+use crate::actions::{ACTION_DIM, FrameChange, apply_changes};
+use crate::bank::Bank;
+use crate::config::{Generator, TrainConfig};
+use crate::data::{Normalizer, Split, TargetSpec};
+use crate::error::Result;
+use crate::loader::{BatchMaker, HostBatch, Loader};
+use crate::model::{Params, PolicyConfig, forward};
+use crate::objectives::{self, masked_mse, scalar, unit_quat};
+use crate::optim::{AdamW, learning_rate};
+use crate::rng::{self, normals, rng_for};
+use crate::sampler::Sampler;
+use crate::schedule::{Ddpm, flow};
+use candle_core::{Device, Tensor};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+/// The loss terms of one step (as written to `log.jsonl`); `None` where a term is not computed.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StepLog {
+    /// 1-based step number.
+    pub step: u64,
+    pub lr: f64,
+    pub loss: f64,
+    pub gen_c: f64,
+    pub gen_s: Option<f64>,
+    pub eq: Option<f64>,
+    pub eq_p: Option<f64>,
+    pub eq_r: Option<f64>,
+    pub eq_g: Option<f64>,
+    /// Wall time of the step (loader wait excluded), milliseconds.
+    pub step_ms: f64,
+}
+
+/// Model, optimizer, data pipeline and step counter of a run.
+pub struct Trainer {
+    pub cfg: TrainConfig,
+    pub policy: PolicyConfig,
+    pub params: Params,
+    pub opt: AdamW,
+    pub norm: Normalizer,
+    pub split: Split,
+    pub ddpm: Ddpm,
+    pub maker: Arc<BatchMaker>,
+    pub device: Device,
+    /// Steps done.
+    pub step: u64,
+}
+
+impl Trainer {
+    /// A fresh run: split, normalization fit on the training frames, seeded initialisation.
+    pub fn new(bank: Arc<Bank>, cfg: TrainConfig, device: Device) -> Result<Trainer> {
+        cfg.validate()?;
+        let split = Split::new(&bank, cfg.holdout)?;
+        let spec = TargetSpec {
+            frame: cfg.variant.frame(),
+            repr: cfg.actions,
+        };
+        let norm = Normalizer::fit(&bank, &split.train, &spec)?;
+        let (h, w) = bank.image_size();
+        let policy = PolicyConfig::new(h, w, bank.state_dim.unwrap_or(0), bank.horizon);
+        let params = Params::init(&policy, cfg.seed, &device)?;
+        let opt = AdamW::new(cfg.adamw, &params)?;
+        Self::assemble(bank, cfg, policy, params, opt, norm, split, device, 0)
+    }
+
+    /// Wires the parts together (also used when resuming from a checkpoint).
+    #[allow(clippy::too_many_arguments)]
+    pub fn assemble(
+        bank: Arc<Bank>,
+        cfg: TrainConfig,
+        policy: PolicyConfig,
+        params: Params,
+        opt: AdamW,
+        norm: Normalizer,
+        split: Split,
+        device: Device,
+        step: u64,
+    ) -> Result<Trainer> {
+        let spec = TargetSpec {
+            frame: cfg.variant.frame(),
+            repr: cfg.actions,
+        };
+        let sampler = Sampler::new(split.train.clone(), cfg.batch, bank.views(), cfg.seed)?;
+        let maker = Arc::new(BatchMaker {
+            bank,
+            sampler,
+            spec,
+            norm: norm.clone(),
+        });
+        let ddpm = Ddpm::new(cfg.beta_schedule, cfg.ddpm_steps);
+        Ok(Trainer {
+            cfg,
+            policy,
+            params,
+            opt,
+            norm,
+            split,
+            ddpm,
+            maker,
+            device,
+            step,
+        })
+    }
+
+    /// Warm-up length: one epoch of the training frames.
+    pub fn warmup_steps(&self) -> u64 {
+        self.maker.sampler.steps_per_epoch() as u64
+    }
+
+    /// A loader positioned at the next step's batch.
+    pub fn loader(&self, workers: usize, prefetch: usize) -> Loader {
+        Loader::new(Arc::clone(&self.maker), self.step, workers, prefetch)
+    }
+
+    /// Runs one optimizer step on `hb` (which must be batch `self.step` of the sampler).
+    pub fn train_step(&mut self, hb: &HostBatch) -> Result<StepLog> {
+        let started = std::time::Instant::now();
+        let lr = learning_rate(self.step, self.cfg.steps, self.warmup_steps(), self.cfg.lr);
+        let (total, mut log) = self.losses(hb, self.step)?;
+        let grads = total.backward()?;
+        self.opt.step(&self.params, &grads, lr)?;
+        self.step += 1;
+        log.step = self.step;
+        log.lr = lr;
+        log.step_ms = started.elapsed().as_secs_f64() * 1e3;
+        Ok(log)
+    }
+
+    /// The total loss of batch `hb` at step index `step` (its noise stream) and its terms.
+    pub fn losses(&self, hb: &HostBatch, step: u64) -> Result<(Tensor, StepLog)> {
+        let dev = &self.device;
+        let b = hb.items.len();
+        let (t, h, w) = (hb.horizon, hb.height, hb.width);
+        let chunk = (b, t, ACTION_DIM);
+        let img = |v: &[f32]| Tensor::from_slice(v, (b, 3, h, w), dev);
+        let state = match self.policy.state_dim {
+            0 => None,
+            s => Some(Tensor::from_slice(&hb.state, (b, s), dev)?),
+        };
+        let valid = Tensor::from_slice(&hb.valid, (b, t), dev)?;
+        let tgt_c = Tensor::from_slice(&hb.target_c, chunk, dev)?;
+        let tgt_s = Tensor::from_slice(&hb.target_s, chunk, dev)?;
+        // The generative time, shared by both views; then independent noise per view.
+        let mut r = rng_for(self.cfg.seed, rng::NOISE, step);
+        let times = self.sample_times(&mut r, b);
+        let noise_c = Tensor::from_vec(normals(&mut r, b * t * ACTION_DIM), chunk, dev)?;
+        let noise_s = Tensor::from_vec(normals(&mut r, b * t * ACTION_DIM), chunk, dev)?;
+        let branch =
+            |image: &[f32], tgt: &Tensor, noise: &Tensor| -> Result<(Tensor, Tensor, Tensor)> {
+                let (x, target) = self.noisy(tgt, noise, &times)?;
+                let pred = forward(
+                    &self.params,
+                    &self.policy,
+                    &img(image)?,
+                    state.as_ref(),
+                    &times.model_time(dev)?,
+                    &x,
+                )?;
+                let loss = masked_mse(&pred, &target, &valid)?;
+                let clean = self.recover(&x, &pred, &times)?;
+                Ok((loss, clean, x))
+            };
+        let (gen_c, clean_c, _) = branch(&hb.image_c, &tgt_c, &noise_c)?;
+        let mut total = gen_c.clone();
+        let mut log = StepLog {
+            step: step + 1,
+            lr: 0.0,
+            loss: 0.0,
+            gen_c: scalar(&gen_c)?,
+            gen_s: None,
+            eq: None,
+            eq_p: None,
+            eq_r: None,
+            eq_g: None,
+            step_ms: 0.0,
+        };
+        if self.cfg.uses_synth() {
+            let (gen_s, clean_s, _) = branch(&hb.image_s, &tgt_s, &noise_s)?;
+            total = (total + (&gen_s * self.cfg.lambda_syn)?)?;
+            log.gen_s = Some(scalar(&gen_s)?);
+            if self.cfg.lambda_eq != 0.0 {
+                let robot_c = self.psi(&clean_c, &hb.psi_c)?;
+                let robot_s = self.psi(&clean_s, &hb.psi_s)?;
+                let terms = objectives::equivariance_terms(
+                    &robot_c,
+                    &robot_s,
+                    &valid,
+                    &self.cfg.equivariance,
+                )?;
+                total = (total + (&terms.total * self.cfg.lambda_eq)?)?;
+                log.eq = Some(scalar(&terms.total)?);
+                log.eq_p = Some(scalar(&terms.p)?);
+                log.eq_r = Some(scalar(&terms.r)?);
+                log.eq_g = Some(scalar(&terms.g)?);
+            }
+        }
+        log.loss = scalar(&total)?;
+        Ok((total, log))
+    }
+
+    fn sample_times(&self, r: &mut impl Rng, b: usize) -> Times {
+        match self.cfg.generator {
+            Generator::Ddpm => {
+                let ts: Vec<usize> = (0..b)
+                    .map(|_| r.random_range(0..self.ddpm.steps()))
+                    .collect();
+                Times::Ddpm(ts, self.ddpm.steps())
+            }
+            Generator::Flow => Times::Flow(
+                (0..b)
+                    .map(|_| flow::tau_from_uniform(r.random::<f64>()))
+                    .collect(),
+            ),
+        }
+    }
+
+    /// `(x_τ, regression target)`: ε for DDPM, `U = A − Z` for flow.
+    fn noisy(&self, a: &Tensor, noise: &Tensor, times: &Times) -> Result<(Tensor, Tensor)> {
+        let dev = a.device();
+        Ok(match times {
+            Times::Ddpm(ts, _) => {
+                let (al, si) = self.ddpm_coefs(ts, dev)?;
+                (objectives::noise_ddpm(a, noise, &al, &si)?, noise.clone())
+            }
+            Times::Flow(taus) => {
+                let tau = Tensor::from_slice(taus, taus.len(), dev)?;
+                (objectives::noise_flow(a, noise, &tau)?, (a - noise)?)
+            }
+        })
+    }
+
+    /// The differentiable clean-action estimate Â of a branch.
+    fn recover(&self, x: &Tensor, pred: &Tensor, times: &Times) -> Result<Tensor> {
+        let dev = x.device();
+        Ok(match times {
+            Times::Ddpm(ts, _) => {
+                let (al, si) = self.ddpm_coefs(ts, dev)?;
+                objectives::recover_clean_ddpm(x, pred, &al, &si)?
+            }
+            Times::Flow(taus) => objectives::recover_clean_flow(
+                x,
+                pred,
+                &Tensor::from_slice(taus, taus.len(), dev)?,
+            )?,
+        })
+    }
+
+    fn ddpm_coefs(&self, ts: &[usize], dev: &Device) -> Result<(Tensor, Tensor)> {
+        let (al, si): (Vec<f64>, Vec<f64>) = ts.iter().map(|&t| self.ddpm.alpha_sigma(t)).unzip();
+        Ok((
+            Tensor::from_vec(al, ts.len(), dev)?,
+            Tensor::from_vec(si, ts.len(), dev)?,
+        ))
+    }
+
+    /// Ψ_v: un-normalize, renormalize the quaternion, map back to the robot frame with the
+    /// views' matrices (`[B, 16]` row-major).
+    pub fn psi(&self, chunk: &Tensor, mats: &[f64]) -> Result<Tensor> {
+        psi(chunk, &self.norm, mats, self.cfg.actions)
+    }
+}
+
+/// Ψ (see [`Trainer::psi`]) for any normalizer and representation.
+pub fn psi(
+    chunk: &Tensor,
+    norm: &Normalizer,
+    mats: &[f64],
+    repr: crate::actions::ActionRepr,
+) -> Result<Tensor> {
+    let dev = chunk.device();
+    let dt = chunk.dtype();
+    let std = Tensor::new(&norm.action_std, dev)?
+        .to_dtype(dt)?
+        .reshape((1, 1, ACTION_DIM))?;
+    let mean = Tensor::new(&norm.action_mean, dev)?
+        .to_dtype(dt)?
+        .reshape((1, 1, ACTION_DIM))?;
+    let un = chunk.broadcast_mul(&std)?.broadcast_add(&mean)?;
+    let q = unit_quat(&un.narrow(2, 3, 4)?)?;
+    let un = Tensor::cat(&[&un.narrow(2, 0, 3)?, &q, &un.narrow(2, 7, 1)?], 2)?;
+    let changes: Vec<FrameChange> = mats
+        .chunks_exact(16)
+        .map(|m| FrameChange::camera_to_robot(&std::array::from_fn(|j| m[j]), repr))
+        .collect();
+    Ok(apply_changes(&un, &changes)?)
+}
+
+/// The sampled generative times of a batch.
+pub enum Times {
+    /// Timesteps and the schedule's T.
+    Ddpm(Vec<usize>, usize),
+    Flow(Vec<f64>),
+}
+
+impl Times {
+    /// The model's time input in [0, 1]: t/T for DDPM, τ for flow.
+    pub fn model_time(&self, dev: &Device) -> Result<Tensor> {
+        let v: Vec<f32> = match self {
+            Times::Ddpm(ts, n) => ts.iter().map(|&t| t as f32 / *n as f32).collect(),
+            Times::Flow(taus) => taus.iter().map(|&t| t as f32).collect(),
+        };
+        let n = v.len();
+        Ok(Tensor::from_vec(v, n, dev)?)
+    }
+}
