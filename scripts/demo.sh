@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# The main job on the committed fixtures, from a fresh clone: builds viewbank (release), makes a
-# view bank from fixtures/tabletop (RGB-D), verifies and summarizes it, then makes a second bank
-# from RGB only through a MoGe-2-contract ONNX model baked from the scene's geometry.
+# The main job on the committed fixtures, from a fresh clone: builds viewbank and viewbank-train
+# (release), makes a view bank from fixtures/tabletop (RGB-D), verifies and summarizes it, makes a
+# second bank from RGB only through a MoGe-2-contract ONNX model baked from the scene's geometry,
+# then trains the reference OC-VLA++ policy on the first bank for a few steps and evaluates it.
 #
 #   bash scripts/demo.sh [DATASET] [OUT]      (defaults: fixtures/tabletop, bank/)
 set -euo pipefail
@@ -9,8 +10,9 @@ cd "$(dirname "$0")/.."
 DATASET=${1:-fixtures/tabletop}
 OUT=${2:-bank}
 bash scripts/setup-venv.sh
-cargo build --release --locked -p viewbank
+cargo build --release --locked -p viewbank -p viewbank-train
 VB=target/release/viewbank
+VT=target/release/viewbank-train
 
 echo "== generate: $DATASET -> $OUT"
 "$VB" generate "$DATASET" --out "$OUT" --overwrite
@@ -28,3 +30,8 @@ if [ "$DATASET" = fixtures/tabletop ]; then
   "$VB" generate "$tmp" --out "$OUT-moge" --model fixtures/models/baked_tabletop_ep0_000.onnx --overwrite
   "$VB" verify "$OUT-moge"
 fi
+
+echo "== train the reference OC-VLA++ policy on $OUT (a short run) and evaluate it"
+rm -rf "runs/demo"
+"$VT" train --bank "$OUT" --variant oc-vla++ --generator ddpm --steps ${DEMO_STEPS:-100} --batch 8 --lr 1e-3 --out runs/demo
+"$VT" eval --bank "$OUT" --checkpoint runs/demo

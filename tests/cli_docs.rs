@@ -5,7 +5,9 @@
 use std::path::PathBuf;
 use std::process::Command;
 
-const COMMANDS: &[&str] = &["generate", "verify", "inspect", "index", "geometry", "doctor"];
+const COMMANDS: &[&str] = &[
+    "generate", "verify", "inspect", "index", "geometry", "doctor",
+];
 const BEGIN: &str = "<!-- BEGIN GENERATED HELP -->";
 const END: &str = "<!-- END GENERATED HELP -->";
 
@@ -25,7 +27,10 @@ fn cli_md_holds_the_current_help_text() {
     let doc = std::fs::read_to_string(&path).unwrap();
     let mut generated = String::from("\n");
     for cmd in COMMANDS {
-        generated.push_str(&format!("### `viewbank {cmd}`\n\n```text\n{}```\n\n", help(cmd)));
+        generated.push_str(&format!(
+            "### `viewbank {cmd}`\n\n```text\n{}```\n\n",
+            help(cmd)
+        ));
     }
     let (head, rest) = doc.split_once(BEGIN).expect("BEGIN marker");
     let (_, tail) = rest.split_once(END).expect("END marker");
@@ -33,6 +38,9 @@ fn cli_md_holds_the_current_help_text() {
     if std::env::var_os("VIEWBANK_BLESS").is_some() {
         std::fs::write(&path, &expected).unwrap();
     } else {
-        assert!(doc == expected, "docs/CLI.md is out of date with --help; run VIEWBANK_BLESS=1 cargo test --test cli_docs");
+        assert!(
+            doc == expected,
+            "docs/CLI.md is out of date with --help; run VIEWBANK_BLESS=1 cargo test --test cli_docs"
+        );
     }
 }

@@ -37,7 +37,7 @@ pub struct GenerateArgs {
     #[arg(long, default_value_t = 10)]
     pub views: u32,
     /// Minimum coverage (valid pixels / all pixels, in [0, 1]) for a view to be kept.
-    #[arg(long, default_value_t = 0.6)]
+    #[arg(long, default_value_t = 0.6, allow_negative_numbers = true)]
     pub min_coverage: f64,
     /// Candidate draws per frame before it fails with reason "coverage".
     #[arg(long, default_value_t = 100)]
@@ -65,7 +65,7 @@ pub struct GenerateArgs {
     pub resize: Option<(u32, u32)>,
     /// Make only the shards s with s mod N = I ("I/N"), or read SLURM_ARRAY_TASK_ID and
     /// SLURM_ARRAY_TASK_COUNT ("slurm").
-    #[arg(long, value_name = "I/N|slurm")]
+    #[arg(long, value_name = "I/N|slurm", allow_hyphen_values = true)]
     pub partition: Option<String>,
     /// Worker threads (0 = all cores). Output does not depend on it.
     #[arg(long, default_value_t = 0)]
