@@ -46,6 +46,9 @@ impl Partition {
 
     /// Parses `I/N` (0 ≤ I < N).
     pub fn parse(s: &str) -> Result<Partition, String> {
+        if let Some(n) = s.strip_prefix("slurm/") {
+            return Partition::from_slurm_with_count(n, |k| std::env::var(k).ok());
+        }
         let (i, n) = s
             .split_once('/')
             .ok_or_else(|| format!("--partition must be I/N (e.g. 0/4) or `slurm`, got `{s}`"))?;
@@ -88,6 +91,32 @@ impl Partition {
         if count == 0 || index >= count {
             return Err(format!(
                 "--partition slurm: task {index} of {count} is out of range (array must be contiguous)"
+            ));
+        }
+        Ok(Partition { index, count })
+    }
+
+    /// `slurm/N`: index = `SLURM_ARRAY_TASK_ID` as is, count = N. Unlike `slurm`, this stays
+    /// right when one task of an array is resubmitted on its own (`sbatch --array=1`), where
+    /// Slurm's own task count and minimum describe the resubmission, not the original array.
+    pub fn from_slurm_with_count(
+        n: &str,
+        get: impl Fn(&str) -> Option<String>,
+    ) -> Result<Partition, String> {
+        let count: usize = n
+            .trim()
+            .parse()
+            .map_err(|_| format!("--partition slurm/N: bad count `{n}`"))?;
+        let id = get("SLURM_ARRAY_TASK_ID").ok_or(
+            "--partition slurm/N: SLURM_ARRAY_TASK_ID is not set (not inside a Slurm job array?)",
+        )?;
+        let index: usize = id
+            .trim()
+            .parse()
+            .map_err(|_| format!("SLURM_ARRAY_TASK_ID=`{id}` is not a number"))?;
+        if count == 0 || index >= count {
+            return Err(format!(
+                "--partition slurm/{count}: task {index} is out of range"
             ));
         }
         Ok(Partition { index, count })
@@ -1015,5 +1044,20 @@ mod tests {
             Ok(Partition { index: 1, count: 3 })
         );
         assert!(Partition::from_slurm(env(&[])).is_err());
+        // A resubmitted single task (--array=1) keeps its place with slurm/N.
+        assert_eq!(
+            Partition::from_slurm_with_count(
+                "3",
+                env(&[
+                    ("SLURM_ARRAY_TASK_ID", "1"),
+                    ("SLURM_ARRAY_TASK_MIN", "1"),
+                    ("SLURM_ARRAY_TASK_COUNT", "1")
+                ])
+            ),
+            Ok(Partition { index: 1, count: 3 })
+        );
+        assert!(
+            Partition::from_slurm_with_count("3", env(&[("SLURM_ARRAY_TASK_ID", "3")])).is_err()
+        );
     }
 }

@@ -13,9 +13,31 @@ use crate::error::{Error, Result};
 use std::io::Write;
 use std::path::Path;
 
-/// Temporary name for `final_name` used by this process.
+/// A fresh temporary name for `final_name`: `.NAME.tmp-PID-NONCE`, unique across processes and
+/// hosts sharing a directory (PIDs alone collide across cluster nodes).
 pub fn temp_name(final_name: &str) -> String {
-    format!(".{final_name}.tmp-{}", std::process::id())
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    let nonce = nanos
+        ^ (COUNTER.fetch_add(1, Ordering::Relaxed) << 48)
+        ^ (u64::from(std::process::id()) << 20);
+    format!(".{final_name}.tmp-{}-{nonce:016x}", std::process::id())
+}
+
+/// Removes leftover temporary files of `index.json` (from killed runs) in `bank`.
+pub fn remove_stale_index_temps(bank: &Path) -> Result<()> {
+    let rd = std::fs::read_dir(bank).map_err(|e| Error::io("listing bank", bank, e))?;
+    for entry in rd.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with(&format!(".{}.tmp-", crate::schema::INDEX_FILE)) {
+            std::fs::remove_file(entry.path())
+                .map_err(|e| Error::io("removing", entry.path(), e))?;
+        }
+    }
+    Ok(())
 }
 
 /// Writes `bytes` to `dir/name` atomically (temporary file, sync, rename).

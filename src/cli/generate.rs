@@ -63,9 +63,10 @@ pub struct GenerateArgs {
     /// Render views (and store the source image) at WxH pixels, e.g. 128x128; K is scaled.
     #[arg(long, value_name = "WxH", value_parser = parse_resize)]
     pub resize: Option<(u32, u32)>,
-    /// Make only the shards s with s mod N = I ("I/N"), or read SLURM_ARRAY_TASK_ID and
-    /// SLURM_ARRAY_TASK_COUNT ("slurm").
-    #[arg(long, value_name = "I/N|slurm", allow_hyphen_values = true)]
+    /// Make only the shards s with s mod N = I ("I/N"); "slurm" reads I from
+    /// SLURM_ARRAY_TASK_ID (minus SLURM_ARRAY_TASK_MIN) and N from SLURM_ARRAY_TASK_COUNT;
+    /// "slurm/N" takes I = SLURM_ARRAY_TASK_ID as is (safe when one task is resubmitted alone).
+    #[arg(long, value_name = "I/N|slurm|slurm/N", allow_hyphen_values = true)]
     pub partition: Option<String>,
     /// Worker threads (0 = all cores). Output does not depend on it.
     #[arg(long, default_value_t = 0)]

@@ -26,6 +26,8 @@ impl IndexArgs {
     pub fn run(self) -> anyhow::Result<u8> {
         let idx = viewbank::bank::index::build_index(&self.bank, self.allow_partial)
             .with_context(|| format!("indexing {}", self.bank.display()))?;
+        // After all partitions are done: temp files of killed index writes are stale.
+        viewbank::bank::remove_stale_index_temps(&self.bank)?;
         idx.write(&self.bank)?;
         if !self.quiet {
             eprintln!(
