@@ -135,13 +135,17 @@ pub fn splat_view(
     }
 
     let mut valid = 0u64;
-    for (pix, &key) in keys.iter().enumerate() {
+    for ((&key, rgb), m) in keys
+        .iter()
+        .zip(rgb_out.chunks_exact_mut(3))
+        .zip(mask_out.iter_mut())
+    {
         if key == EMPTY {
-            rgb_out[3 * pix..3 * pix + 3].fill(0);
-            mask_out[pix] = 0;
+            rgb.fill(0);
+            *m = 0;
         } else {
-            rgb_out[3 * pix..3 * pix + 3].copy_from_slice(&cloud.rgb[(key & 0xffff_ffff) as usize]);
-            mask_out[pix] = 1;
+            rgb.copy_from_slice(&cloud.rgb[(key & 0xffff_ffff) as usize]);
+            *m = 1;
             valid += 1;
         }
     }
