@@ -29,6 +29,7 @@ fn maker(dir: &std::path::Path) -> Arc<BatchMaker> {
     let spec = TargetSpec {
         frame: TargetFrame::Camera,
         repr: ActionRepr::Absolute,
+        state_frame: TargetFrame::Camera,
     };
     let norm = Normalizer::fit(&bank, &split.train, &spec).unwrap_or_else(|e| panic!("{e}"));
     let sampler =

@@ -2,8 +2,9 @@
 //! weight of the OC-VLA++ loss `L = L_gen^c + λ_syn·L_gen^{c′} + λ_eq·L_eq`.
 
 use crate::actions::ActionRepr;
-use crate::data::TargetFrame;
+use crate::data::{TargetFrame, TargetSpec};
 use crate::error::{Result, TrainError};
+use crate::model::Pool;
 use crate::objectives::EquivarianceConfig;
 use crate::optim::AdamWConfig;
 use crate::schedule::BetaSchedule;
@@ -110,6 +111,19 @@ pub struct TrainConfig {
     pub lambda_eq: f64,
     pub equivariance: EquivarianceConfig,
     pub adamw: AdamWConfig,
+    /// The frame of the state's end-effector pose (position + quaternion; the gripper is
+    /// unchanged): the observing camera's (`cam_from_robot` for the original view,
+    /// `cam_k_from_robot` for a synthesized one) or the robot's. Default: the variant's target
+    /// frame. Checkpoints written before this setting existed used the robot frame.
+    #[serde(default = "robot_frame")]
+    pub state_frame: TargetFrame,
+    /// How the image encoder pools its last feature map.
+    #[serde(default)]
+    pub pool: Pool,
+}
+
+fn robot_frame() -> TargetFrame {
+    TargetFrame::Robot
 }
 
 impl TrainConfig {
@@ -131,6 +145,17 @@ impl TrainConfig {
             lambda_eq,
             equivariance: EquivarianceConfig::default(),
             adamw: AdamWConfig::default(),
+            state_frame: variant.frame(),
+            pool: Pool::Avg,
+        }
+    }
+
+    /// How targets and the state are made from a bank frame.
+    pub fn target_spec(&self) -> TargetSpec {
+        TargetSpec {
+            frame: self.variant.frame(),
+            repr: self.actions,
+            state_frame: self.state_frame,
         }
     }
 

@@ -26,6 +26,9 @@ pub const IDENTITY: [f64; 16] = [
 pub struct TargetSpec {
     pub frame: TargetFrame,
     pub repr: ActionRepr,
+    /// The frame the end-effector part of the state (position + quaternion) is given in; the
+    /// gripper value is unchanged.
+    pub state_frame: TargetFrame,
 }
 
 impl TargetSpec {
@@ -44,6 +47,35 @@ impl TargetSpec {
         match self.repr {
             ActionRepr::Absolute => Ok(abs),
             ActionRepr::Delta => Ok(absolute_to_delta(&abs, &pose_state(bank, i)?)),
+        }
+    }
+
+    /// The state `s` as the policy sees it from the camera `cam_from_robot` (un-normalized):
+    /// unchanged for [`TargetFrame::Robot`]; for [`TargetFrame::Camera`] an 8-value pose state
+    /// `[x, y, z, qx, qy, qz, qw, g]` has its position and quaternion mapped into the camera
+    /// frame (as an absolute target is, quaternion sign-canonicalized to w ≥ 0) and keeps `g`.
+    /// States of another size are rejected by [`TargetSpec::check_state`] before training.
+    pub fn view_state(&self, s: &[f32], cam_from_robot: &[f64; 16]) -> Vec<f32> {
+        match self.state_frame {
+            TargetFrame::Camera if s.len() == ACTION_DIM => {
+                let pose: [f64; ACTION_DIM] = std::array::from_fn(|j| f64::from(s[j]));
+                FrameChange::robot_to_camera(cam_from_robot, ActionRepr::Absolute)
+                    .apply(&pose)
+                    .iter()
+                    .map(|&x| x as f32)
+                    .collect()
+            }
+            _ => s.to_vec(),
+        }
+    }
+
+    /// A camera-frame state needs an 8-value pose state (or none at all).
+    pub fn check_state(&self, state_dim: Option<usize>) -> Result<()> {
+        match (self.state_frame, state_dim) {
+            (TargetFrame::Camera, Some(d)) if d != ACTION_DIM => Err(TrainError::Config(format!(
+                "a camera-frame state needs an 8-value pose `state` per frame; the bank has {d} values (use --state-frame robot)"
+            ))),
+            _ => Ok(()),
         }
     }
 
@@ -84,7 +116,8 @@ pub fn valid_mask(bank: &Bank, _i: usize) -> Vec<f32> {
 pub const STD_FLOOR: f64 = 1e-3;
 
 /// Per-dimension normalization `(x − mean) / std` of the targets and the state, fit on the
-/// training frames (targets of the original and all synthesized views). Saved with checkpoints.
+/// training frames (targets of the original and all synthesized views; likewise the state when
+/// it is given in the camera frame). Saved with checkpoints.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Normalizer {
     pub action_mean: [f64; ACTION_DIM],
@@ -111,7 +144,14 @@ impl Normalizer {
                 }
             }
             if let Some(s) = bank.state(i) {
-                st.add(s.iter().map(|&x| f64::from(x)));
+                match spec.state_frame {
+                    TargetFrame::Robot => st.add(s.iter().map(|&x| f64::from(x))),
+                    TargetFrame::Camera => {
+                        for m in &views {
+                            st.add(spec.view_state(&s, m).iter().map(|&x| f64::from(x)));
+                        }
+                    }
+                }
             }
         }
         let (am, asd) = acc.finish();
@@ -222,5 +262,43 @@ impl Split {
             heldout,
             heldout_groups,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(state_frame: TargetFrame) -> TargetSpec {
+        TargetSpec {
+            frame: TargetFrame::Camera,
+            repr: ActionRepr::Absolute,
+            state_frame,
+        }
+    }
+
+    #[test]
+    fn camera_frame_state_maps_the_pose_and_keeps_the_gripper() {
+        // cam_from_robot: 90° about z, then t = (1, 2, 3).
+        let m = [
+            0.0, -1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 2.0, 0.0, 0.0, 1.0, 3.0, 0.0, 0.0, 0.0, 1.0,
+        ];
+        let s = [0.5f32, 0.25, 0.1, 0.0, 0.0, 0.0, 1.0, 0.7];
+        let c = spec(TargetFrame::Camera).view_state(&s, &m);
+        let want = [0.75, 2.5, 3.1, 0.0, 0.0, std::f32::consts::FRAC_1_SQRT_2];
+        for (a, b) in c.iter().zip(want) {
+            assert!((a - b).abs() < 1e-6, "{c:?}");
+        }
+        assert!((c[6] - std::f32::consts::FRAC_1_SQRT_2).abs() < 1e-6);
+        assert_eq!(c[7], 0.7);
+        assert_eq!(spec(TargetFrame::Robot).view_state(&s, &m), s.to_vec());
+    }
+
+    #[test]
+    fn camera_frame_state_needs_a_pose_state() {
+        assert!(spec(TargetFrame::Camera).check_state(Some(3)).is_err());
+        assert!(spec(TargetFrame::Camera).check_state(Some(8)).is_ok());
+        assert!(spec(TargetFrame::Camera).check_state(None).is_ok());
+        assert!(spec(TargetFrame::Robot).check_state(Some(3)).is_ok());
     }
 }

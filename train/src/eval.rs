@@ -3,12 +3,17 @@
 //! and compare with the bank's robot-frame targets at every valid position: translation error
 //! ‖p̂ − p‖ in cm, rotation error 2·acos(|⟨q̂, q⟩|) in degrees, gripper error |ĝ − g|. Delta
 //! chunks are integrated from the state first, so errors are always of absolute poses.
+//!
+//! The final chunk position (the last valid one) is also scored on its own: its translation and
+//! rotation errors, and *success* = its position within the success radius of the expert's final
+//! target (the grasp point, in the fixtures' and the evidence benchmark's expert) and its gripper
+//! command on the same side of 0.5 as the expert's.
 
 use crate::actions::{ACTION_DIM, ActionRepr, delta_to_absolute};
 use crate::bank::Bank;
 use crate::checkpoint::{self, BankInfo};
 use crate::config::Generator;
-use crate::data::{TargetSpec, pose_state, valid_mask};
+use crate::data::{pose_state, valid_mask};
 use crate::error::{Result, TrainError};
 use crate::loader::push_chw;
 use crate::model::{Params, PolicyConfig, forward};
@@ -41,7 +46,7 @@ impl std::str::FromStr for EvalSplit {
     }
 }
 
-/// Mean errors over valid positions.
+/// Mean errors over valid positions, and the final position's errors and success rate.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct ErrorStats {
     pub translation_cm: f64,
@@ -49,6 +54,15 @@ pub struct ErrorStats {
     pub gripper: f64,
     /// Chunk positions averaged over.
     pub positions: usize,
+    /// Mean translation error of the final chunk target, cm.
+    pub final_translation_cm: f64,
+    /// Mean rotation error of the final chunk target, degrees.
+    pub final_rotation_deg: f64,
+    /// Fraction of chunks whose final target is within the success radius of the expert's and
+    /// whose gripper command is on the expert's side of 0.5, in [0, 1].
+    pub success_rate: f64,
+    /// Chunks scored (one per view and frame).
+    pub chunks: usize,
 }
 
 /// The evaluation of one checkpoint.
@@ -60,6 +74,8 @@ pub struct EvalReport {
     pub generator: Generator,
     pub split: EvalSplit,
     pub frames: usize,
+    /// The success radius, cm.
+    pub success_radius_cm: f64,
     pub original: ErrorStats,
     pub synthesized: ErrorStats,
 }
@@ -69,12 +85,19 @@ impl EvalReport {
     pub fn table(&self) -> String {
         let row = |name: &str, s: &ErrorStats| {
             format!(
-                "{name:<12} {:>14.3} {:>14.3} {:>9.4} {:>10}\n",
-                s.translation_cm, s.rotation_deg, s.gripper, s.positions
+                "{name:<12} {:>14.3} {:>14.3} {:>9.4} {:>10} {:>8.3} {:>8.3} {:>8.3} {:>7}\n",
+                s.translation_cm,
+                s.rotation_deg,
+                s.gripper,
+                s.positions,
+                s.final_translation_cm,
+                s.final_rotation_deg,
+                s.success_rate,
+                s.chunks
             )
         };
         format!(
-            "checkpoint {} (step {}, {}, {:?}), {} {:?} frames\n{:<12} {:>14} {:>14} {:>9} {:>10}\n{}{}",
+            "checkpoint {} (step {}, {}, {:?}), {} {:?} frames, success radius {} cm\n{:<12} {:>14} {:>14} {:>9} {:>10} {:>8} {:>8} {:>8} {:>7}\n{}{}",
             self.checkpoint,
             self.step,
             serde_json::to_string(&self.variant)
@@ -83,25 +106,41 @@ impl EvalReport {
             self.generator,
             self.frames,
             self.split,
+            self.success_radius_cm,
             "views",
             "translation_cm",
             "rotation_deg",
             "gripper",
             "positions",
+            "final_cm",
+            "final_deg",
+            "success",
+            "chunks",
             row("original", &self.original),
             row("synthesized", &self.synthesized),
         )
     }
 }
 
-/// Evaluates checkpoint (or run directory) `ckpt` on `bank`; `seed` keys the sampling noise.
+/// The success radius of [`evaluate`]'s default, cm.
+pub const SUCCESS_RADIUS_CM: f64 = 2.0;
+
+/// Evaluates checkpoint (or run directory) `ckpt` on `bank`; `seed` keys the sampling noise;
+/// a final target within `success_radius_cm` of the expert's (and the right gripper side) is a
+/// success.
 pub fn evaluate(
     bank: &Bank,
     ckpt: &Path,
     device: &Device,
     split: EvalSplit,
     seed: u64,
+    success_radius_cm: f64,
 ) -> Result<EvalReport> {
+    if !(success_radius_cm > 0.0 && success_radius_cm.is_finite()) {
+        return Err(TrainError::Config(format!(
+            "--success-radius-cm must be a positive number, got {success_radius_cm}"
+        )));
+    }
     let dir = checkpoint::resolve(ckpt)?;
     let (meta, params) = checkpoint::load_policy(&dir, device)?;
     let (h, w) = bank.image_size();
@@ -143,10 +182,8 @@ pub fn evaluate(
             "no frames to evaluate (trained with --holdout 0?); pass --split all or train".into(),
         ));
     }
-    let spec = TargetSpec {
-        frame: meta.train.variant.frame(),
-        repr: meta.train.actions,
-    };
+    let spec = meta.train.target_spec();
+    spec.check_state(bank.state_dim)?;
     let ddpm = Ddpm::new(meta.train.beta_schedule, meta.train.ddpm_steps);
     let sampler = ChunkSampler {
         params: &params,
@@ -168,12 +205,12 @@ pub fn evaluate(
         let images = Tensor::from_vec(images, (n, 3, h, w), device)?;
         let state = match bank.state(i) {
             Some(s) if meta.policy.state_dim > 0 => {
-                let s = meta.normalizer.normalize_state(&s);
-                Some(Tensor::from_vec(
-                    s.repeat(n),
-                    (n, meta.policy.state_dim),
-                    device,
-                )?)
+                // Each view sees the state in its own frame (camera-frame states differ per view).
+                let rows: Vec<f32> = mats
+                    .iter()
+                    .flat_map(|m| meta.normalizer.normalize_state(&spec.view_state(&s, m)))
+                    .collect();
+                Some(Tensor::from_vec(rows, (n, meta.policy.state_dim), device)?)
             }
             _ => None,
         };
@@ -200,6 +237,9 @@ pub fn evaluate(
                     acc.add(p, t);
                 }
             }
+            if let Some(last) = valid.iter().rposition(|&ok| ok > 0.0) {
+                acc.add_final(&pred[last], &truth[last], success_radius_cm);
+            }
         }
     }
     Ok(EvalReport {
@@ -209,6 +249,7 @@ pub fn evaluate(
         generator: meta.train.generator,
         split,
         frames: frames.len(),
+        success_radius_cm,
         original: orig.finish(),
         synthesized: synth.finish(),
     })
@@ -267,30 +308,81 @@ impl ChunkSampler<'_> {
     }
 }
 
+/// Translation error in cm and rotation error in degrees of one position.
+fn pose_errors(p: &[f64; ACTION_DIM], t: &[f64; ACTION_DIM]) -> (f64, f64) {
+    let cm = (0..3).map(|j| (p[j] - t[j]).powi(2)).sum::<f64>().sqrt() * 100.0;
+    let nq = |a: &[f64; ACTION_DIM]| (3..7).map(|j| a[j] * a[j]).sum::<f64>().sqrt().max(1e-12);
+    let dot = (3..7).map(|j| p[j] * t[j]).sum::<f64>().abs() / (nq(p) * nq(t));
+    (cm, 2.0 * dot.min(1.0).acos().to_degrees())
+}
+
+/// Whether a final target is a success: within `radius_cm` of the expert's, and the gripper
+/// command on the expert's side of 0.5 (closed below, open at or above).
+pub fn is_success(p: &[f64; ACTION_DIM], t: &[f64; ACTION_DIM], radius_cm: f64) -> bool {
+    let (cm, _) = pose_errors(p, t);
+    cm <= radius_cm && (p[7] < 0.5) == (t[7] < 0.5)
+}
+
 #[derive(Default)]
 struct Acc {
     t: f64,
     r: f64,
     g: f64,
     n: usize,
+    final_t: f64,
+    final_r: f64,
+    successes: usize,
+    chunks: usize,
 }
 
 impl Acc {
     fn add(&mut self, p: &[f64; ACTION_DIM], t: &[f64; ACTION_DIM]) {
-        self.t += (0..3).map(|j| (p[j] - t[j]).powi(2)).sum::<f64>().sqrt() * 100.0;
-        let nq = |a: &[f64; ACTION_DIM]| (3..7).map(|j| a[j] * a[j]).sum::<f64>().sqrt().max(1e-12);
-        let dot = (3..7).map(|j| p[j] * t[j]).sum::<f64>().abs() / (nq(p) * nq(t));
-        self.r += 2.0 * dot.min(1.0).acos().to_degrees();
+        let (cm, deg) = pose_errors(p, t);
+        self.t += cm;
+        self.r += deg;
         self.g += (p[7] - t[7]).abs();
         self.n += 1;
     }
+    fn add_final(&mut self, p: &[f64; ACTION_DIM], t: &[f64; ACTION_DIM], radius_cm: f64) {
+        let (cm, deg) = pose_errors(p, t);
+        self.final_t += cm;
+        self.final_r += deg;
+        self.successes += usize::from(is_success(p, t, radius_cm));
+        self.chunks += 1;
+    }
     fn finish(&self) -> ErrorStats {
         let n = self.n.max(1) as f64;
+        let c = self.chunks.max(1) as f64;
         ErrorStats {
             translation_cm: self.t / n,
             rotation_deg: self.r / n,
             gripper: self.g / n,
             positions: self.n,
+            final_translation_cm: self.final_t / c,
+            final_rotation_deg: self.final_r / c,
+            success_rate: self.successes as f64 / c,
+            chunks: self.chunks,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn success_needs_radius_and_gripper_side() {
+        let t = [0.5, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0, 0.0];
+        let mut p = t;
+        p[0] += 0.019; // 1.9 cm
+        assert!(is_success(&p, &t, 2.0));
+        p[7] = 0.49;
+        assert!(is_success(&p, &t, 2.0));
+        p[7] = 0.5; // open: wrong side
+        assert!(!is_success(&p, &t, 2.0));
+        p[7] = 0.0;
+        p[0] = t[0] + 0.021;
+        assert!(!is_success(&p, &t, 2.0));
+        assert!(is_success(&p, &t, 2.5));
     }
 }

@@ -24,8 +24,11 @@ pub struct HostBatch {
     pub image_c: Vec<f32>,
     /// Synthesized views c′: `[B, 3, H, W]`.
     pub image_s: Vec<f32>,
-    /// Normalized state `[B, S]` (empty when the bank has none).
+    /// Normalized state `[B, S]` as seen from the original views (empty when the bank has none).
     pub state: Vec<f32>,
+    /// Normalized state `[B, S]` as seen from the synthesized views (equal to `state` unless the
+    /// state is in the camera frame).
+    pub state_s: Vec<f32>,
     /// Normalized targets `[B, T, 8]` of each view.
     pub target_c: Vec<f32>,
     pub target_s: Vec<f32>,
@@ -60,6 +63,7 @@ impl BatchMaker {
             image_c: Vec::with_capacity(n * 3 * h * w),
             image_s: Vec::with_capacity(n * 3 * h * w),
             state: Vec::new(),
+            state_s: Vec::new(),
             target_c: Vec::with_capacity(n * t * ACTION_DIM),
             target_s: Vec::with_capacity(n * t * ACTION_DIM),
             psi_c: Vec::with_capacity(n * 16),
@@ -70,26 +74,29 @@ impl BatchMaker {
             let bank = &self.bank;
             push_chw(bank.source_image(it.frame), h, w, &mut hb.image_c);
             push_chw(bank.view(it.frame, it.view), h, w, &mut hb.image_s);
-            if let Some(s) = bank.state(it.frame) {
-                hb.state.extend(self.norm.normalize_state(&s));
-            }
+            let state = bank.state(it.frame);
             let chunk = self.spec.robot_chunk(bank, it.frame)?;
-            for (m, target, psi) in [
+            for (m, target, psi, st) in [
                 (
                     bank.cam_from_robot(it.frame),
                     &mut hb.target_c,
                     &mut hb.psi_c,
+                    &mut hb.state,
                 ),
                 (
                     bank.cam_k_from_robot(it.frame, it.view),
                     &mut hb.target_s,
                     &mut hb.psi_s,
+                    &mut hb.state_s,
                 ),
             ] {
                 for a in self.spec.targets(&chunk, &m) {
                     target.extend(self.norm.normalize(&a));
                 }
                 psi.extend(self.spec.view_matrix(&m));
+                if let Some(s) = &state {
+                    st.extend(self.norm.normalize_state(&self.spec.view_state(s, &m)));
+                }
             }
             hb.valid.extend(valid_mask(bank, it.frame));
         }
@@ -202,6 +209,7 @@ mod tests {
         let spec = TargetSpec {
             frame,
             repr: ActionRepr::Absolute,
+            state_frame: TargetFrame::Robot,
         };
         let norm = Normalizer::fit(&bank, &split.train, &spec)?;
         let sampler = Sampler::new(split.train, 4, bank.views(), seed)?;

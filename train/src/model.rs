@@ -32,6 +32,43 @@ pub struct PolicyConfig {
     pub time_dim: usize,
     /// Width of the MLP's two hidden layers.
     pub hidden: usize,
+    /// How the last feature map becomes the image feature (checkpoints without it: average).
+    #[serde(default)]
+    pub pool: Pool,
+}
+
+/// Pooling of the encoder's last feature map `[B, C, h, w]`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Pool {
+    /// Global average pool → `[B, C]` (translation-invariant: where things are is mostly lost).
+    #[default]
+    Avg,
+    /// Spatial softmax (Levine et al. 2016): per channel, a softmax over the h·w positions and
+    /// the expected position `(x, y)` in [−1, 1] (x right, y down, pixel centres) → `[B, 2C]`,
+    /// ordered `x_0, y_0, x_1, y_1, …`. Keeps where a feature fires.
+    SpatialSoftmax,
+}
+
+impl std::str::FromStr for Pool {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "avg" => Ok(Pool::Avg),
+            "spatial-softmax" => Ok(Pool::SpatialSoftmax),
+            _ => Err(format!("unknown pool `{s}` (avg, spatial-softmax)")),
+        }
+    }
+}
+
+impl Pool {
+    /// Image features per channel.
+    pub fn features_per_channel(self) -> usize {
+        match self {
+            Pool::Avg => 1,
+            Pool::SpatialSoftmax => 2,
+        }
+    }
 }
 
 impl PolicyConfig {
@@ -45,6 +82,7 @@ impl PolicyConfig {
             channels: [16, 32, 64],
             time_dim: 64,
             hidden: 256,
+            pool: Pool::Avg,
         }
     }
 
@@ -52,7 +90,7 @@ impl PolicyConfig {
     pub fn param_shapes(&self) -> Vec<(String, Vec<usize>)> {
         let [c1, c2, c3] = self.channels;
         let chunk = self.horizon * ACTION_DIM;
-        let mlp_in = c3 + self.time_dim + self.state_dim + chunk;
+        let mlp_in = c3 * self.pool.features_per_channel() + self.time_dim + self.state_dim + chunk;
         let mut v = Vec::new();
         let mut add = |name: &str, w: Vec<usize>| {
             let out = w[0];
@@ -189,7 +227,10 @@ pub fn forward(
     let x = conv(&x, "encoder.conv1", 2, 2)?;
     let x = conv(&x, "encoder.conv2", 2, 1)?;
     let x = conv(&x, "encoder.conv3", 2, 1)?;
-    let img = x.mean(D::Minus1)?.mean(D::Minus1)?; // global average pool → [B, C]
+    let img = match cfg.pool {
+        Pool::Avg => x.mean(D::Minus1)?.mean(D::Minus1)?, // global average pool → [B, C]
+        Pool::SpatialSoftmax => spatial_softmax(&x)?,
+    };
     let temb = linear(&timestep_embedding(time, cfg.time_dim)?, "time.fc")?.silu()?;
     let mut parts = vec![img, temb];
     if let Some(s) = state {
@@ -200,6 +241,25 @@ pub fn forward(
     let h = linear(&h, "head.fc1")?.silu()?;
     let h = linear(&h, "head.fc2")?.silu()?;
     Ok(linear(&h, "head.fc3")?.reshape((b, cfg.horizon, ACTION_DIM))?)
+}
+
+/// Spatial softmax of `x` `[B, C, h, w]` → `[B, 2C]` (see [`Pool::SpatialSoftmax`]).
+pub fn spatial_softmax(x: &Tensor) -> Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    let coord = |i: usize, n: usize| {
+        if n > 1 {
+            (2.0 * i as f64 / (n - 1) as f64 - 1.0) as f32
+        } else {
+            0.0
+        }
+    };
+    let grid: Vec<f32> = (0..h * w)
+        .flat_map(|p| [coord(p % w, w), coord(p / w, h)])
+        .collect();
+    let grid = Tensor::from_vec(grid, (h * w, 2), x.device())?;
+    // `softmax` is built from differentiable ops (`softmax_last_dim` has no backward).
+    let attn = candle_nn::ops::softmax(&x.reshape((b, c, h * w))?, D::Minus1)?;
+    Ok(attn.broadcast_matmul(&grid)?.reshape((b, 2 * c))?)
 }
 
 /// Sinusoidal embedding of `1000 · time`: `[sin(s·f_k), cos(s·f_k)]`, f_k = 10000^(−k/(dim/2)).
@@ -215,4 +275,39 @@ pub fn timestep_embedding(time: &Tensor, dim: usize) -> Result<Tensor> {
         .unsqueeze(1)?
         .broadcast_mul(&freqs)?;
     Ok(Tensor::cat(&[s.sin()?, s.cos()?], 1)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spatial_softmax_finds_a_peak() -> Result<()> {
+        // One channel, 3 rows x 5 columns, a sharp peak at column 3, row 2 → x = 0.5, y = 1.
+        let mut v = vec![0f32; 15];
+        v[2 * 5 + 3] = 50.0;
+        let x = Tensor::from_vec(v, (1, 1, 3, 5), &Device::Cpu)?;
+        let out = spatial_softmax(&x)?.flatten_all()?.to_vec1::<f32>()?;
+        assert!(
+            (out[0] - 0.5).abs() < 1e-4 && (out[1] - 1.0).abs() < 1e-4,
+            "{out:?}"
+        );
+        Ok(())
+    }
+
+    #[test]
+    fn spatial_softmax_policy_has_twice_the_image_features() {
+        let cfg = PolicyConfig {
+            pool: Pool::SpatialSoftmax,
+            ..PolicyConfig::new(24, 32, 8, 4)
+        };
+        let avg = PolicyConfig::new(24, 32, 8, 4);
+        let fc1 = |c: &PolicyConfig| {
+            c.param_shapes()
+                .into_iter()
+                .find(|(n, _)| n == "head.fc1.weight")
+                .map(|(_, s)| s[1])
+        };
+        assert_eq!(fc1(&cfg), fc1(&avg).map(|n| n + 64));
+    }
 }

@@ -8,7 +8,7 @@
 use crate::actions::{ACTION_DIM, FrameChange, apply_changes};
 use crate::bank::Bank;
 use crate::config::{Generator, TrainConfig};
-use crate::data::{Normalizer, Split, TargetSpec};
+use crate::data::{Normalizer, Split};
 use crate::error::Result;
 use crate::loader::{BatchMaker, HostBatch, Loader};
 use crate::model::{Params, PolicyConfig, forward};
@@ -59,13 +59,14 @@ impl Trainer {
     pub fn new(bank: Arc<Bank>, cfg: TrainConfig, device: Device) -> Result<Trainer> {
         cfg.validate()?;
         let split = Split::new(&bank, cfg.holdout)?;
-        let spec = TargetSpec {
-            frame: cfg.variant.frame(),
-            repr: cfg.actions,
-        };
+        let spec = cfg.target_spec();
+        spec.check_state(bank.state_dim)?;
         let norm = Normalizer::fit(&bank, &split.train, &spec)?;
         let (h, w) = bank.image_size();
-        let policy = PolicyConfig::new(h, w, bank.state_dim.unwrap_or(0), bank.horizon);
+        let policy = PolicyConfig {
+            pool: cfg.pool,
+            ..PolicyConfig::new(h, w, bank.state_dim.unwrap_or(0), bank.horizon)
+        };
         let params = Params::init(&policy, cfg.seed, &device)?;
         let opt = AdamW::new(cfg.adamw, &params)?;
         Self::assemble(bank, cfg, policy, params, opt, norm, split, device, 0)
@@ -84,10 +85,7 @@ impl Trainer {
         device: Device,
         step: u64,
     ) -> Result<Trainer> {
-        let spec = TargetSpec {
-            frame: cfg.variant.frame(),
-            repr: cfg.actions,
-        };
+        let spec = cfg.target_spec();
         let sampler = Sampler::new(split.train.clone(), cfg.batch, bank.views(), cfg.seed)?;
         let maker = Arc::new(BatchMaker {
             bank,
@@ -141,10 +139,13 @@ impl Trainer {
         let (t, h, w) = (hb.horizon, hb.height, hb.width);
         let chunk = (b, t, ACTION_DIM);
         let img = |v: &[f32]| Tensor::from_slice(v, (b, 3, h, w), dev);
-        let state = match self.policy.state_dim {
-            0 => None,
-            s => Some(Tensor::from_slice(&hb.state, (b, s), dev)?),
+        let state = |v: &[f32]| -> Result<Option<Tensor>> {
+            Ok(match self.policy.state_dim {
+                0 => None,
+                s => Some(Tensor::from_slice(v, (b, s), dev)?),
+            })
         };
+        let (state_c, state_s) = (state(&hb.state)?, state(&hb.state_s)?);
         let valid = Tensor::from_slice(&hb.valid, (b, t), dev)?;
         let tgt_c = Tensor::from_slice(&hb.target_c, chunk, dev)?;
         let tgt_s = Tensor::from_slice(&hb.target_s, chunk, dev)?;
@@ -153,22 +154,25 @@ impl Trainer {
         let times = self.sample_times(&mut r, b);
         let noise_c = Tensor::from_vec(normals(&mut r, b * t * ACTION_DIM), chunk, dev)?;
         let noise_s = Tensor::from_vec(normals(&mut r, b * t * ACTION_DIM), chunk, dev)?;
-        let branch =
-            |image: &[f32], tgt: &Tensor, noise: &Tensor| -> Result<(Tensor, Tensor, Tensor)> {
-                let (x, target) = self.noisy(tgt, noise, &times)?;
-                let pred = forward(
-                    &self.params,
-                    &self.policy,
-                    &img(image)?,
-                    state.as_ref(),
-                    &times.model_time(dev)?,
-                    &x,
-                )?;
-                let loss = masked_mse(&pred, &target, &valid)?;
-                let clean = self.recover(&x, &pred, &times)?;
-                Ok((loss, clean, x))
-            };
-        let (gen_c, clean_c, _) = branch(&hb.image_c, &tgt_c, &noise_c)?;
+        let branch = |image: &[f32],
+                      state: Option<&Tensor>,
+                      tgt: &Tensor,
+                      noise: &Tensor|
+         -> Result<(Tensor, Tensor, Tensor)> {
+            let (x, target) = self.noisy(tgt, noise, &times)?;
+            let pred = forward(
+                &self.params,
+                &self.policy,
+                &img(image)?,
+                state,
+                &times.model_time(dev)?,
+                &x,
+            )?;
+            let loss = masked_mse(&pred, &target, &valid)?;
+            let clean = self.recover(&x, &pred, &times)?;
+            Ok((loss, clean, x))
+        };
+        let (gen_c, clean_c, _) = branch(&hb.image_c, state_c.as_ref(), &tgt_c, &noise_c)?;
         let mut total = gen_c.clone();
         let mut log = StepLog {
             step: step + 1,
@@ -183,7 +187,7 @@ impl Trainer {
             step_ms: 0.0,
         };
         if self.cfg.uses_synth() {
-            let (gen_s, clean_s, _) = branch(&hb.image_s, &tgt_s, &noise_s)?;
+            let (gen_s, clean_s, _) = branch(&hb.image_s, state_s.as_ref(), &tgt_s, &noise_s)?;
             total = (total + (&gen_s * self.cfg.lambda_syn)?)?;
             log.gen_s = Some(scalar(&gen_s)?);
             if self.cfg.lambda_eq != 0.0 {

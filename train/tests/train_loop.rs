@@ -84,6 +84,7 @@ fn checkpoint_save_load_gives_identical_predictions() -> R {
         &Device::Cpu,
         viewbank_train::eval::EvalSplit::Heldout,
         0,
+        viewbank_train::eval::SUCCESS_RADIUS_CM,
     )?;
     assert_eq!(
         (

@@ -8,7 +8,12 @@ use viewbank_train::bank::Bank;
 use viewbank_train::eval::{EvalSplit, evaluate};
 
 /// Open-loop error of a checkpoint in the robot frame (translation cm, rotation degrees,
-/// gripper), for the original views and the synthesized ones.
+/// gripper), for the original views and the synthesized ones, plus the final chunk target's
+/// errors and the success rate (final target within --success-radius-cm of the expert's, gripper
+/// command on the expert's side of 0.5).
+///
+/// On a bank other than the training bank pass --split all; the checkpoint's own normalization
+/// is used.
 ///
 /// Example: `viewbank-train eval --bank bank --checkpoint runs/ocvla` (a run directory means
 /// its latest checkpoint). Samples with 10-step DDIM or 10 Euler steps.
@@ -26,6 +31,9 @@ pub struct EvalArgs {
     /// Seed of the sampling noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Success radius around the expert's final target, centimetres.
+    #[arg(long, default_value_t = viewbank_train::eval::SUCCESS_RADIUS_CM)]
+    success_radius_cm: f64,
     /// cpu, or cuda (builds with the `cuda` feature only).
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -39,8 +47,15 @@ impl EvalArgs {
         let device = super::device(&self.device)?;
         let bank = Bank::open(&self.bank)
             .with_context(|| format!("opening bank {}", self.bank.display()))?;
-        let report = evaluate(&bank, &self.checkpoint, &device, self.split, self.seed)
-            .with_context(|| format!("evaluating {}", self.checkpoint.display()))?;
+        let report = evaluate(
+            &bank,
+            &self.checkpoint,
+            &device,
+            self.split,
+            self.seed,
+            self.success_radius_cm,
+        )
+        .with_context(|| format!("evaluating {}", self.checkpoint.display()))?;
         let text = if self.json {
             serde_json::to_string_pretty(&report)? + "\n"
         } else {

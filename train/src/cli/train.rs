@@ -7,6 +7,8 @@ use std::io::IsTerminal;
 use std::path::PathBuf;
 use viewbank_train::actions::ActionRepr;
 use viewbank_train::config::{Generator, TrainConfig, Variant};
+use viewbank_train::data::TargetFrame;
+use viewbank_train::model::Pool;
 use viewbank_train::run::{RunOptions, train};
 use viewbank_train::schedule::BetaSchedule;
 
@@ -51,6 +53,14 @@ pub struct TrainArgs {
     /// DDPM training timesteps.
     #[arg(long, default_value_t = 100)]
     ddpm_steps: usize,
+    /// Frame of the state's end-effector pose (position + quaternion; gripper unchanged): auto
+    /// (the variant's target frame: the observing camera's for oc-vla*, the robot's for
+    /// robot-frame), camera or robot.
+    #[arg(long, default_value = "auto")]
+    state_frame: StateFrameArg,
+    /// Image feature pooling: avg (global average) or spatial-softmax (expected x, y per channel).
+    #[arg(long, default_value = "avg")]
+    pool: Pool,
     /// Fraction of episodes held out for eval (the last ones by name).
     #[arg(long, default_value_t = 0.2)]
     holdout: f64,
@@ -104,6 +114,26 @@ pub struct TrainArgs {
     json: bool,
 }
 
+/// `--state-frame`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum StateFrameArg {
+    Auto,
+    Camera,
+    Robot,
+}
+
+impl std::str::FromStr for StateFrameArg {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(StateFrameArg::Auto),
+            "camera" => Ok(StateFrameArg::Camera),
+            "robot" => Ok(StateFrameArg::Robot),
+            _ => Err(format!("unknown state frame `{s}` (auto, camera, robot)")),
+        }
+    }
+}
+
 impl TrainArgs {
     fn config(&self) -> TrainConfig {
         let mut c = TrainConfig::new(self.variant, self.generator);
@@ -115,6 +145,12 @@ impl TrainArgs {
         c.beta_schedule = self.beta_schedule;
         c.ddpm_steps = self.ddpm_steps;
         c.holdout = self.holdout;
+        c.pool = self.pool;
+        c.state_frame = match self.state_frame {
+            StateFrameArg::Auto => self.variant.frame(),
+            StateFrameArg::Camera => TargetFrame::Camera,
+            StateFrameArg::Robot => TargetFrame::Robot,
+        };
         c.lambda_syn = self.lambda_syn.unwrap_or(c.lambda_syn);
         c.lambda_eq = self.lambda_eq.unwrap_or(c.lambda_eq);
         let e = &mut c.equivariance;
