@@ -1,0 +1,235 @@
+#!/usr/bin/env python3
+"""Writes the camera-displacement benchmark's EVIDENCE.md and its plot from the eval JSONs of
+scripts/evidence/run.sh (OUT/eval/GEN/VARIANT/seedS/posK.json, `viewbank-train eval --json`).
+
+    .venv/bin/python scripts/evidence/report.py --root OUT --evidence docs/EVIDENCE.md \\
+        --img docs/img/evidence.png --command "bash scripts/evidence/run.sh" --wall-s 5123 \\
+        --settings OUT/settings.json [--smoke]
+
+Numbers are the original views' (the camera the policy is evaluated from); success is the
+fraction of held-out scenes whose final chunk target lies within the success radius of the
+grasp point with the gripper closed. Mean ± spread over seeds: spread is the sample standard
+deviation (0 with one seed). The plot is drawn with Pillow (no matplotlib dependency).
+The reading section is left as a TODO for a human: this script never claims an ordering.
+"""
+import argparse
+import glob
+import json
+import os
+import platform
+import statistics
+import subprocess
+
+from PIL import Image, ImageDraw, ImageFont
+
+COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+           (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
+
+
+def load(root):
+    """{(gen, variant): {seed: {pos: report}}} from OUT/eval."""
+    runs = {}
+    for path in sorted(glob.glob(os.path.join(root, "eval", "*", "*", "seed*", "pos*.json"))):
+        seed_dir, pos = os.path.split(path)
+        var_dir, seed = os.path.split(seed_dir)
+        gen_dir, variant = os.path.split(var_dir)
+        gen = os.path.basename(gen_dir)
+        with open(path) as f:
+            rep = json.load(f)
+        k = int(pos[3:-5])
+        runs.setdefault((gen, variant), {}).setdefault(int(seed[4:]), {})[k] = rep
+    return runs
+
+
+def mean_spread(xs):
+    m = statistics.fmean(xs)
+    return m, (statistics.stdev(xs) if len(xs) > 1 else 0.0)
+
+
+def summarize(runs, positions):
+    """Rows {gen, variant, seeds, pos: {k: {success, translation_cm, rotation_deg}}}."""
+    rows = []
+    for (gen, variant), seeds in runs.items():
+        row = {"generator": gen, "variant": variant, "seeds": sorted(seeds), "pos": {}}
+        for k in positions:
+            reps = [seeds[s][k]["original"] for s in sorted(seeds) if k in seeds[s]]
+            if not reps:
+                continue
+            row["pos"][k] = {
+                "success": mean_spread([r["success_rate"] for r in reps]),
+                "translation_cm": mean_spread([r["final_translation_cm"] for r in reps]),
+                "rotation_deg": mean_spread([r["final_rotation_deg"] for r in reps]),
+                "chunks": reps[0]["chunks"],
+            }
+        rows.append(row)
+    order = {"ddpm": 0, "flow": 1}
+    variants = ["robot-frame", "oc-vla", "oc-vla+synth", "oc-vla+equiv", "oc-vla++"]
+    rows.sort(key=lambda r: (order.get(r["generator"], 9),
+                             variants.index(r["variant"]) if r["variant"] in variants else 9))
+    return rows
+
+
+def plot(rows, offsets, path, title):
+    """Success (%) vs camera displacement (cm), one line per variant, with ±spread bars."""
+    w, h, ml, mr, mt, mb = 900, 560, 70, 230, 40, 60
+    img = Image.new("RGB", (w, h), "white")
+    d = ImageDraw.Draw(img)
+    font = ImageFont.load_default()
+    x_max = max(o[0] for o in offsets) * 1.05 or 1.0
+    px = lambda x: ml + (w - ml - mr) * x / x_max  # noqa: E731
+    py = lambda y: h - mb - (h - mt - mb) * y / 100.0  # noqa: E731
+    d.rectangle([ml, mt, w - mr, h - mb], outline="black")
+    for y in range(0, 101, 20):
+        d.line([ml, py(y), w - mr, py(y)], fill=(225, 225, 225))
+        d.text((ml - 30, py(y) - 6), f"{y}", fill="black", font=font)
+    for k, (cm, deg) in enumerate(offsets):
+        d.line([px(cm), h - mb, px(cm), h - mb + 5], fill="black")
+        d.text((px(cm) - 25, h - mb + 8), f"pos {k}: {cm:.1f} cm", fill="black", font=font)
+        d.text((px(cm) - 25, h - mb + 20), f"{deg:.1f} deg", fill="black", font=font)
+    d.text((ml, 12), title, fill="black", font=font)
+    d.text((ml + 180, h - 18), "camera displacement from position 0", fill="black", font=font)
+    d.text((6, mt - 20), "success %", fill="black", font=font)
+    for i, row in enumerate(rows):
+        col = COLOURS[i % len(COLOURS)]
+        pts = [(px(offsets[k][0]), py(100 * row["pos"][k]["success"][0]), row["pos"][k])
+               for k in sorted(row["pos"])]
+        dash = row["generator"] == "flow"
+        for (x0, y0, _), (x1, y1, _) in zip(pts, pts[1:]):
+            if dash:
+                n = 12
+                for j in range(0, n, 2):
+                    a, b = j / n, (j + 1) / n
+                    d.line([x0 + (x1 - x0) * a, y0 + (y1 - y0) * a,
+                            x0 + (x1 - x0) * b, y0 + (y1 - y0) * b], fill=col, width=2)
+            else:
+                d.line([x0, y0, x1, y1], fill=col, width=2)
+        for x, y, p in pts:
+            s = 100 * p["success"][1]
+            d.line([x, y - (py(0) - py(s)), x, y + (py(0) - py(s))], fill=col)
+            d.ellipse([x - 3, y - 3, x + 3, y + 3], fill=col)
+        ly = mt + 10 + 18 * i
+        d.line([w - mr + 15, ly + 6, w - mr + 40, ly + 6], fill=col, width=2)
+        d.text((w - mr + 46, ly), f"{row['variant']} ({row['generator']}, {len(row['seeds'])} seeds)",
+               fill="black", font=font)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    img.save(path)
+
+
+def cpu_model():
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def git_commit():
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def fmt(ms, pct=False, digits=1):
+    m, s = ms
+    return f"{100 * m:.0f} ± {100 * s:.0f}" if pct else f"{m:.{digits}f} ± {s:.{digits}f}"
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--root", required=True)
+    ap.add_argument("--evidence", required=True)
+    ap.add_argument("--img", required=True)
+    ap.add_argument("--command", required=True)
+    ap.add_argument("--wall-s", type=float, required=True)
+    ap.add_argument("--settings", required=True)
+    ap.add_argument("--smoke", action="store_true")
+    a = ap.parse_args()
+    with open(a.settings) as f:
+        settings = json.load(f)
+    with open(os.path.join(a.root, "data", "data.json")) as f:
+        data = json.load(f)
+    offsets = [(p["offset_cm"], p["offset_deg"]) for p in data["positions"]]
+    positions = list(range(len(offsets)))
+    runs = load(a.root)
+    if not runs:
+        raise SystemExit(f"no eval reports under {a.root}/eval")
+    rows = summarize(runs, positions)
+    missing = [(r["generator"], r["variant"], k) for r in rows for k in positions
+               if k not in r["pos"]]
+    if missing:
+        raise SystemExit(f"missing evaluations: {missing}")
+    label = "SMOKE RUN (tiny sizes; the numbers mean nothing)" if a.smoke else "full run"
+    plot(rows, offsets, a.img, f"Success vs camera displacement ({label})")
+    radius = next(iter(next(iter(runs.values())).values()))[0]["success_radius_cm"]
+    img_rel = os.path.relpath(os.path.abspath(a.img), os.path.dirname(os.path.abspath(a.evidence)))
+    L = []
+    L.append("# Evidence: camera-displacement benchmark\n")
+    if a.smoke:
+        L.append("> **SMOKE RUN.** Produced by `run.sh --smoke` with tiny sizes and a few training "
+                 "steps to check the pipeline end to end. These numbers are not evidence of "
+                 "anything.\n")
+    L.append(f"Produced by `{a.command}` (commit {git_commit()}): trained from camera position 0 "
+             "only, evaluated open-loop on held-out scenes seen from the paper's four calibrated "
+             "camera positions, each with its true calibration.\n")
+    L.append("## Setup\n")
+    s = settings
+    L.append(f"- Task: {data['train_scenes']} training scenes (position 0), {data['eval_scenes']} "
+             f"held-out scenes per position; the target is always the red block among 3-4 "
+             f"blocks; T = {data['chunk']}; rendered {data['width']}x{data['height']} "
+             f"(`scripts/evidence/make_data.py`, seed {data['seed']}).")
+    L.append(f"- Training bank: `viewbank generate --resize {s['resize']} --views {s['views']}` "
+             f"(perturbations ≤ {s['max_translation_m']} m, ≤ {s['max_rotation_deg']}°); eval "
+             f"banks: `--views 1 --min-coverage 0` of each position's dataset.")
+    L.append(f"- Policy: the reference policy with `--pool {s['pool']}`; {s['steps']} steps, "
+             f"batch {s['batch']}, peak lr {s['lr']}, seeds {s['seeds']}; every variant of a "
+             "generator uses the same seeds, so initialization, batches and noise are identical "
+             "within a comparison; camera-frame variants get the state in the camera frame "
+             "(`--state-frame auto`).")
+    L.append(f"- Success: final chunk target within {radius} cm of the grasp point and gripper "
+             "command < 0.5 (closed). Translation / rotation: error of the final chunk target. "
+             "Original views only. Mean ± sample standard deviation over seeds.")
+    L.append(f"- Machine: {os.cpu_count()} CPUs (`nproc`), {cpu_model()}; wall time "
+             f"{a.wall_s / 60:.1f} min for the whole command.\n")
+    L.append("Camera positions (offset from position 0): " + "; ".join(
+        f"{k}: {cm:.1f} cm / {deg:.1f}°" for k, (cm, deg) in enumerate(offsets)) + ".\n")
+    L.append("## Success rate (%)\n")
+    head = "| generator | variant | seeds | " + " | ".join(f"pos {k}" for k in positions) + " |"
+    L.append(head)
+    L.append("|" + "---|" * (3 + len(positions)))
+    for r in rows:
+        L.append(f"| {r['generator']} | {r['variant']} | {len(r['seeds'])} | " + " | ".join(
+            fmt(r["pos"][k]["success"], pct=True) for k in positions) + " |")
+    L.append("")
+    for key, name in (("translation_cm", "Final-target translation error (cm)"),
+                      ("rotation_deg", "Final-target rotation error (degrees)")):
+        L.append(f"## {name}\n")
+        L.append(head)
+        L.append("|" + "---|" * (3 + len(positions)))
+        for r in rows:
+            L.append(f"| {r['generator']} | {r['variant']} | {len(r['seeds'])} | " + " | ".join(
+                fmt(r["pos"][k][key]) for k in positions) + " |")
+        L.append("")
+    L.append(f"![success vs camera displacement]({img_rel})\n")
+    L.append("For comparison, the paper's table (success from position 0 to 3): Dita base "
+             "61.7 → 31.7 %, OC-VLA 68.3 → 40.8 %, OC-VLA++ 68.3 → 48.3 %.\n")
+    L.append("## Reading\n")
+    L.append("**TODO (human):** write this from the numbers above: which of the paper's "
+             "orderings reproduce here (equal success at position 0; OC-VLA degrading more "
+             "gracefully than robot-frame; OC-VLA++ more gracefully still) and which do not, "
+             "given the spread over seeds. This section is deliberately not generated.\n")
+    L.append("## Raw results\n")
+    L.append(f"Every eval JSON is under `{a.root}/eval/GEN/VARIANT/seedS/posK.json`; "
+             f"training logs under `{a.root}/runs/`.\n")
+    os.makedirs(os.path.dirname(os.path.abspath(a.evidence)), exist_ok=True)
+    with open(a.evidence, "w") as f:
+        f.write("\n".join(L))
+    print(f"wrote {a.evidence} and {a.img}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,126 @@
+#!/usr/bin/env bash
+# The camera-displacement benchmark, end to end (issue 6): build (release), make the procedural
+# datasets (scripts/evidence/make_data.py), generate the training view bank from position 0 and
+# one eval bank per camera position, train every variant, evaluate each checkpoint on every
+# position, and write the report (scripts/evidence/report.py).
+#
+#   bash scripts/evidence/run.sh            # full run: writes docs/EVIDENCE.md, docs/img/evidence.png
+#   bash scripts/evidence/run.sh --smoke    # tiny sizes, 2 variants, 1 seed; writes only under --out
+#
+# Flags: --smoke, --out DIR (default runs/evidence, or runs/evidence-smoke), --no-build,
+# --stop-after data|banks. Environment: VIEWBANK, VIEWBANK_TRAIN (binaries; default
+# target/release/...), PYTHON (default .venv/bin/python). Rerunning resumes: finished datasets,
+# banks (index.json present) and runs (train --resume) are reused.
+#
+# Full-run sizing: 400 training scenes rendered 128x96, bank --resize 64x48 with 4 views, eval on
+# 50 held-out scenes x 4 positions, 800 steps of batch 32 per run, peak lr 1e-3, spatial-softmax
+# pooling. Seeds 0 1 2 for the headline rows (ddpm: robot-frame, oc-vla, oc-vla++), seed 0 for the
+# others (ddpm: oc-vla+synth, oc-vla+equiv; flow: robot-frame, oc-vla, oc-vla++).
+# Estimate, from release step times measured on this 2-core machine while it was shared
+# (64x48, batch 32): ~0.19 s/step for single-view variants (robot-frame, oc-vla), ~0.45 s for
+# oc-vla+synth, ~0.55 s for oc-vla+equiv and oc-vla++. Per step of the whole grid:
+# 3 x (0.19 + 0.19 + 0.55) + 0.45 + 0.55 + (0.19 + 0.19 + 0.55) = 4.7 s, so 800 steps ~ 63 min;
+# data + banks ~ 2 min, evals ~ 5 min, cold release build ~ 3-5 min: ~ 75 min in all (< 90).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+ROOT=$(pwd)
+
+SMOKE=0 OUT="" BUILD=1 STOP_AFTER=""
+CMDLINE="bash scripts/evidence/run.sh $*"
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --smoke) SMOKE=1 ;;
+    --out) OUT=$2; shift ;;
+    --no-build) BUILD=0 ;;
+    --stop-after) STOP_AFTER=$2; shift ;;
+    *) echo "run.sh: unknown flag $1" >&2; exit 2 ;;
+  esac
+  shift
+done
+
+if [ "$SMOKE" = 1 ]; then
+  OUT=${OUT:-runs/evidence-smoke}
+  TRAIN_SCENES=8 EVAL_SCENES=2 WIDTH=64 HEIGHT=48 RESIZE=32x24 VIEWS=2
+  STEPS=2 BATCH=4 LR=1e-3
+  HEADLINE="ddpm:robot-frame ddpm:oc-vla++" OTHERS="" SEEDS="0"
+  EVIDENCE=$OUT/EVIDENCE.md IMG=$OUT/evidence.png
+else
+  OUT=${OUT:-runs/evidence}
+  TRAIN_SCENES=400 EVAL_SCENES=50 WIDTH=128 HEIGHT=96 RESIZE=64x48 VIEWS=4
+  STEPS=800 BATCH=32 LR=1e-3
+  HEADLINE="ddpm:robot-frame ddpm:oc-vla ddpm:oc-vla++"
+  OTHERS="ddpm:oc-vla+synth ddpm:oc-vla+equiv flow:robot-frame flow:oc-vla flow:oc-vla++"
+  SEEDS="0 1 2"
+  EVIDENCE=docs/EVIDENCE.md IMG=docs/img/evidence.png
+fi
+POOL=spatial-softmax MAX_T=0.15 MAX_R=10 POSITIONS="0 1 2 3"
+VIEWBANK=${VIEWBANK:-$ROOT/target/release/viewbank}
+VIEWBANK_TRAIN=${VIEWBANK_TRAIN:-$ROOT/target/release/viewbank-train}
+PY=${PYTHON:-$ROOT/.venv/bin/python}
+START=$(date +%s)
+log() { echo "evidence: $*" >&2; }
+
+if [ "$BUILD" = 1 ]; then
+  log "building (release)"
+  cargo build --release -j 2 -p viewbank -p viewbank-train
+  bash scripts/setup-venv.sh
+fi
+mkdir -p "$OUT"
+
+DATA_ARGS="--train-scenes $TRAIN_SCENES --eval-scenes $EVAL_SCENES --width $WIDTH --height $HEIGHT --seed 0"
+if [ ! -f "$OUT/data/data.json" ] || [ "$(cat "$OUT/data/.args" 2>/dev/null)" != "$DATA_ARGS" ]; then
+  log "making the datasets ($DATA_ARGS)"
+  rm -rf "$OUT/data"
+  # shellcheck disable=SC2086
+  "$PY" scripts/evidence/make_data.py --out "$OUT/data" $DATA_ARGS
+  echo "$DATA_ARGS" > "$OUT/data/.args"
+fi
+[ "$STOP_AFTER" = data ] && exit 0
+
+bank() {  # bank NAME DATASET FLAGS...: generate unless the bank is complete
+  local name=$1 data=$2; shift 2
+  if [ -f "$OUT/banks/$name/index.json" ]; then
+    log "reusing bank $name"
+  else
+    log "generating bank $name"
+    "$VIEWBANK" generate "$data" --out "$OUT/banks/$name" --resize "$RESIZE" --seed 0 \
+      --max-translation "$MAX_T" --max-rotation "$MAX_R" --quiet "$@"
+  fi
+}
+bank train "$OUT/data/train" --views "$VIEWS"
+for k in $POSITIONS; do
+  bank "eval-pos$k" "$OUT/data/eval-pos$k" --views 1 --min-coverage 0
+done
+[ "$STOP_AFTER" = banks ] && exit 0
+
+cat > "$OUT/settings.json" <<EOF
+{"resize": "$RESIZE", "views": $VIEWS, "max_translation_m": $MAX_T, "max_rotation_deg": $MAX_R,
+ "pool": "$POOL", "steps": $STEPS, "batch": $BATCH, "lr": $LR,
+ "seeds": "$SEEDS for the headline rows${OTHERS:+, 0 for the others}"}
+EOF
+
+train_eval() {  # train_eval GEN VARIANT SEED
+  local gen=$1 variant=$2 seed=$3
+  local run=$OUT/runs/$gen/$variant/seed$seed ev=$OUT/eval/$gen/$variant/seed$seed
+  log "training $gen $variant seed $seed"
+  "$VIEWBANK_TRAIN" train --bank "$OUT/banks/train" --out "$run" --variant "$variant" \
+    --generator "$gen" --steps "$STEPS" --batch "$BATCH" --lr "$LR" --seed "$seed" \
+    --pool "$POOL" --holdout 0 --checkpoint-every "$STEPS" --resume
+  mkdir -p "$ev"
+  for k in $POSITIONS; do
+    "$VIEWBANK_TRAIN" eval --bank "$OUT/banks/eval-pos$k" --checkpoint "$run" --split all \
+      --seed 0 --json > "$ev/pos$k.json.tmp"
+    mv "$ev/pos$k.json.tmp" "$ev/pos$k.json"
+  done
+}
+for seed in $SEEDS; do
+  for gv in $HEADLINE; do train_eval "${gv%%:*}" "${gv#*:}" "$seed"; done
+done
+for gv in $OTHERS; do train_eval "${gv%%:*}" "${gv#*:}" 0; done
+
+WALL=$(( $(date +%s) - START ))
+SMOKE_FLAG=()
+[ "$SMOKE" = 1 ] && SMOKE_FLAG=(--smoke)
+"$PY" scripts/evidence/report.py --root "$OUT" --evidence "$EVIDENCE" --img "$IMG" \
+  --command "$CMDLINE" --wall-s "$WALL" --settings "$OUT/settings.json" "${SMOKE_FLAG[@]}"
+log "done in $WALL s"

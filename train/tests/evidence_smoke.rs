@@ -1,0 +1,154 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+//! Issue 6: the camera-displacement benchmark (`scripts/evidence/run.sh`) in its `--smoke` size,
+//! so the pipeline cannot silently rot. The datasets come from the script (make_data.py), the
+//! banks from the `viewbank` library with the script's smoke settings (this package cannot see
+//! the `viewbank` binary; the script reuses complete banks), and training, evaluation and the
+//! report from the script with this build's `viewbank-train`.
+//!
+//! Needs the project's Python environment (`bash scripts/setup-venv.sh`).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn python() -> PathBuf {
+    let py = root().join(".venv/bin/python");
+    assert!(
+        py.is_file(),
+        "{} is missing: run `bash scripts/setup-venv.sh`",
+        py.display()
+    );
+    py
+}
+
+fn run_sh(out: &Path, extra: &[&str]) {
+    let res = Command::new("bash")
+        .arg(root().join("scripts/evidence/run.sh"))
+        .args(["--smoke", "--no-build", "--out"])
+        .arg(out)
+        .args(extra)
+        .env("PYTHON", python())
+        .env("VIEWBANK_TRAIN", env!("CARGO_BIN_EXE_viewbank-train"))
+        // Banks are made below with the library; a call of the binary would fail loudly.
+        .env("VIEWBANK", "/nonexistent/viewbank")
+        .output()
+        .expect("running run.sh");
+    assert!(
+        res.status.success(),
+        "run.sh {extra:?} failed:\n{}\n{}",
+        String::from_utf8_lossy(&res.stdout),
+        String::from_utf8_lossy(&res.stderr)
+    );
+}
+
+/// What run.sh --smoke runs `viewbank generate` with: `--resize 32x24 --seed 0
+/// --max-translation 0.15 --max-rotation 10`, `--views 2` for training, `--views 1
+/// --min-coverage 0` per eval position.
+fn bank(data: &Path, out: &Path, views: u32, min_coverage: f64) {
+    let opts = viewbank::pipeline::GenerateOptions {
+        resize: Some((32, 24)),
+        views,
+        min_coverage,
+        threads: 1,
+        ..viewbank::pipeline::GenerateOptions::new(data, out)
+    };
+    viewbank::pipeline::generate(
+        &opts,
+        &viewbank::geometry::DepthFiles,
+        &viewbank::progress::NoProgress,
+    )
+    .unwrap_or_else(|e| panic!("generating {}: {e}", out.display()));
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+#[test]
+fn evidence_smoke_run_writes_every_variant_and_position() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path();
+    run_sh(out, &["--stop-after", "data"]);
+
+    // The datasets: the paper's four poses with the issue's offsets, one training camera.
+    let data = json(&out.join("data/data.json"));
+    let want = [(0.0, 0.0), (11.1, 5.1), (22.2, 14.0), (30.5, 23.4)];
+    for (p, (cm, deg)) in data["positions"].as_array().unwrap().iter().zip(want) {
+        assert!((p["offset_cm"].as_f64().unwrap() - cm).abs() < 0.06, "{p}");
+        assert!(
+            (p["offset_deg"].as_f64().unwrap() - deg).abs() < 0.06,
+            "{p}"
+        );
+        let q: Vec<f64> = p["robot_from_cam"]["quaternion_xyzw"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        let norm = q.iter().map(|x| x * x).sum::<f64>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-6, "normalized quaternion: {q:?}");
+    }
+    let cams = json(&out.join("data/train/cameras.json"));
+    assert_eq!(
+        cams.as_object().unwrap().keys().collect::<Vec<_>>(),
+        ["pos0"]
+    );
+
+    bank(&out.join("data/train"), &out.join("banks/train"), 2, 0.6);
+    for k in 0..4 {
+        bank(
+            &out.join(format!("data/eval-pos{k}")),
+            &out.join(format!("banks/eval-pos{k}")),
+            1,
+            0.0,
+        );
+    }
+    run_sh(out, &[]);
+
+    let variants = ["robot-frame", "oc-vla++"];
+    for v in variants {
+        for k in 0..4 {
+            let r = json(&out.join(format!("eval/ddpm/{v}/seed0/pos{k}.json")));
+            assert_eq!(r["split"], "all");
+            assert_eq!(r["frames"], 2, "two held-out scenes per position");
+            assert_eq!(r["success_radius_cm"], 2.0);
+            for kind in ["original", "synthesized"] {
+                let s = &r[kind];
+                let rate = s["success_rate"].as_f64().unwrap();
+                assert!((0.0..=1.0).contains(&rate), "{kind} {rate}");
+                assert_eq!(s["chunks"], 2);
+                assert!(s["final_translation_cm"].as_f64().unwrap().is_finite());
+                assert!(s["final_rotation_deg"].as_f64().unwrap() >= 0.0);
+            }
+        }
+        // Camera-frame variants see the state in the camera frame, robot-frame ones do not.
+        let ck = json(&out.join(format!("runs/ddpm/{v}/seed0/step-00000002/checkpoint.json")));
+        let frame = if v == "robot-frame" {
+            "robot"
+        } else {
+            "camera"
+        };
+        assert_eq!(ck["train"]["state_frame"], frame);
+        assert_eq!(ck["policy"]["pool"], "spatial-softmax");
+    }
+
+    let md = std::fs::read_to_string(out.join("EVIDENCE.md")).unwrap();
+    assert!(md.contains("SMOKE RUN"), "{md}");
+    assert!(md.contains("TODO (human)"), "{md}");
+    assert!(md.contains("| ddpm | robot-frame | 1 |") && md.contains("| ddpm | oc-vla++ | 1 |"));
+    for k in 0..4 {
+        assert!(md.contains(&format!("pos {k}")), "{md}");
+    }
+    // Each table row has a cell per position, each "mean ± spread".
+    let row = md
+        .lines()
+        .find(|l| l.starts_with("| ddpm | oc-vla++"))
+        .unwrap();
+    assert_eq!(row.matches('±').count(), 4, "{row}");
+    let png = std::fs::read(out.join("evidence.png")).unwrap();
+    assert!(png.starts_with(b"\x89PNG\r\n\x1a\n"));
+}
