@@ -16,6 +16,11 @@
 # 50 held-out scenes x 4 positions, 800 steps of batch 32 per run, peak lr 1e-3, spatial-softmax
 # pooling. Seeds 0 1 2 for the headline rows (ddpm: robot-frame, oc-vla, oc-vla++), seed 0 for the
 # others (ddpm: oc-vla+synth, oc-vla+equiv; flow: robot-frame, oc-vla, oc-vla++).
+# A pilot here (200 scenes, ddpm, 300 steps, batch 32, lr 1e-3, ~0.3 s/step on the shared
+# machine) was far from converged: final-target error ~44 cm (oc-vla) and ~39 cm (robot-frame)
+# at position 0, success 0 for both. 800 steps may still give 0 % everywhere: run a longer pilot
+# (EVIDENCE_STEPS=2000 EVIDENCE_SEEDS=0 with --out elsewhere) before the full run and, if needed,
+# change EVIDENCE_STEPS / _BATCH for ALL variants (the estimate below scales linearly).
 # Estimate, from release step times measured on this 2-core machine while it was shared
 # (64x48, batch 32): ~0.19 s/step for single-view variants (robot-frame, oc-vla), ~0.45 s for
 # oc-vla+synth, ~0.55 s for oc-vla+equiv and oc-vla++. Per step of the whole grid:
@@ -53,6 +58,11 @@ else
   SEEDS="0 1 2"
   EVIDENCE=docs/EVIDENCE.md IMG=docs/img/evidence.png
 fi
+# Global overrides (the same for every variant; never tune per variant): EVIDENCE_STEPS,
+# EVIDENCE_BATCH, EVIDENCE_LR, EVIDENCE_TRAIN_SCENES, EVIDENCE_EVAL_SCENES, EVIDENCE_SEEDS.
+STEPS=${EVIDENCE_STEPS:-$STEPS} BATCH=${EVIDENCE_BATCH:-$BATCH} LR=${EVIDENCE_LR:-$LR}
+TRAIN_SCENES=${EVIDENCE_TRAIN_SCENES:-$TRAIN_SCENES} EVAL_SCENES=${EVIDENCE_EVAL_SCENES:-$EVAL_SCENES}
+SEEDS=${EVIDENCE_SEEDS:-$SEEDS}
 POOL=spatial-softmax MAX_T=0.15 MAX_R=10 POSITIONS="0 1 2 3"
 VIEWBANK=${VIEWBANK:-$ROOT/target/release/viewbank}
 VIEWBANK_TRAIN=${VIEWBANK_TRAIN:-$ROOT/target/release/viewbank-train}

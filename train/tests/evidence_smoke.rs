@@ -31,6 +31,12 @@ fn run_sh(out: &Path, extra: &[&str]) {
         .arg(out)
         .args(extra)
         .env("PYTHON", python())
+        .env_remove("EVIDENCE_STEPS")
+        .env_remove("EVIDENCE_BATCH")
+        .env_remove("EVIDENCE_LR")
+        .env_remove("EVIDENCE_TRAIN_SCENES")
+        .env_remove("EVIDENCE_EVAL_SCENES")
+        .env_remove("EVIDENCE_SEEDS")
         .env("VIEWBANK_TRAIN", env!("CARGO_BIN_EXE_viewbank-train"))
         // Banks are made below with the library; a call of the binary would fail loudly.
         .env("VIEWBANK", "/nonexistent/viewbank")
