@@ -18,7 +18,8 @@
 # others (ddpm: oc-vla+synth, oc-vla+equiv; flow: robot-frame, oc-vla, oc-vla++).
 # A pilot here (200 scenes, ddpm, 300 steps, batch 32, lr 1e-3, ~0.3 s/step on the shared
 # machine) was far from converged: final-target error ~44 cm (oc-vla) and ~39 cm (robot-frame)
-# at position 0, success 0 for both. 800 steps may still give 0 % everywhere: run a longer pilot
+# at position 0, success 0 for both; flow oc-vla: ~25 cm, success 0. 800 steps may still give
+# 0 % everywhere: run a longer pilot
 # (EVIDENCE_STEPS=2000 EVIDENCE_SEEDS=0 with --out elsewhere) before the full run and, if needed,
 # change EVIDENCE_STEPS / _BATCH for ALL variants (the estimate below scales linearly).
 # Estimate, from release step times measured on this 2-core machine while it was shared
