@@ -136,7 +136,7 @@ fn benches(c: &mut Criterion) {
                     chunks: vec![Cow::Borrowed(&d[..])],
                 })
                 .collect();
-            viewbank::bank::write_shard(dir.path(), "bench.safetensors", &meta, &tensors).unwrap()
+            viewbank::bank::write_shard(dir.path(), "bench.safetensors", &meta, tensors).unwrap()
         })
     });
     g.finish();

@@ -369,7 +369,7 @@ pub fn generate(
         .build()
         .map_err(|e| Error::Config(format!("cannot start {} threads ({e})", opts.threads)))?;
 
-    let (tx, rx) = std::sync::mpsc::sync_channel::<ShardJob>(1);
+    let (tx, rx) = std::sync::mpsc::sync_channel::<ShardJob>(0);
     let geometry_ns = std::sync::atomic::AtomicU64::new(0);
     let geometry_ns_ref = &geometry_ns;
     let written = std::thread::scope(|scope| -> Result<Vec<ShardWritten>> {
@@ -383,11 +383,12 @@ pub fn generate(
                     .filter(|o| matches!(o, FrameOutcome::Written(_)))
                     .count();
                 let views = (frames * plan_ref.config.views as usize) as u64;
-                let (written, failures) = write_shard_job(plan_ref, &job)?;
+                let shard = job.shard;
+                let (written, failures) = write_shard_job(plan_ref, job)?;
                 let bytes = written.bytes;
-                progress.shard_done(&schema::shard_file_name(job.shard), frames, false);
+                progress.shard_done(&schema::shard_file_name(shard), frames, false);
                 done.push(ShardWritten {
-                    file: schema::shard_file_name(job.shard),
+                    file: schema::shard_file_name(shard),
                     sha256: written.sha256,
                     frames,
                     views,
@@ -404,7 +405,7 @@ pub fn generate(
             .batch_size()
             .max(2 * pool.current_num_threads())
             .max(1);
-        let (ptx, prx) = std::sync::mpsc::sync_channel::<Result<Prepared>>(chunk.max(fps));
+        let (ptx, prx) = std::sync::mpsc::sync_channel::<Result<Prepared>>(2 * chunk);
         let todo_frames: Vec<&Frame> = todo
             .iter()
             .flat_map(|&s| &plan.dataset.frames[s * fps..((s + 1) * fps).min(n_frames)])
@@ -854,25 +855,27 @@ fn row_major4(m: &Matrix4<f64>) -> impl Iterator<Item = f64> + '_ {
 /// Writes one shard; returns its size and its failures.
 fn write_shard_job(
     plan: &Plan<'_>,
-    job: &ShardJob,
+    job: ShardJob,
 ) -> Result<(crate::bank::shard::Written, Vec<FailedFrame>)> {
     let ds = &plan.dataset;
-    let written: Vec<&FrameViews> = job
-        .outcomes
-        .iter()
-        .filter_map(|o| match o {
-            FrameOutcome::Written(v) => Some(v.as_ref()),
-            FrameOutcome::Failed(_) => None,
-        })
-        .collect();
-    let failures: Vec<FailedFrame> = job
-        .outcomes
-        .iter()
-        .filter_map(|o| match o {
-            FrameOutcome::Failed(f) => Some(f.clone()),
-            FrameOutcome::Written(_) => None,
-        })
-        .collect();
+    let mut written: Vec<Box<FrameViews>> = Vec::with_capacity(job.outcomes.len());
+    let mut failures: Vec<FailedFrame> = Vec::new();
+    for o in job.outcomes {
+        match o {
+            FrameOutcome::Written(v) => written.push(v),
+            FrameOutcome::Failed(f) => failures.push(f),
+        }
+    }
+    // The image buffers move into the writer, which frees each as soon as it is on disk.
+    let mut masks_all: Vec<Vec<u8>> = Vec::new();
+    let mut sources_all: Vec<Vec<u8>> = Vec::new();
+    let mut views_all: Vec<Vec<u8>> = Vec::new();
+    for v in &mut written {
+        masks_all.append(&mut v.masks);
+        sources_all.push(std::mem::take(&mut v.source_image));
+        views_all.append(&mut v.views);
+    }
+    let written: Vec<&FrameViews> = written.iter().map(|v| v.as_ref()).collect();
     let dims = ShardDims {
         frames: written.len(),
         views: plan.config.views as usize,
@@ -932,17 +935,17 @@ fn write_shard_job(
                 .iter()
                 .map(|v| Cow::Owned(f32_bytes(frame_of(v).state.clone().unwrap_or_default())))
                 .collect(),
-            tensor::MASKS => written
-                .iter()
-                .flat_map(|v| v.masks.iter().map(|m| Cow::Borrowed(&m[..])))
+            tensor::MASKS => std::mem::take(&mut masks_all)
+                .into_iter()
+                .map(Cow::Owned)
                 .collect(),
-            tensor::SOURCE_IMAGE => written
-                .iter()
-                .map(|v| Cow::Borrowed(&v.source_image[..]))
+            tensor::SOURCE_IMAGE => std::mem::take(&mut sources_all)
+                .into_iter()
+                .map(Cow::Owned)
                 .collect(),
-            tensor::VIEWS => written
-                .iter()
-                .flat_map(|v| v.views.iter().map(|m| Cow::Borrowed(&m[..])))
+            tensor::VIEWS => std::mem::take(&mut views_all)
+                .into_iter()
+                .map(Cow::Owned)
                 .collect(),
             other => {
                 return Err(Error::bank(
@@ -1002,7 +1005,7 @@ fn write_shard_job(
         &plan.out(),
         &schema::shard_file_name(job.shard),
         &metadata,
-        &tensors,
+        tensors,
     )?;
     Ok((w, failures))
 }

@@ -50,7 +50,7 @@ if [ "$RSS_CHECK" = 1 ]; then
   RSS1000=$(measure "$VB" generate "$DS1000" --out "$WORK/out-1000" --quiet --json)
 fi
 echo "slow model" >&2
-SLOWN=30
+SLOWN=60
 SLOWDS=$(dataset "$SLOWN")
 SM=$(measure "$VB" generate "$SLOWDS" --out "$WORK/out-slow" --model fixtures/models/slow_plane.onnx --intra-threads 1 --min-coverage 0 --quiet --json)
 echo "criterion kernels" >&2

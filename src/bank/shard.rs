@@ -28,14 +28,15 @@ pub struct Written {
     pub sha256: String,
 }
 
-/// Writes a shard to `dir/name` atomically and returns its size and sha256.
+/// Writes a shard to `dir/name` atomically and returns its size and sha256. Each chunk is
+/// dropped as soon as it is written, so owned chunks free their memory progressively.
 pub fn write_shard(
     dir: &Path,
     name: &str,
     metadata: &BTreeMap<String, String>,
-    tensors: &[TensorData<'_>],
+    tensors: Vec<TensorData<'_>>,
 ) -> Result<Written> {
-    let header = encode_header(metadata, tensors).map_err(|m| Error::bank(dir.join(name), m))?;
+    let header = encode_header(metadata, &tensors).map_err(|m| Error::bank(dir.join(name), m))?;
     let tmp = dir.join(temp_name(name));
     let fin = dir.join(name);
     let res = (|| -> std::io::Result<Written> {
@@ -51,8 +52,8 @@ pub fn write_shard(
         put(&mut w, &(header.len() as u64).to_le_bytes())?;
         put(&mut w, &header)?;
         for t in tensors {
-            for c in &t.chunks {
-                put(&mut w, c)?;
+            for c in t.chunks {
+                put(&mut w, &c)?;
             }
         }
         let file = w.into_inner().map_err(|e| e.into_error())?;
