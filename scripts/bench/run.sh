@@ -50,11 +50,11 @@ if [ "$RSS_CHECK" = 1 ]; then
   RSS1000=$(measure "$VB" generate "$DS1000" --out "$WORK/out-1000" --quiet --json)
 fi
 echo "slow model" >&2
-SLOWN=60
-SLOWDS=$(dataset "$SLOWN")
+SLOWN=$FRAMES
+SLOWDS=$DS
 SM=$(measure "$VB" generate "$SLOWDS" --out "$WORK/out-slow" --model fixtures/models/slow_plane.onnx --intra-threads 1 --min-coverage 0 --quiet --json)
 echo "criterion kernels" >&2
-KERNELS=$(cargo bench -q -p viewbank --bench kernels -- --warm-up-time 1 --measurement-time 4 2>/dev/null | grep -E "^kernels/|time:|thrpt:" || true)
+KERNELS=$(cargo bench -q -p viewbank --bench kernels -- --warm-up-time 1 --measurement-time 4 2>/dev/null | grep -E "^kernels/|time:|thrpt:" | grep -v "%" || true)
 rm -rf "$WORK"/out-*
 
 $PY - "$FRAMES" "$G1" "$GN" "$NP" "$FL" "$SM" "$SLOWN" "$RSS1000" "$KERNELS" "$CMD" <<'PYEOF'
