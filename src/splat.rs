@@ -112,25 +112,39 @@ pub fn splat_view(
     let pf: [[f32; 4]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| p[(i, j)] as f32));
     let (wf, hf) = (width as f32, height as f32);
     let w = width as usize;
+    debug_assert!(w * height as usize <= u32::MAX as usize);
     let keys = &mut scratch.keys[..];
 
-    for (i, q) in cloud.xyz.iter().enumerate() {
-        let z = pf[2][0] * q[0] + pf[2][1] * q[1] + pf[2][2] * q[2] + pf[2][3];
-        // Rejects z ≤ 0 and NaN; z = +inf cannot win against a finite z and is dropped too.
-        if !(z > 0.0 && z < f32::INFINITY) {
-            continue;
+    // Two passes per block of points: a branch-free projection the compiler can vectorize,
+    // then the scatter into the z-buffer. Same arithmetic as a per-point loop, same result.
+    const BLOCK: usize = 256;
+    const OUTSIDE: u32 = u32::MAX;
+    let mut pix_of = [OUTSIDE; BLOCK];
+    let mut z_bits = [0u32; BLOCK];
+    for (b, block) in cloud.xyz.chunks(BLOCK).enumerate() {
+        for ((q, pix), zb) in block.iter().zip(pix_of.iter_mut()).zip(z_bits.iter_mut()) {
+            let z = pf[2][0] * q[0] + pf[2][1] * q[1] + pf[2][2] * q[2] + pf[2][3];
+            let inv_z = 1.0 / z;
+            let uh = (pf[0][0] * q[0] + pf[0][1] * q[1] + pf[0][2] * q[2] + pf[0][3]) * inv_z;
+            let vh = (pf[1][0] * q[0] + pf[1][1] * q[1] + pf[1][2] * q[2] + pf[1][3]) * inv_z;
+            // z ≤ 0, NaN and +inf are rejected; uh = u + 0.5 ≥ 0 inside, so truncation is
+            // floor (and avoids a libm call per point).
+            let inside =
+                z > 0.0 && z < f32::INFINITY && uh >= 0.0 && uh < wf && vh >= 0.0 && vh < hf;
+            let p = (vh as u32).wrapping_mul(w as u32).wrapping_add(uh as u32);
+            *pix = if inside { p } else { OUTSIDE };
+            *zb = z.to_bits();
         }
-        let inv_z = 1.0 / z;
-        let uh = (pf[0][0] * q[0] + pf[0][1] * q[1] + pf[0][2] * q[2] + pf[0][3]) * inv_z;
-        let vh = (pf[1][0] * q[0] + pf[1][1] * q[1] + pf[1][2] * q[2] + pf[1][3]) * inv_z;
-        // uh = u + 0.5 ≥ 0 here, so truncation is floor (and avoids a libm call per point).
-        if !(uh >= 0.0 && uh < wf && vh >= 0.0 && vh < hf) {
-            continue;
-        }
-        let pix = vh as usize * w + uh as usize;
-        let key = (u64::from(z.to_bits()) << 32) | i as u64;
-        if key < keys[pix] {
-            keys[pix] = key;
+        let base = b * BLOCK;
+        for (j, (&pix, &zb)) in pix_of[..block.len()].iter().zip(&z_bits).enumerate() {
+            if pix == OUTSIDE {
+                continue;
+            }
+            let key = (u64::from(zb) << 32) | (base + j) as u64;
+            let slot = &mut keys[pix as usize];
+            if key < *slot {
+                *slot = key;
+            }
         }
     }
 
