@@ -63,6 +63,9 @@ pub enum Error {
     /// The requested execution device is unavailable.
     #[error("{msg}")]
     Device { msg: String },
+    /// A bug: an invariant of the pipeline did not hold (exit code 1, please report).
+    #[error("internal error: {0}")]
+    Internal(String),
     /// The geometry source failed for a frame.
     #[error("frame {frame_id}: geometry: {msg}")]
     Geometry { frame_id: String, msg: String },

@@ -469,8 +469,8 @@ pub fn generate(
                                 break;
                             }
                             Err(_) => {
-                                stage1_error = Some(Error::Config(
-                                    "internal: the geometry stage stopped early".into(),
+                                stage1_error = Some(Error::Internal(
+                                    "the geometry stage stopped early".into(),
                                 ));
                                 break;
                             }
@@ -498,9 +498,7 @@ pub fn generate(
                 let outcomes: Vec<Result<FrameOutcome>> = slots
                     .into_iter()
                     .map(|s| {
-                        s.unwrap_or_else(|| {
-                            Err(Error::Config("internal: a frame was not rendered".into()))
-                        })
+                        s.unwrap_or_else(|| Err(Error::Internal("a frame was not rendered".into())))
                     })
                     .collect();
                 let mut ok = Vec::with_capacity(outcomes.len());
@@ -532,7 +530,7 @@ pub fn generate(
         drop(prx);
         let done = writer
             .join()
-            .map_err(|_| Error::Config("writer thread panicked".into()))?;
+            .map_err(|_| Error::Internal("the writer thread panicked".into()))?;
         computed?;
         done
     })?;
