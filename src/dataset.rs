@@ -82,6 +82,23 @@ pub struct Actions {
     pub data: Vec<f32>,
 }
 
+impl Frame {
+    /// Checks that a decoded `what` ("image" or "depth") read from `path` has the camera's size.
+    pub fn check_size(&self, what: &str, size: (u32, u32), path: &Path) -> Result<()> {
+        if size == (self.width, self.height) {
+            return Ok(());
+        }
+        Err(Error::Frame {
+            frame_id: self.id.clone(),
+            msg: format!(
+                "{what} is {}x{}, camera `{}` is {}x{}",
+                size.0, size.1, self.camera, self.width, self.height
+            ),
+            path: path.to_path_buf(),
+        })
+    }
+}
+
 /// A loaded and validated dataset.
 #[derive(Clone, Debug)]
 pub struct Dataset {

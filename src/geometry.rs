@@ -76,15 +76,6 @@ fn read_depth_file(frame: &Frame) -> Result<DepthMap> {
         msg,
         path: path.clone(),
     })?;
-    if (map.width, map.height) != (frame.width, frame.height) {
-        return Err(Error::Frame {
-            frame_id: frame.id.clone(),
-            msg: format!(
-                "depth is {}x{}, camera `{}` is {}x{}",
-                map.width, map.height, frame.camera, frame.width, frame.height
-            ),
-            path,
-        });
-    }
+    frame.check_size("depth", (map.width, map.height), &path)?;
     Ok(map)
 }

@@ -733,16 +733,7 @@ fn decode_frame(frame: &Frame) -> Result<Rgb8> {
         msg,
         path: frame.image.clone(),
     })?;
-    if (image.width, image.height) != (frame.width, frame.height) {
-        return Err(Error::Frame {
-            frame_id: frame.id.clone(),
-            msg: format!(
-                "image is {}x{}, camera `{}` is {}x{}",
-                image.width, image.height, frame.camera, frame.width, frame.height
-            ),
-            path: frame.image.clone(),
-        });
-    }
+    frame.check_size("image", (image.width, image.height), &frame.image)?;
     Ok(image)
 }
 
