@@ -13,20 +13,19 @@
 # banks (index.json present) and runs (train --resume) are reused.
 #
 # Full-run sizing: 400 training scenes rendered 128x96, bank --resize 64x48 with 4 views, eval on
-# 50 held-out scenes x 4 positions, 800 steps of batch 32 per run, peak lr 1e-3, spatial-softmax
+# 50 held-out scenes x 4 positions, 2000 steps of batch 32 per run, peak lr 1e-3, spatial-softmax
 # pooling. Seeds 0 1 2 for the headline rows (ddpm: robot-frame, oc-vla, oc-vla++), seed 0 for the
 # others (ddpm: oc-vla+synth, oc-vla+equiv; flow: robot-frame, oc-vla, oc-vla++).
-# A pilot here (200 scenes, ddpm, 300 steps, batch 32, lr 1e-3, ~0.3 s/step on the shared
-# machine) was far from converged: final-target error ~44 cm (oc-vla) and ~39 cm (robot-frame)
-# at position 0, success 0 for both; flow oc-vla: ~25 cm, success 0. 800 steps may still give
-# 0 % everywhere: run a longer pilot
-# (EVIDENCE_STEPS=2000 EVIDENCE_SEEDS=0 with --out elsewhere) before the full run and, if needed,
-# change EVIDENCE_STEPS / _BATCH for ALL variants (the estimate below scales linearly).
-# Estimate, from release step times measured on this 2-core machine while it was shared
-# (64x48, batch 32): ~0.19 s/step for single-view variants (robot-frame, oc-vla), ~0.45 s for
-# oc-vla+synth, ~0.55 s for oc-vla+equiv and oc-vla++. Per step of the whole grid:
-# 3 x (0.19 + 0.19 + 0.55) + 0.45 + 0.55 + (0.19 + 0.19 + 0.55) = 4.7 s, so 800 steps ~ 63 min;
-# data + banks ~ 2 min, evals ~ 5 min, cold release build ~ 3-5 min: ~ 75 min in all (< 90).
+# Pilot (these settings, oc-vla seed 0, evaluated at 500/1000/1500/2000 steps), final-target
+# error at position 0 / success: ddpm 20.1 / 11.6 / 9.6 / 9.4 cm, 0-2 %; flow 11.6 / 4.3 / 3.3 /
+# 3.0 cm, 30 % at 2000 steps (predicting the mean target would give 12.5 cm). A 300-step pilot
+# was at 25-44 cm. 2000 steps is what the 90-minute budget allows for the whole grid:
+# release step times on this 2-core machine, quiet (64x48, batch 32): ~0.105 s for single-view
+# variants (robot-frame, oc-vla), ~0.21 s for oc-vla+synth, ~0.22 s for oc-vla+equiv and
+# oc-vla++. Per step of the grid: 3 x (0.105 + 0.105 + 0.22) + 0.21 + 0.22 + (0.105 + 0.105 +
+# 0.22) = 2.15 s, so 2000 steps ~ 72 min; data + banks ~ 15 s, evals ~ 1 min, warm release build
+# ~ 1 min (a cold one 3-5 min): ~ 75-80 min in all (< 90). Change EVIDENCE_STEPS / _BATCH only
+# for ALL variants (the estimate scales linearly).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 ROOT=$(pwd)
@@ -53,7 +52,7 @@ if [ "$SMOKE" = 1 ]; then
 else
   OUT=${OUT:-runs/evidence}
   TRAIN_SCENES=400 EVAL_SCENES=50 WIDTH=128 HEIGHT=96 RESIZE=64x48 VIEWS=4
-  STEPS=800 BATCH=32 LR=1e-3
+  STEPS=2000 BATCH=32 LR=1e-3
   HEADLINE="ddpm:robot-frame ddpm:oc-vla ddpm:oc-vla++"
   OTHERS="ddpm:oc-vla+synth ddpm:oc-vla+equiv flow:robot-frame flow:oc-vla flow:oc-vla++"
   SEEDS="0 1 2"
