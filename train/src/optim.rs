@@ -69,8 +69,11 @@ impl AdamW {
             let (Some(m), Some(v)) = (self.m.get_mut(name), self.v.get_mut(name)) else {
                 continue;
             };
-            *m = ((&*m * c.beta1)? + (g * (1.0 - c.beta1))?)?;
-            *v = ((&*v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
+            // Gradients computed by `backward` carry their own op graph (which holds the step's
+            // activations), and m, v would chain every step's graph to the next: detach them.
+            let g = g.detach();
+            *m = ((&*m * c.beta1)? + (&g * (1.0 - c.beta1))?)?.detach();
+            *v = ((&*v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?.detach();
             let update = (&*m / bc1)?.div(&((&*v / bc2)?.sqrt()? + c.eps)?)?;
             let p = var.as_tensor();
             let next = ((p * (1.0 - lr * c.weight_decay))? - (update * lr)?)?;
