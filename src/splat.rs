@@ -14,10 +14,20 @@ use crate::camera::Intrinsics;
 use nalgebra::Matrix4;
 
 /// Points of one frame in its source camera frame (metres), with their colours.
+///
+/// Stored as structure-of-arrays (`x`, `y`, `z` and packed colours) so the projection in
+/// [`splat_view`] runs over contiguous lanes.
 #[derive(Clone, Debug, Default)]
 pub struct PointCloud {
-    pub xyz: Vec<[f32; 3]>,
-    pub rgb: Vec<[u8; 3]>,
+    x: Vec<f32>,
+    y: Vec<f32>,
+    z: Vec<f32>,
+    /// `r | g << 8 | b << 16`.
+    rgb: Vec<u32>,
+}
+
+fn pack_rgb(c: [u8; 3]) -> u32 {
+    u32::from_le_bytes([c[0], c[1], c[2], 0])
 }
 
 impl PointCloud {
@@ -37,10 +47,7 @@ impl PointCloud {
             .iter()
             .filter(|d| d.is_finite() && **d > 0.0)
             .count();
-        let mut cloud = PointCloud {
-            xyz: Vec::with_capacity(valid),
-            rgb: Vec::with_capacity(valid),
-        };
+        let mut cloud = PointCloud::with_capacity(valid);
         for row in 0..height as usize {
             let y = (row as f64 - k.cy) / k.fy;
             let x0 = (-k.cx - k.skew * y) / k.fx;
@@ -52,21 +59,54 @@ impl PointCloud {
                 }
                 let d = f64::from(d);
                 let x = x0 + col as f64 / k.fx;
-                cloud.xyz.push([(x * d) as f32, (y * d) as f32, d as f32]);
-                cloud.rgb.push([rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]]);
+                cloud.x.push((x * d) as f32);
+                cloud.y.push((y * d) as f32);
+                cloud.z.push(d as f32);
+                cloud
+                    .rgb
+                    .push(pack_rgb([rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]]));
             }
         }
         cloud
     }
 
+    /// A cloud from explicit points (source camera frame, metres) and colours, in that order
+    /// (the order decides exact depth ties). Panics if the lengths differ.
+    pub fn from_points(xyz: &[[f32; 3]], rgb: &[[u8; 3]]) -> Self {
+        assert_eq!(xyz.len(), rgb.len(), "one colour per point");
+        let mut cloud = PointCloud::with_capacity(xyz.len());
+        for (p, c) in xyz.iter().zip(rgb) {
+            cloud.x.push(p[0]);
+            cloud.y.push(p[1]);
+            cloud.z.push(p[2]);
+            cloud.rgb.push(pack_rgb(*c));
+        }
+        cloud
+    }
+
+    fn with_capacity(n: usize) -> Self {
+        PointCloud {
+            x: Vec::with_capacity(n),
+            y: Vec::with_capacity(n),
+            z: Vec::with_capacity(n),
+            rgb: Vec::with_capacity(n),
+        }
+    }
+
     /// Number of points.
     pub fn len(&self) -> usize {
-        self.xyz.len()
+        self.z.len()
     }
 
     /// Whether the cloud has no points.
     pub fn is_empty(&self) -> bool {
-        self.xyz.is_empty()
+        self.z.is_empty()
+    }
+
+    /// Point `i` (metres) and its colour.
+    pub fn point(&self, i: usize) -> ([f32; 3], [u8; 3]) {
+        let c = self.rgb[i].to_le_bytes();
+        ([self.x[i], self.y[i], self.z[i]], [c[0], c[1], c[2]])
     }
 }
 
@@ -79,12 +119,45 @@ pub struct SplatScratch {
 }
 
 const EMPTY: u64 = u64::MAX;
+/// Points per projection block.
+const BLOCK: usize = 256;
+/// Pixel index of a point that lands nowhere.
+const OUTSIDE: u32 = u32::MAX;
 
 /// Renders `cloud` into the camera `cam_k_from_cam` (relative to the cloud's camera) with
 /// intrinsics `k` at `width×height`, writing RGB (row-major, 3 bytes a pixel) into `rgb_out` and
 /// the validity mask (1 = valid, 0 = empty) into `mask_out`. Returns the number of valid pixels.
+///
+/// The same result, bit for bit, on every CPU: the projection is compiled three times (AVX-512,
+/// AVX2, baseline x86-64 / other targets) and picked at run time, and every variant does the same
+/// IEEE-754 operations in the same order (Rust never fuses a multiply and an add).
 #[allow(clippy::too_many_arguments)]
 pub fn splat_view(
+    cloud: &PointCloud,
+    cam_k_from_cam: &Matrix4<f64>,
+    k: &Intrinsics,
+    width: u32,
+    height: u32,
+    scratch: &mut SplatScratch,
+    rgb_out: &mut [u8],
+    mask_out: &mut [u8],
+) -> u64 {
+    splat_view_with(
+        simd::best(),
+        cloud,
+        cam_k_from_cam,
+        k,
+        width,
+        height,
+        scratch,
+        rgb_out,
+        mask_out,
+    )
+}
+
+#[allow(clippy::too_many_arguments)]
+fn splat_view_with(
+    level: simd::Level,
     cloud: &PointCloud,
     cam_k_from_cam: &Matrix4<f64>,
     k: &Intrinsics,
@@ -97,6 +170,15 @@ pub fn splat_view(
     let n_pix = (width as usize) * (height as usize);
     assert_eq!(rgb_out.len(), 3 * n_pix, "rgb_out has the wrong size");
     assert_eq!(mask_out.len(), n_pix, "mask_out has the wrong size");
+    assert!(
+        width <= i32::MAX as u32 && height <= i32::MAX as u32 && n_pix < OUTSIDE as usize,
+        "image too large: {width}x{height}"
+    );
+    assert!(
+        cloud.len() < u32::MAX as usize,
+        "too many points: {}",
+        cloud.len()
+    );
     scratch.keys.clear();
     scratch.keys.resize(n_pix, EMPTY);
 
@@ -109,34 +191,26 @@ pub fn splat_view(
         p[(0, j)] += 0.5 * p[(2, j)];
         p[(1, j)] += 0.5 * p[(2, j)];
     }
-    let pf: [[f32; 4]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| p[(i, j)] as f32));
-    let (wf, hf) = (width as f32, height as f32);
-    let w = width as usize;
-    debug_assert!(w * height as usize <= u32::MAX as usize);
+    let proj = Projection {
+        p: std::array::from_fn(|i| std::array::from_fn(|j| p[(i, j)] as f32)),
+        width,
+        height,
+    };
     let keys = &mut scratch.keys[..];
 
-    // Two passes per block of points: a branch-free projection the compiler can vectorize,
-    // then the scatter into the z-buffer. Same arithmetic as a per-point loop, same result.
-    const BLOCK: usize = 256;
-    const OUTSIDE: u32 = u32::MAX;
+    // Two passes per block of points: a branch-free projection the compiler vectorizes, then
+    // the scatter into the z-buffer. Same arithmetic as a per-point loop, same result.
     let mut pix_of = [OUTSIDE; BLOCK];
     let mut z_bits = [0u32; BLOCK];
-    for (b, block) in cloud.xyz.chunks(BLOCK).enumerate() {
-        for ((q, pix), zb) in block.iter().zip(pix_of.iter_mut()).zip(z_bits.iter_mut()) {
-            let z = pf[2][0] * q[0] + pf[2][1] * q[1] + pf[2][2] * q[2] + pf[2][3];
-            let inv_z = 1.0 / z;
-            let uh = (pf[0][0] * q[0] + pf[0][1] * q[1] + pf[0][2] * q[2] + pf[0][3]) * inv_z;
-            let vh = (pf[1][0] * q[0] + pf[1][1] * q[1] + pf[1][2] * q[2] + pf[1][3]) * inv_z;
-            // z ≤ 0, NaN and +inf are rejected; uh = u + 0.5 ≥ 0 inside, so truncation is
-            // floor (and avoids a libm call per point).
-            let inside =
-                z > 0.0 && z < f32::INFINITY && uh >= 0.0 && uh < wf && vh >= 0.0 && vh < hf;
-            let p = (vh as u32).wrapping_mul(w as u32).wrapping_add(uh as u32);
-            *pix = if inside { p } else { OUTSIDE };
-            *zb = z.to_bits();
-        }
+    let blocks = cloud
+        .x
+        .chunks(BLOCK)
+        .zip(cloud.y.chunks(BLOCK))
+        .zip(cloud.z.chunks(BLOCK));
+    for (b, ((xs, ys), zs)) in blocks.enumerate() {
+        simd::project_block(level, &proj, xs, ys, zs, &mut pix_of, &mut z_bits);
         let base = b * BLOCK;
-        for (j, (&pix, &zb)) in pix_of[..block.len()].iter().zip(&z_bits).enumerate() {
+        for (j, (&pix, &zb)) in pix_of[..xs.len()].iter().zip(&z_bits).enumerate() {
             if pix == OUTSIDE {
                 continue;
             }
@@ -148,22 +222,156 @@ pub fn splat_view(
         }
     }
 
+    // Resolve, branch-free: an empty pixel reads any colour and masks it to black.
     let mut valid = 0u64;
+    let last = cloud.rgb.len().saturating_sub(1);
+    let colour_of = |i: usize| cloud.rgb.get(i.min(last)).copied().unwrap_or(0);
     for ((&key, rgb), m) in keys
         .iter()
         .zip(rgb_out.chunks_exact_mut(3))
         .zip(mask_out.iter_mut())
     {
-        if key == EMPTY {
-            rgb.fill(0);
-            *m = 0;
-        } else {
-            rgb.copy_from_slice(&cloud.rgb[(key & 0xffff_ffff) as usize]);
-            *m = 1;
-            valid += 1;
-        }
+        let hit = key != EMPTY;
+        let c = colour_of((key & 0xffff_ffff) as usize) & 0u32.wrapping_sub(u32::from(hit));
+        rgb.copy_from_slice(&c.to_le_bytes()[..3]);
+        *m = u8::from(hit);
+        valid += u64::from(hit);
     }
     valid
+}
+
+/// The 3×4 projection (rows 0, 1 offset by half a pixel) and the image size.
+struct Projection {
+    p: [[f32; 4]; 3],
+    width: u32,
+    height: u32,
+}
+
+/// The projection pass, compiled per instruction-set level.
+mod simd {
+    use super::{BLOCK, OUTSIDE, Projection};
+
+    #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+    pub(super) enum Level {
+        Baseline,
+        #[cfg(target_arch = "x86_64")]
+        Avx2,
+        #[cfg(target_arch = "x86_64")]
+        Avx512,
+    }
+
+    /// The widest level this CPU runs.
+    pub(super) fn best() -> Level {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Level::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                return Level::Avx2;
+            }
+        }
+        Level::Baseline
+    }
+
+    /// Every level this CPU runs (for the equality test).
+    #[cfg(test)]
+    pub(super) fn available() -> Vec<Level> {
+        let mut v = vec![Level::Baseline];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                v.push(Level::Avx2);
+            }
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                v.push(Level::Avx512);
+            }
+        }
+        v
+    }
+
+    /// Projects one block (at most [`BLOCK`] points): pixel index (or [`OUTSIDE`]) and depth
+    /// bits per point.
+    #[allow(unsafe_code)]
+    pub(super) fn project_block(
+        level: Level,
+        proj: &Projection,
+        xs: &[f32],
+        ys: &[f32],
+        zs: &[f32],
+        pix_of: &mut [u32; BLOCK],
+        z_bits: &mut [u32; BLOCK],
+    ) {
+        match level {
+            Level::Baseline => body(proj, xs, ys, zs, pix_of, z_bits),
+            // SAFETY: `Avx2` / `Avx512` come only from `best()` / `available()`, which checked
+            // that this CPU has the features.
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx2 => unsafe { avx2(proj, xs, ys, zs, pix_of, z_bits) },
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx512 => unsafe { avx512(proj, xs, ys, zs, pix_of, z_bits) },
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn avx2(
+        proj: &Projection,
+        xs: &[f32],
+        ys: &[f32],
+        zs: &[f32],
+        pix_of: &mut [u32; BLOCK],
+        z_bits: &mut [u32; BLOCK],
+    ) {
+        body(proj, xs, ys, zs, pix_of, z_bits)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn avx512(
+        proj: &Projection,
+        xs: &[f32],
+        ys: &[f32],
+        zs: &[f32],
+        pix_of: &mut [u32; BLOCK],
+        z_bits: &mut [u32; BLOCK],
+    ) {
+        body(proj, xs, ys, zs, pix_of, z_bits)
+    }
+
+    #[inline(always)]
+    #[allow(unsafe_code)]
+    fn body(
+        proj: &Projection,
+        xs: &[f32],
+        ys: &[f32],
+        zs: &[f32],
+        pix_of: &mut [u32; BLOCK],
+        z_bits: &mut [u32; BLOCK],
+    ) {
+        let pf = &proj.p;
+        let (wf, hf) = (proj.width as f32, proj.height as f32);
+        let w = proj.width;
+        let n = xs.len().min(ys.len()).min(zs.len()).min(BLOCK);
+        for i in 0..n {
+            let (x, y, zc) = (xs[i], ys[i], zs[i]);
+            let z = pf[2][0] * x + pf[2][1] * y + pf[2][2] * zc + pf[2][3];
+            let inv_z = 1.0 / z;
+            let uh = (pf[0][0] * x + pf[0][1] * y + pf[0][2] * zc + pf[0][3]) * inv_z;
+            let vh = (pf[1][0] * x + pf[1][1] * y + pf[1][2] * zc + pf[1][3]) * inv_z;
+            // z ≤ 0, NaN and +inf are rejected; uh = u + 0.5 ≥ 0 inside, so truncation is
+            // floor (and avoids a libm call per point).
+            let inside =
+                z > 0.0 && z < f32::INFINITY && uh >= 0.0 && uh < wf && vh >= 0.0 && vh < hf;
+            let (uc, vc) = if inside { (uh, vh) } else { (0.0, 0.0) };
+            // SAFETY: uc ∈ [0, width) and vc ∈ [0, height) (or both 0), finite, and width,
+            // height ≤ i32::MAX (asserted by the caller): in range for i32.
+            let (ui, vi) = unsafe { (uc.to_int_unchecked::<i32>(), vc.to_int_unchecked::<i32>()) };
+            let p = (vi as u32).wrapping_mul(w).wrapping_add(ui as u32);
+            pix_of[i] = if inside { p } else { OUTSIDE };
+            z_bits[i] = z.to_bits();
+        }
+    }
 }
 
 /// Coverage as stored in banks: `valid / (W·H)` computed in f64 and rounded to f32.
@@ -187,6 +395,39 @@ mod tests {
     }
 
     proptest! {
+        #[test]
+        fn every_instruction_set_level_gives_the_same_bytes(
+            n in 0usize..700, seed in any::<u64>(), tx in -0.3f64..0.3, ry in -0.3f64..0.3
+        ) {
+            let (w, h) = (23u32, 17u32);
+            let kk = k(w, h);
+            let mut state = seed | 1;
+            let mut next = || { state ^= state << 13; state ^= state >> 7; state ^= state << 17; state };
+            let mut unit = || (next() % 10_000) as f32 / 10_000.0;
+            let xyz: Vec<[f32; 3]> = (0..n).map(|i| match i % 50 {
+                0 => [f32::NAN, 0.0, 1.0],
+                1 => [0.0, 0.0, -1.0],
+                2 => [0.0, 0.0, f32::INFINITY],
+                3 => [1.0e9, 0.0, 1.0],
+                _ => [unit() * 2.0 - 1.0, unit() * 1.6 - 0.8, 0.3 + unit() * 2.0],
+            }).collect();
+            let rgb: Vec<[u8; 3]> = (0..n).map(|i| [i as u8, (i >> 8) as u8, 7]).collect();
+            let cloud = PointCloud::from_points(&xyz, &rgb);
+            let mut m = Matrix4::identity();
+            let (c, s) = (ry.cos(), ry.sin());
+            m[(0, 0)] = c; m[(0, 2)] = s; m[(2, 0)] = -s; m[(2, 2)] = c; m[(0, 3)] = tx;
+            let render = |level| {
+                let mut out = vec![9u8; (3 * w * h) as usize];
+                let mut mask = vec![9u8; (w * h) as usize];
+                let valid = splat_view_with(level, &cloud, &m, &kk, w, h, &mut SplatScratch::default(), &mut out, &mut mask);
+                (valid, out, mask)
+            };
+            let reference = render(simd::Level::Baseline);
+            for level in simd::available() {
+                prop_assert_eq!(&render(level), &reference, "level {:?}", level);
+            }
+        }
+
         #[test]
         fn identity_reproduces_source_at_valid_pixels(
             w in 4u32..40, h in 4u32..40, seed in any::<u64>(), skew in -0.5f64..0.5
@@ -220,14 +461,11 @@ mod tests {
             let dir = kk.unproject(col as f64, row as f64, 1.0);
             let pt = |z: f32| [dir[0] as f32 * z, dir[1] as f32 * z, z];
             let (near, far) = (pt(z_near), pt(z_near + dz));
-            let mut cloud = PointCloud::default();
-            if near_first {
-                cloud.xyz = vec![near, far];
-                cloud.rgb = vec![[255, 0, 0], [0, 0, 255]];
+            let cloud = if near_first {
+                PointCloud::from_points(&[near, far], &[[255, 0, 0], [0, 0, 255]])
             } else {
-                cloud.xyz = vec![far, near];
-                cloud.rgb = vec![[0, 0, 255], [255, 0, 0]];
-            }
+                PointCloud::from_points(&[far, near], &[[0, 0, 255], [255, 0, 0]])
+            };
             let mut out = vec![0u8; 16 * 12 * 3];
             let mut mask = vec![0u8; 16 * 12];
             let valid = splat_view(&cloud, &Matrix4::identity(), &kk, 16, 12, &mut SplatScratch::default(), &mut out, &mut mask);
@@ -240,10 +478,10 @@ mod tests {
     #[test]
     fn points_behind_or_outside_are_dropped() {
         let kk = k(8, 8);
-        let cloud = PointCloud {
-            xyz: vec![[0.0, 0.0, -1.0], [100.0, 0.0, 1.0], [0.0, 0.0, 0.0]],
-            rgb: vec![[1, 1, 1]; 3],
-        };
+        let cloud = PointCloud::from_points(
+            &[[0.0, 0.0, -1.0], [100.0, 0.0, 1.0], [0.0, 0.0, 0.0]],
+            &[[1, 1, 1]; 3],
+        );
         let mut out = vec![7u8; 8 * 8 * 3];
         let mut mask = vec![7u8; 64];
         let valid = splat_view(
