@@ -737,6 +737,11 @@ fn decode_frame(frame: &Frame) -> Result<Rgb8> {
     Ok(image)
 }
 
+thread_local! {
+    /// Each render thread's z-buffer, kept across views and frames.
+    static SCRATCH: std::cell::RefCell<SplatScratch> = std::cell::RefCell::new(SplatScratch::default());
+}
+
 /// Samples perturbations and renders one frame's views from its image and metric depth.
 fn render_frame(plan: &Plan<'_>, frame: &Frame, prepared: Prepared) -> Result<FrameOutcome> {
     let Prepared { image, depth } = prepared;
@@ -777,33 +782,43 @@ fn render_frame(plan: &Plan<'_>, frame: &Frame, prepared: Prepared) -> Result<Fr
     let n_pix = ow as usize * oh as usize;
     let mut rng = frame_rng(cfg.seed, &frame.id);
     let mut kept: Vec<RenderedView> = Vec::with_capacity(views);
+    // Buffers of rejected candidates are reused by the next ones (the splat writes every byte).
+    let mut spare: Vec<ViewBuffers> = Vec::new();
     let mut attempts = 0u32;
     while kept.len() < views && attempts < cfg.max_attempts {
         let batch = ((views - kept.len()) as u32).min(cfg.max_attempts - attempts);
-        let candidates: Vec<Matrix4<f64>> =
-            (0..batch).map(|_| cfg.bounds.sample(&mut rng)).collect();
+        let candidates: Vec<(Matrix4<f64>, ViewBuffers)> = (0..batch)
+            .map(|_| {
+                let bufs = spare
+                    .pop()
+                    .unwrap_or_else(|| (vec![0u8; 3 * n_pix], vec![0u8; n_pix]));
+                (cfg.bounds.sample(&mut rng), bufs)
+            })
+            .collect();
         attempts += batch;
         let rendered: Vec<_> = candidates
             .into_par_iter()
-            .map_init(SplatScratch::default, |scratch, cam_k_from_cam| {
-                let mut rgb = vec![0u8; 3 * n_pix];
-                let mut mask = vec![0u8; n_pix];
-                let valid = splat_view(
-                    &cloud,
-                    &cam_k_from_cam,
-                    &k_out,
-                    ow,
-                    oh,
-                    scratch,
-                    &mut rgb,
-                    &mut mask,
-                );
+            .map(|(cam_k_from_cam, (mut rgb, mut mask))| {
+                let valid = SCRATCH.with_borrow_mut(|scratch| {
+                    splat_view(
+                        &cloud,
+                        &cam_k_from_cam,
+                        &k_out,
+                        ow,
+                        oh,
+                        scratch,
+                        &mut rgb,
+                        &mut mask,
+                    )
+                });
                 (cam_k_from_cam, rgb, mask, coverage(valid, ow, oh))
             })
             .collect();
         for r in rendered {
             if f64::from(r.3) >= cfg.min_coverage && kept.len() < views {
                 kept.push(r);
+            } else {
+                spare.push((r.1, r.2));
             }
         }
     }
@@ -832,6 +847,9 @@ fn render_frame(plan: &Plan<'_>, frame: &Frame, prepared: Prepared) -> Result<Fr
     }
     Ok(FrameOutcome::Written(Box::new(out)))
 }
+
+/// A view's RGB and mask buffers.
+type ViewBuffers = (Vec<u8>, Vec<u8>);
 
 /// A candidate view: `cam_k_from_cam`, RGB, mask, coverage.
 type RenderedView = (Matrix4<f64>, Vec<u8>, Vec<u8>, f32);

@@ -28,6 +28,9 @@ pub struct Written {
     pub sha256: String,
 }
 
+/// Write buffer of [`write_shard`]: chunks of this size or larger bypass it.
+const WRITE_BUFFER_BYTES: usize = 64 << 10;
+
 /// Writes a shard to `dir/name` atomically and returns its size and sha256. Each chunk is
 /// dropped as soon as it is written, so owned chunks free their memory progressively.
 pub fn write_shard(
@@ -43,7 +46,9 @@ pub fn write_shard(
         let file = std::fs::File::create(&tmp)?;
         let mut hasher = Sha256::new();
         let mut total = 0u64;
-        let mut w = BufWriter::with_capacity(1 << 20, file);
+        // Small tensors are buffered; anything of at least the buffer's size (every image)
+        // goes straight to the file instead of being copied through the buffer first.
+        let mut w = BufWriter::with_capacity(WRITE_BUFFER_BYTES, file);
         let mut put = |w: &mut BufWriter<std::fs::File>, b: &[u8]| -> std::io::Result<()> {
             hasher.update(b);
             total += b.len() as u64;
