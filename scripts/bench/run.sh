@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
 # Whole-process benchmark, one command:  bash scripts/bench/run.sh [FRAMES] [--rss-check]
+# (BENCH_REPEAT=N: interleaved repeats of the disk-bound runs, median reported; default 3)
 #
 # Builds release, makes a synthetic 640x480 RGB-D dataset of FRAMES frames (default 100) with
 # the fixture generator, and times on the same frames: viewbank generate --threads 1 and with
@@ -13,6 +14,7 @@ cd "$(dirname "$0")/../.."
 FRAMES=${1:-100}
 RSS_CHECK=0
 for a in "$@"; do [ "$a" = --rss-check ] && RSS_CHECK=1; done
+REPEAT=${BENCH_REPEAT:-3}
 CMD="bash scripts/bench/run.sh $*"
 bash scripts/setup-venv.sh
 cargo build --release --locked -p viewbank --examples --bins -q
@@ -32,17 +34,25 @@ dataset() { # N -> path (cached)
 measure() { $PY scripts/bench/measure.py "$@"; }
 
 DS=$(dataset "$FRAMES")
-rm -rf "$WORK"/out-*
-echo "generate --threads 1" >&2
-G1=$(measure "$VB" generate "$DS" --out "$WORK/out-t1" --threads 1 --quiet --json)
-echo "generate (all cores)" >&2
-GN=$(measure "$VB" generate "$DS" --out "$WORK/out-tn" --quiet --json)
-BYTES=$($PY -c "import json,sys; print(json.loads(json.loads(sys.argv[1])['stdout'])['bytes_written'])" "$GN")
-SHARDS=$($PY -c "import json,sys; print(json.loads(json.loads(sys.argv[1])['stdout'])['shards_written'])" "$GN")
+rm -rf "$WORK"/out-* "$WORK"/m-*.json
+# The three disk-bound runs are repeated REPEAT times, interleaved (t1, all cores, floor, t1, ...),
+# and each is reported by its median wall time: single runs vary by +-50 % on a VM's disk.
+for r in $(seq 1 "$REPEAT"); do
+  echo "generate --threads 1 (run $r/$REPEAT)" >&2
+  measure "$VB" generate "$DS" --out "$WORK/out-t1" --threads 1 --quiet --json > "$WORK/m-t1-$r.json"
+  rm -rf "$WORK/out-t1"
+  echo "generate, all cores (run $r/$REPEAT)" >&2
+  measure "$VB" generate "$DS" --out "$WORK/out-tn" --quiet --json > "$WORK/m-tn-$r.json"
+  BYTES=$($PY -c "import json,sys; print(json.loads(json.load(open(sys.argv[1]))['stdout'])['bytes_written'])" "$WORK/m-tn-$r.json")
+  SHARDS=$($PY -c "import json,sys; print(json.loads(json.load(open(sys.argv[1]))['stdout'])['shards_written'])" "$WORK/m-tn-$r.json")
+  rm -rf "$WORK/out-tn"
+  echo "I/O floor (run $r/$REPEAT)" >&2
+  measure target/release/examples/io_floor "$DS" "$WORK/out-floor" "$BYTES" "$SHARDS" > "$WORK/m-floor-$r.json"
+  rm -rf "$WORK/out-floor"
+done
 echo "numpy baseline" >&2
 NP=$(measure "$PY" scripts/bench/numpy_baseline.py "$DS" "$WORK/out-np")
-echo "I/O floor" >&2
-FL=$(measure target/release/examples/io_floor "$DS" "$WORK/out-floor" "$BYTES" "$SHARDS")
+rm -rf "$WORK/out-np"
 RSS1000=""
 if [ "$RSS_CHECK" = 1 ]; then
   DS1000=$(dataset 1000)
@@ -57,28 +67,36 @@ echo "criterion kernels" >&2
 KERNELS=$(cargo bench -q -p viewbank --bench kernels -- --warm-up-time 1 --measurement-time 4 2>/dev/null | grep -E "^kernels/|time:|thrpt:" | grep -v "%" || true)
 rm -rf "$WORK"/out-*
 
-$PY - "$FRAMES" "$G1" "$GN" "$NP" "$FL" "$SM" "$SLOWN" "$RSS1000" "$KERNELS" "$CMD" <<'PYEOF'
-import json, os, platform, subprocess, sys, datetime
-frames, g1, gn, np_, fl, sm, slown, rss1000, kernels, cmd = sys.argv[1:]
+$PY - "$FRAMES" "$WORK" "$NP" "$SM" "$SLOWN" "$RSS1000" "$KERNELS" "$CMD" "$REPEAT" <<'PYEOF'
+import glob, json, os, platform, statistics, subprocess, sys, datetime
+frames, work, np_, sm, slown, rss1000, kernels, cmd, repeat = sys.argv[1:]
 frames, slown = int(frames), int(slown)
-g1, gn, np_, fl, sm = (json.loads(x) for x in (g1, gn, np_, fl, sm))
+np_, sm = (json.loads(x) for x in (np_, sm))
+def runs(name):
+    rs = [json.load(open(p)) for p in sorted(glob.glob(f"{work}/m-{name}-*.json"))]
+    rs.sort(key=lambda r: r["wall_s"])
+    med = rs[(len(rs) - 1) // 2]
+    return med, [r["wall_s"] for r in rs]
+(g1, w1), (gn, wn), (fl, wfl) = runs("t1"), runs("tn"), runs("floor")
 s1, sn, ssm = (json.loads(x["stdout"]) for x in (g1, gn, sm))
 sfl = json.loads(fl["stdout"])
 cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
 views = s1["views_written"]
 mb = sn["bytes_written"] / 1e6
-def row(name, r, wall):
-    return f"| {name} | {frames / wall:.1f} | {views / wall:.0f} | {mb / wall:.1f} | {r['max_rss_mb']:.0f} | {wall:.2f} |"
+def row(name, r, wall, walls=None):
+    every = ", ".join(f"{w:.2f}" for w in (walls or [wall]))
+    return f"| {name} | {frames / wall:.1f} | {views / wall:.0f} | {mb / wall:.1f} | {r['max_rss_mb']:.0f} | {wall:.2f} | {every} |"
 lines = [
     "# Performance", "",
     f"Measured {datetime.date.today()} on `{platform.node()}`: {os.cpu_count()} cores (`nproc`), {cpu}.",
     f"Command: `{cmd}` (everything below comes from that one run; numbers vary with other load on the machine).", "",
     f"## Whole process: {frames} synthetic 640×480 RGB-D frames, 10 views each, default flags", "",
-    "| run | frames/s | views/s | MB/s written | peak RSS (MB) | wall (s) |", "|---|---|---|---|---|---|",
-    row("viewbank generate --threads 1", g1, g1["wall_s"]),
-    row(f"viewbank generate (all {os.cpu_count()} cores)", gn, gn["wall_s"]),
+    f"The viewbank and I/O-floor rows are the median of {repeat} interleaved runs (every run's wall time in the last column); NumPy ran once.", "",
+    "| run | frames/s | views/s | MB/s written | peak RSS (MB) | wall (s) | every run's wall (s) |", "|---|---|---|---|---|---|---|",
+    row("viewbank generate --threads 1", g1, g1["wall_s"], w1),
+    row(f"viewbank generate (all {os.cpu_count()} cores)", gn, gn["wall_s"], wn),
     row("NumPy baseline (scripts/bench/numpy_baseline.py)", np_, np_["wall_s"]),
-    row("I/O floor (examples/io_floor.rs: decode + write the same bytes)", fl, fl["wall_s"]), "",
+    row("I/O floor (examples/io_floor.rs: decode + write the same bytes)", fl, fl["wall_s"], wfl), "",
 ]
 r_np = np_["wall_s"] / g1["wall_s"]
 r_floor = gn["wall_s"] / fl["wall_s"]
