@@ -26,6 +26,9 @@
 # 0.22) = 2.15 s, so 2000 steps ~ 72 min; data + banks ~ 15 s, evals ~ 1 min, warm release build
 # ~ 1 min (a cold one 3-5 min): ~ 75-80 min in all (< 90). Change EVIDENCE_STEPS / _BATCH only
 # for ALL variants (the estimate scales linearly).
+# Measured: the full run of docs/EVIDENCE.md took 65.4 min (warm build) on this machine.
+# report.py writes the reading section as a TODO: after a rerun, rewrite it by hand from the
+# new numbers (docs/EVIDENCE.md's reading belongs to the run it describes).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 ROOT=$(pwd)
