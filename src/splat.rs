@@ -47,27 +47,40 @@ impl PointCloud {
             .iter()
             .filter(|d| d.is_finite() && **d > 0.0)
             .count();
-        let mut cloud = PointCloud::with_capacity(valid);
-        for row in 0..height as usize {
+        // Local vectors (not the struct's fields), so their lengths can stay in registers.
+        let (mut xs, mut ys, mut zs) = (
+            Vec::with_capacity(valid),
+            Vec::with_capacity(valid),
+            Vec::with_capacity(valid),
+        );
+        let mut cols = Vec::with_capacity(valid);
+        let w = width as usize;
+        for (row, (depth_row, rgb_row)) in depth_m
+            .chunks_exact(w.max(1))
+            .zip(rgb.chunks_exact(3 * w.max(1)))
+            .enumerate()
+            .take(height as usize)
+        {
             let y = (row as f64 - k.cy) / k.fy;
             let x0 = (-k.cx - k.skew * y) / k.fx;
-            for col in 0..width as usize {
-                let i = row * width as usize + col;
-                let d = depth_m[i];
+            for (col, (&d, c)) in depth_row.iter().zip(rgb_row.chunks_exact(3)).enumerate() {
                 if !(d.is_finite() && d > 0.0) {
                     continue;
                 }
                 let d = f64::from(d);
                 let x = x0 + col as f64 / k.fx;
-                cloud.x.push((x * d) as f32);
-                cloud.y.push((y * d) as f32);
-                cloud.z.push(d as f32);
-                cloud
-                    .rgb
-                    .push(pack_rgb([rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]]));
+                xs.push((x * d) as f32);
+                ys.push((y * d) as f32);
+                zs.push(d as f32);
+                cols.push(pack_rgb([c[0], c[1], c[2]]));
             }
         }
-        cloud
+        PointCloud {
+            x: xs,
+            y: ys,
+            z: zs,
+            rgb: cols,
+        }
     }
 
     /// A cloud from explicit points (source camera frame, metres) and colours, in that order

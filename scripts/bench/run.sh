@@ -85,14 +85,15 @@ views = s1["views_written"]
 mb = sn["bytes_written"] / 1e6
 def row(name, r, wall, walls=None):
     every = ", ".join(f"{w:.2f}" for w in (walls or [wall]))
-    return f"| {name} | {frames / wall:.1f} | {views / wall:.0f} | {mb / wall:.1f} | {r['max_rss_mb']:.0f} | {wall:.2f} | {every} |"
+    return f"| {name} | {frames / wall:.1f} | {views / wall:.0f} | {mb / wall:.1f} | {r['max_rss_mb']:.0f} | {wall:.2f} | {r['cpu_s']:.2f} | {every} |"
 lines = [
     "# Performance", "",
     f"Measured {datetime.date.today()} on `{platform.node()}`: {os.cpu_count()} cores (`nproc`), {cpu}.",
     f"Command: `{cmd}` (everything below comes from that one run; numbers vary with other load on the machine).", "",
     f"## Whole process: {frames} synthetic 640×480 RGB-D frames, 10 views each, default flags", "",
     f"The viewbank and I/O-floor rows are the median of {repeat} interleaved runs (every run's wall time in the last column); NumPy ran once.", "",
-    "| run | frames/s | views/s | MB/s written | peak RSS (MB) | wall (s) | every run's wall (s) |", "|---|---|---|---|---|---|---|",
+    "`--threads 1` is one worker thread (decoding and rendering) plus the pipeline's geometry and writer threads, so it can use more than one core; CPU s (user + system) shows how much.", "",
+    "| run | frames/s | views/s | MB/s written | peak RSS (MB) | wall (s) | CPU (s) | every run's wall (s) |", "|---|---|---|---|---|---|---|---|",
     row("viewbank generate --threads 1", g1, g1["wall_s"], w1),
     row(f"viewbank generate (all {os.cpu_count()} cores)", gn, gn["wall_s"], wn),
     row("NumPy baseline (scripts/bench/numpy_baseline.py)", np_, np_["wall_s"]),
