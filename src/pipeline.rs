@@ -9,7 +9,7 @@
 
 use crate::bank::index::{FailedFrame, build_index_with_hashes, shards_present};
 use crate::bank::shard::{TensorData, f32_bytes, f64_bytes};
-use crate::bank::{BankIndex, read_shard_header, write_shard_recycling};
+use crate::bank::{BankIndex, read_shard_header, write_shard};
 use crate::camera::Intrinsics;
 use crate::config::BankConfig;
 use crate::dataset::{Dataset, Frame, LoadOptions};
@@ -275,58 +275,6 @@ struct Plan<'a> {
     config: BankConfig,
     out_w: u32,
     out_h: u32,
-    /// View and mask buffers handed back by the writer, for the next frames.
-    buffers: BufferPool,
-}
-
-/// Image buffers written by the writer thread, reused by the render threads: no fresh pages,
-/// no zero-fill, and peak memory that does not depend on the allocator. Holds at most `cap`
-/// buffers of each of the two sizes (RGB and mask); every byte is overwritten by the splat.
-struct BufferPool {
-    rgb_len: usize,
-    mask_len: usize,
-    cap: usize,
-    rgb: std::sync::Mutex<Vec<Vec<u8>>>,
-    mask: std::sync::Mutex<Vec<Vec<u8>>>,
-}
-
-impl BufferPool {
-    fn new(n_pix: usize, cap: usize) -> Self {
-        BufferPool {
-            rgb_len: 3 * n_pix,
-            mask_len: n_pix,
-            cap,
-            rgb: std::sync::Mutex::new(Vec::new()),
-            mask: std::sync::Mutex::new(Vec::new()),
-        }
-    }
-
-    fn stack(&self, len: usize) -> Option<&std::sync::Mutex<Vec<Vec<u8>>>> {
-        if len == self.rgb_len {
-            Some(&self.rgb)
-        } else if len == self.mask_len {
-            Some(&self.mask)
-        } else {
-            None
-        }
-    }
-
-    /// A buffer of `len` bytes (contents unspecified).
-    fn take(&self, len: usize) -> Vec<u8> {
-        self.stack(len)
-            .and_then(|m| m.lock().ok().and_then(|mut v| v.pop()))
-            .unwrap_or_else(|| vec![0u8; len])
-    }
-
-    /// Returns a buffer; one of another size, or beyond the cap, is dropped.
-    fn give(&self, buf: Vec<u8>) {
-        if let Some(m) = self.stack(buf.len())
-            && let Ok(mut v) = m.lock()
-            && v.len() < self.cap
-        {
-            v.push(buf);
-        }
-    }
 }
 
 /// Runs `generate`. Frames that fail (coverage, no geometry) are recorded and skipped; bad
@@ -357,16 +305,12 @@ pub fn generate(
         resize: opts.resize.map(|(w, h)| [w, h]),
         geometry: geometry.describe(),
     };
-    let n_pix = out_w as usize * out_h as usize;
-    // One shard's worth: what the writer returns per shard.
-    let pool_cap = opts.frames_per_shard as usize * opts.views as usize;
     let plan = Plan {
         opts,
         dataset,
         config,
         out_w,
         out_h,
-        buffers: BufferPool::new(n_pix, pool_cap),
     };
     let fps = opts.frames_per_shard as usize;
     let n_frames = plan.dataset.frames.len();
@@ -847,7 +791,7 @@ fn render_frame(plan: &Plan<'_>, frame: &Frame, prepared: Prepared) -> Result<Fr
             .map(|_| {
                 let bufs = spare
                     .pop()
-                    .unwrap_or_else(|| (plan.buffers.take(3 * n_pix), plan.buffers.take(n_pix)));
+                    .unwrap_or_else(|| (vec![0u8; 3 * n_pix], vec![0u8; n_pix]));
                 (cfg.bounds.sample(&mut rng), bufs)
             })
             .collect();
@@ -1064,12 +1008,11 @@ fn write_shard_job(
             )),
         );
     }
-    let w = write_shard_recycling(
+    let w = write_shard(
         &plan.out(),
         &schema::shard_file_name(job.shard),
         &metadata,
         tensors,
-        &mut |buf| plan.buffers.give(buf),
     )?;
     Ok((w, failures))
 }
@@ -1077,31 +1020,6 @@ fn write_shard_job(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn buffer_pool_reuses_only_its_two_sizes_up_to_the_cap() {
-        let pool = BufferPool::new(4, 2);
-        let a = vec![7u8; 12];
-        let ptr = a.as_ptr();
-        pool.give(a);
-        pool.give(vec![1u8; 5]); // another size: dropped
-        let b = pool.take(12);
-        assert_eq!(
-            (b.len(), b.as_ptr()),
-            (12, ptr),
-            "the returned buffer is reused"
-        );
-        assert_eq!(
-            pool.take(5).len(),
-            5,
-            "a size it does not pool is freshly allocated"
-        );
-        for _ in 0..3 {
-            pool.give(vec![0u8; 4]);
-        }
-        assert_eq!(pool.mask.lock().map(|v| v.len()).unwrap_or(0), 2, "capped");
-        assert_eq!(pool.take(4).len(), 4);
-    }
 
     #[test]
     fn partition_parsing() {

@@ -7,9 +7,7 @@ pub mod index;
 pub mod shard;
 
 pub use index::{BankIndex, CoverageSummary, FailedFrame, ShardEntry};
-pub use shard::{
-    ShardHeader, TensorData, TensorInfo, read_shard_header, write_shard, write_shard_recycling,
-};
+pub use shard::{ShardHeader, TensorData, TensorInfo, read_shard_header, write_shard};
 
 use crate::error::{Error, Result};
 use std::io::Write;

@@ -39,18 +39,6 @@ pub fn write_shard(
     metadata: &BTreeMap<String, String>,
     tensors: Vec<TensorData<'_>>,
 ) -> Result<Written> {
-    write_shard_recycling(dir, name, metadata, tensors, &mut |_| {})
-}
-
-/// [`write_shard`], handing each owned chunk to `recycle` once it is written (to reuse its
-/// allocation) instead of dropping it.
-pub fn write_shard_recycling(
-    dir: &Path,
-    name: &str,
-    metadata: &BTreeMap<String, String>,
-    tensors: Vec<TensorData<'_>>,
-    recycle: &mut dyn FnMut(Vec<u8>),
-) -> Result<Written> {
     let header = encode_header(metadata, &tensors).map_err(|m| Error::bank(dir.join(name), m))?;
     let tmp = dir.join(temp_name(name));
     let fin = dir.join(name);
@@ -71,9 +59,6 @@ pub fn write_shard_recycling(
         for t in tensors {
             for c in t.chunks {
                 put(&mut w, &c)?;
-                if let Cow::Owned(v) = c {
-                    recycle(v);
-                }
             }
         }
         let file = w.into_inner().map_err(|e| e.into_error())?;
