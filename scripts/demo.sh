@@ -35,3 +35,5 @@ echo "== train the reference OC-VLA++ policy on $OUT (a short run) and evaluate 
 rm -rf "runs/demo"
 "$VT" train --bank "$OUT" --variant oc-vla++ --generator ddpm --steps ${DEMO_STEPS:-100} --batch 8 --lr 1e-3 --out runs/demo
 "$VT" eval --bank "$OUT" --checkpoint runs/demo
+echo "== (100 steps on 6 frames only checks the training pipeline end to end; the errors above are"
+echo "   not a result. What training gives on a real budget: docs/EVIDENCE.md.)"
