@@ -126,9 +126,19 @@ impl PointCloud {
 /// Reusable per-worker z-buffer. Each pixel holds one `u64` key: the depth's f32 bits (which
 /// order like the values for positive z) in the high half and the point index in the low half,
 /// so one compare-and-store keeps the nearest point and, on an exact depth tie, the first one.
-#[derive(Default)]
 pub struct SplatScratch {
     keys: Vec<u64>,
+    /// Instruction-set level of the projection, detected once per scratch.
+    level: simd::Level,
+}
+
+impl Default for SplatScratch {
+    fn default() -> Self {
+        SplatScratch {
+            keys: Vec::new(),
+            level: simd::best(),
+        }
+    }
 }
 
 const EMPTY: u64 = u64::MAX;
@@ -146,31 +156,6 @@ const OUTSIDE: u32 = u32::MAX;
 /// IEEE-754 operations in the same order (Rust never fuses a multiply and an add).
 #[allow(clippy::too_many_arguments)]
 pub fn splat_view(
-    cloud: &PointCloud,
-    cam_k_from_cam: &Matrix4<f64>,
-    k: &Intrinsics,
-    width: u32,
-    height: u32,
-    scratch: &mut SplatScratch,
-    rgb_out: &mut [u8],
-    mask_out: &mut [u8],
-) -> u64 {
-    splat_view_with(
-        simd::best(),
-        cloud,
-        cam_k_from_cam,
-        k,
-        width,
-        height,
-        scratch,
-        rgb_out,
-        mask_out,
-    )
-}
-
-#[allow(clippy::too_many_arguments)]
-fn splat_view_with(
-    level: simd::Level,
     cloud: &PointCloud,
     cam_k_from_cam: &Matrix4<f64>,
     k: &Intrinsics,
@@ -209,6 +194,7 @@ fn splat_view_with(
         width,
         height,
     };
+    let level = scratch.level;
     let keys = &mut scratch.keys[..];
 
     // Two passes per block of points: a branch-free projection the compiler vectorizes, then
@@ -275,20 +261,10 @@ mod simd {
 
     /// The widest level this CPU runs.
     pub(super) fn best() -> Level {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                return Level::Avx512;
-            }
-            if std::arch::is_x86_feature_detected!("avx2") {
-                return Level::Avx2;
-            }
-        }
-        Level::Baseline
+        available().last().copied().unwrap_or(Level::Baseline)
     }
 
-    /// Every level this CPU runs (for the equality test).
-    #[cfg(test)]
+    /// Every level this CPU runs, narrowest first.
     pub(super) fn available() -> Vec<Level> {
         let mut v = vec![Level::Baseline];
         #[cfg(target_arch = "x86_64")]
@@ -317,8 +293,8 @@ mod simd {
     ) {
         match level {
             Level::Baseline => body(proj, xs, ys, zs, pix_of, z_bits),
-            // SAFETY: `Avx2` / `Avx512` come only from `best()` / `available()`, which checked
-            // that this CPU has the features.
+            // SAFETY: `Avx2` / `Avx512` come only from `available()`, which checked that this
+            // CPU has the features.
             #[cfg(target_arch = "x86_64")]
             Level::Avx2 => unsafe { avx2(proj, xs, ys, zs, pix_of, z_bits) },
             #[cfg(target_arch = "x86_64")]
@@ -432,7 +408,8 @@ mod tests {
             let render = |level| {
                 let mut out = vec![9u8; (3 * w * h) as usize];
                 let mut mask = vec![9u8; (w * h) as usize];
-                let valid = splat_view_with(level, &cloud, &m, &kk, w, h, &mut SplatScratch::default(), &mut out, &mut mask);
+                let mut scratch = SplatScratch { keys: Vec::new(), level };
+                let valid = splat_view(&cloud, &m, &kk, w, h, &mut scratch, &mut out, &mut mask);
                 (valid, out, mask)
             };
             let reference = render(simd::Level::Baseline);
