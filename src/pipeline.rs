@@ -1,15 +1,22 @@
 //! `generate`: the pipeline from a dataset to a bank.
 //!
-//! Shards are made in order; within a shard, frames run in parallel on the rayon pool (and a
-//! frame's candidate views in parallel too), while a writer thread writes the previous shard.
-//! At most two shards are in memory. Output bytes depend only on the input and the
-//! [`BankConfig`], never on thread count, partitioning or scheduling: a frame's randomness is
-//! [`crate::perturb::frame_rng`]`(seed, id)`, and view selection takes, in draw order, the first
-//! `views` candidates whose coverage reaches the minimum.
+//! Four stages overlap: a geometry thread decodes frames (on the rayon pool) and gets their
+//! metric depth (depth files or the model); frames are rendered in parallel on the pool (and a
+//! frame's candidate views in parallel too), a bounded window of them at a time; a writer
+//! thread receives them in manifest order and streams each shard to its temporary file; a
+//! syncer thread makes finished shards durable and renames them while the next one is
+//! written. Memory is bounded by the window, not by the dataset (docs/SCALING.md).
+//!
+//! Output bytes depend only on the input and the [`BankConfig`], never on thread count,
+//! partitioning or scheduling: a frame's randomness is [`crate::perturb::frame_rng`]`(seed, id)`,
+//! and view selection takes, in draw order, the first `views` candidates whose coverage reaches
+//! the minimum.
 
 use crate::bank::index::{FailedFrame, build_index_with_hashes, shards_present};
-use crate::bank::shard::{TensorData, f32_bytes, f64_bytes};
-use crate::bank::{BankIndex, read_shard_header, write_shard};
+use crate::bank::shard::{
+    PendingShard, ShardStream, TensorData, f32_bytes, f64_bytes, write_shard_unsynced,
+};
+use crate::bank::{BankIndex, read_shard_header};
 use crate::camera::Intrinsics;
 use crate::config::BankConfig;
 use crate::dataset::{Dataset, Frame, LoadOptions};
@@ -233,7 +240,6 @@ pub struct GenerateSummary {
 /// A frame's finished views.
 struct FrameViews {
     frame_index: usize,
-    id: String,
     source_image: Vec<u8>,
     /// One RGB buffer per kept view (written without concatenating).
     views: Vec<Vec<u8>>,
@@ -249,13 +255,6 @@ struct FrameViews {
 enum FrameOutcome {
     Written(Box<FrameViews>),
     Failed(FailedFrame),
-}
-
-/// Everything one shard needs, once computed.
-struct ShardJob {
-    shard: usize,
-    first_frame_index: usize,
-    outcomes: Vec<FrameOutcome>,
 }
 
 /// What the writer reports of one shard.
@@ -369,32 +368,28 @@ pub fn generate(
         .build()
         .map_err(|e| Error::Config(format!("cannot start {} threads ({e})", opts.threads)))?;
 
-    let (tx, rx) = std::sync::mpsc::sync_channel::<ShardJob>(0);
+    // Rendered frames go to the writer one by one, in manifest order; a small bound keeps memory
+    // flat. Finished shards go to the syncer, which makes them durable and renames them while the
+    // writer goes on with the next shard.
+    let (tx, rx) = std::sync::mpsc::sync_channel::<FrameOutcome>(2);
+    let (stx, srx) = std::sync::mpsc::channel::<(PendingShard, ShardWritten)>();
     let geometry_ns = std::sync::atomic::AtomicU64::new(0);
     let geometry_ns_ref = &geometry_ns;
+    let todo_frames: Vec<&Frame> = todo
+        .iter()
+        .flat_map(|&s| &plan.dataset.frames[s * fps..((s + 1) * fps).min(n_frames)])
+        .collect();
+    let todo_frames = &todo_frames;
     let written = std::thread::scope(|scope| -> Result<Vec<ShardWritten>> {
         let plan_ref = &plan;
-        let writer = scope.spawn(move || -> Result<Vec<ShardWritten>> {
+        let todo_ref = &todo;
+        let writer = scope.spawn(move || write_stage(plan_ref, todo_ref, rx, stx));
+        let syncer = scope.spawn(move || -> Result<Vec<ShardWritten>> {
             let mut done = Vec::new();
-            for job in rx {
-                let frames = job
-                    .outcomes
-                    .iter()
-                    .filter(|o| matches!(o, FrameOutcome::Written(_)))
-                    .count();
-                let views = (frames * plan_ref.config.views as usize) as u64;
-                let shard = job.shard;
-                let (written, failures) = write_shard_job(plan_ref, job)?;
-                let bytes = written.bytes;
-                progress.shard_done(&schema::shard_file_name(shard), frames, false);
-                done.push(ShardWritten {
-                    file: schema::shard_file_name(shard),
-                    sha256: written.sha256,
-                    frames,
-                    views,
-                    bytes,
-                    failures,
-                });
+            for (pending, info) in srx {
+                pending.commit()?;
+                progress.shard_done(&info.file, info.frames, false);
+                done.push(info);
             }
             Ok(done)
         });
@@ -406,10 +401,6 @@ pub fn generate(
             .max(2 * pool.current_num_threads())
             .max(1);
         let (ptx, prx) = std::sync::mpsc::sync_channel::<Result<Prepared>>(2 * chunk);
-        let todo_frames: Vec<&Frame> = todo
-            .iter()
-            .flat_map(|&s| &plan.dataset.frames[s * fps..((s + 1) * fps).min(n_frames)])
-            .collect();
         let pool_ref = &pool;
         let out_size = (plan.out_w, plan.out_h);
         scope.spawn(move || {
@@ -448,91 +439,96 @@ pub fn generate(
                 }
             }
         });
-        // Stage 2 (this thread, parallel on the pool): render each shard's frames; stage 3
-        // (the writer thread) writes the previous shard meanwhile.
+        // Stage 2 (this thread, parallel on the pool): each frame is rendered as soon as its
+        // geometry arrives, so the model (stage 1) and rendering overlap frame by frame; at most
+        // `window` frames are in flight, and they reach the writer (stage 3) in manifest order.
+        let total = todo_frames.len();
+        // Enough frames to keep every thread busy (a frame's candidate views also run in
+        // parallel), and never more than two shards' worth.
+        let window = (pool.current_num_threads() + 2).min(2 * fps).max(3);
         let compute = || -> Result<()> {
-            for &s in &todo {
-                let range = s * fps..((s + 1) * fps).min(n_frames);
-                let frames = &plan.dataset.frames[range.clone()];
-                // Each frame is rendered on the pool as soon as its geometry arrives, so the
-                // model (stage 1) and rendering overlap frame by frame, not shard by shard.
-                let mut slots: Vec<Option<Result<FrameOutcome>>> =
-                    (0..frames.len()).map(|_| None).collect();
-                let mut stage1_error = None;
-                let plan_ref = &plan;
-                pool.in_place_scope(|sc| {
-                    for (f, slot) in frames.iter().zip(slots.iter_mut()) {
-                        let p = match prx.recv() {
-                            Ok(Ok(p)) => p,
-                            Ok(Err(e)) => {
-                                stage1_error = Some(e);
-                                break;
-                            }
-                            Err(_) => {
-                                stage1_error = Some(Error::Internal(
-                                    "the geometry stage stopped early".into(),
-                                ));
-                                break;
-                            }
-                        };
-                        sc.spawn(move |_| {
-                            let r = render_frame(plan_ref, f, p);
-                            match &r {
-                                Ok(FrameOutcome::Written(_)) => {
-                                    progress.frame_done(u64::from(opts.views), false)
-                                }
-                                Ok(FrameOutcome::Failed(ff)) => {
-                                    progress.frame_done(0, true);
-                                    progress
-                                        .note(&format!("frame {} failed: {}", ff.id, ff.reason));
-                                }
-                                Err(_) => {}
-                            }
-                            *slot = Some(r);
-                        });
-                    }
-                });
-                if let Some(e) = stage1_error {
-                    return Err(e);
-                }
-                let outcomes: Vec<Result<FrameOutcome>> = slots
-                    .into_iter()
-                    .map(|s| {
-                        s.unwrap_or_else(|| Err(Error::Internal("a frame was not rendered".into())))
-                    })
-                    .collect();
-                let mut ok = Vec::with_capacity(outcomes.len());
-                for o in outcomes {
-                    let o = o?;
+            let (dtx, drx) = std::sync::mpsc::channel::<(usize, Result<FrameOutcome>)>();
+            let mut ready: BTreeMap<usize, Result<FrameOutcome>> = BTreeMap::new();
+            let mut next = 0usize;
+            // Forwards finished frames in order; false when the writer has stopped.
+            let forward = |ready: &mut BTreeMap<usize, Result<FrameOutcome>>,
+                           next: &mut usize|
+             -> Result<bool> {
+                while let Some(r) = ready.remove(next) {
+                    let o = r?;
                     if let (true, FrameOutcome::Failed(ff)) = (opts.fail_fast, &o) {
                         return Err(Error::FrameFailed {
                             frame_id: ff.id.clone(),
                             reason: ff.reason.clone(),
                         });
                     }
-                    ok.push(o);
+                    if tx.send(o).is_err() {
+                        return Ok(false); // the writer failed; its error is reported below
+                    }
+                    *next += 1;
                 }
-                if tx
-                    .send(ShardJob {
-                        shard: s,
-                        first_frame_index: range.start,
-                        outcomes: ok,
-                    })
-                    .is_err()
-                {
-                    break; // the writer failed; its error is reported below
+                Ok(true)
+            };
+            let wait_one = |ready: &mut BTreeMap<usize, Result<FrameOutcome>>| -> Result<()> {
+                let (i, r) = drx
+                    .recv()
+                    .map_err(|_| Error::Internal("a frame was not rendered".into()))?;
+                ready.insert(i, r);
+                Ok(())
+            };
+            let plan_ref = &plan;
+            pool.in_place_scope(|sc| -> Result<()> {
+                for (pos, &f) in todo_frames.iter().enumerate() {
+                    while pos - next >= window {
+                        wait_one(&mut ready)?;
+                        if !forward(&mut ready, &mut next)? {
+                            return Ok(());
+                        }
+                    }
+                    let p = match prx.recv() {
+                        Ok(Ok(p)) => p,
+                        Ok(Err(e)) => return Err(e),
+                        Err(_) => {
+                            return Err(Error::Internal("the geometry stage stopped early".into()));
+                        }
+                    };
+                    let dtx = dtx.clone();
+                    sc.spawn(move |_| {
+                        let r = render_frame(plan_ref, f, p);
+                        match &r {
+                            Ok(FrameOutcome::Written(_)) => {
+                                progress.frame_done(u64::from(opts.views), false)
+                            }
+                            Ok(FrameOutcome::Failed(ff)) => {
+                                progress.frame_done(0, true);
+                                progress.note(&format!("frame {} failed: {}", ff.id, ff.reason));
+                            }
+                            Err(_) => {}
+                        }
+                        let _ = dtx.send((pos, r));
+                    });
                 }
-            }
-            Ok(())
+                while next < total {
+                    wait_one(&mut ready)?;
+                    if !forward(&mut ready, &mut next)? {
+                        return Ok(());
+                    }
+                }
+                Ok(())
+            })
         };
         let computed = compute();
         drop(tx);
         drop(prx);
         let done = writer
             .join()
-            .map_err(|_| Error::Internal("the writer thread panicked".into()))?;
+            .map_err(|_| Error::Internal("the writer thread panicked".into()));
+        let synced = syncer
+            .join()
+            .map_err(|_| Error::Internal("the syncer thread panicked".into()))?;
         computed?;
-        done
+        done??;
+        synced
     })?;
     progress.finish();
 
@@ -827,7 +823,6 @@ fn render_frame(plan: &Plan<'_>, frame: &Frame, prepared: Prepared) -> Result<Fr
     }
     let mut out = FrameViews {
         frame_index: frame.index,
-        id: frame.id.clone(),
         source_image: source_out.data,
         views: Vec::with_capacity(views),
         masks: Vec::with_capacity(views),
@@ -859,118 +854,140 @@ fn row_major4(m: &Matrix4<f64>) -> impl Iterator<Item = f64> + '_ {
     (0..4).flat_map(move |i| (0..4).map(move |j| m[(i, j)]))
 }
 
-/// Writes one shard; returns its size and its failures.
-fn write_shard_job(
+/// Stage 3: receives the rendered frames of every shard in `todo`, in manifest order, writes
+/// each shard and hands it to the syncer. When a shard stores its views first (see
+/// [`schema::shard_tensors`]), its header is written up front assuming every frame succeeds, and
+/// each frame's views go to disk as soon as the frame arrives (only the masks, source images and
+/// small tensors wait for the end of the shard). If a frame of the shard fails after all, the
+/// views already on disk are read back and the shard is written again with the right header,
+/// from memory. Both ways give the same bytes. Returns early (no error) when the render stage
+/// stops sending; the shard in progress is then removed.
+fn write_stage(
     plan: &Plan<'_>,
-    job: ShardJob,
-) -> Result<(crate::bank::shard::Written, Vec<FailedFrame>)> {
+    todo: &[usize],
+    rx: std::sync::mpsc::Receiver<FrameOutcome>,
+    syncer: std::sync::mpsc::Sender<(PendingShard, ShardWritten)>,
+) -> Result<()> {
     let ds = &plan.dataset;
-    let mut written: Vec<Box<FrameViews>> = Vec::with_capacity(job.outcomes.len());
-    let mut failures: Vec<FailedFrame> = Vec::new();
-    for o in job.outcomes {
-        match o {
-            FrameOutcome::Written(v) => written.push(v),
-            FrameOutcome::Failed(f) => failures.push(f),
+    let fps = plan.config.frames_per_shard as usize;
+    let k = plan.config.views as usize;
+    let view_bytes = 3 * plan.out_w as usize * plan.out_h as usize;
+    for &s in todo {
+        let range = s * fps..((s + 1) * fps).min(ds.frames.len());
+        let name = schema::shard_file_name(s);
+        let all: Vec<&Frame> = ds.frames[range.clone()].iter().collect();
+        let spec_dims = shard_dims(plan, all.len());
+        let mut stream = if schema::views_first(&spec_dims) {
+            let metadata = shard_metadata(plan, s, range.start, &all, &[]);
+            Some(ShardStream::create(
+                &plan.out(),
+                &name,
+                &metadata,
+                &schema::shard_tensors(&spec_dims),
+            )?)
+        } else {
+            None
+        };
+        let mut written: Vec<Box<FrameViews>> = Vec::with_capacity(all.len());
+        let mut failures: Vec<FailedFrame> = Vec::new();
+        for _ in 0..all.len() {
+            let Ok(outcome) = rx.recv() else {
+                return Ok(()); // dropping `stream` removes the partial shard
+            };
+            match outcome {
+                FrameOutcome::Written(mut v) => {
+                    if let (Some(st), true) = (stream.as_mut(), failures.is_empty()) {
+                        for view in std::mem::take(&mut v.views) {
+                            st.write(&view)?;
+                        }
+                    }
+                    written.push(v);
+                }
+                FrameOutcome::Failed(f) => failures.push(f),
+            }
+        }
+        let frames = written.len();
+        let pending = match stream {
+            Some(mut st) if failures.is_empty() => {
+                for spec in schema::shard_tensors(&spec_dims)
+                    .into_iter()
+                    .filter(|t| t.name != tensor::VIEWS)
+                {
+                    for c in tensor_chunks(plan, spec.name, &mut written)? {
+                        st.write(&c)?;
+                    }
+                }
+                st.finish()?
+            }
+            stream => {
+                if let Some(mut st) = stream {
+                    // The frames before the first failure had their views streamed; get them back.
+                    for (j, v) in written.iter_mut().enumerate() {
+                        if !v.views.is_empty() {
+                            break;
+                        }
+                        for view in 0..k {
+                            v.views.push(
+                                st.read_back(((j * k + view) * view_bytes) as u64, view_bytes)?,
+                            );
+                        }
+                    }
+                }
+                let frames_written: Vec<&Frame> =
+                    written.iter().map(|v| &ds.frames[v.frame_index]).collect();
+                let metadata = shard_metadata(plan, s, range.start, &frames_written, &failures);
+                let mut tensors = Vec::new();
+                for spec in schema::shard_tensors(&shard_dims(plan, frames)) {
+                    let chunks = tensor_chunks(plan, spec.name, &mut written)?;
+                    tensors.push(TensorData { spec, chunks });
+                }
+                write_shard_unsynced(&plan.out(), &name, &metadata, tensors)?
+            }
+        };
+        let info = ShardWritten {
+            file: name,
+            sha256: pending.written.sha256.clone(),
+            frames,
+            views: (frames * k) as u64,
+            bytes: pending.written.bytes,
+            failures,
+        };
+        if syncer.send((pending, info)).is_err() {
+            return Ok(()); // the syncer failed; its error is reported
         }
     }
-    // The image buffers move into the writer, which frees each as soon as it is on disk.
-    let mut masks_all: Vec<Vec<u8>> = Vec::new();
-    let mut sources_all: Vec<Vec<u8>> = Vec::new();
-    let mut views_all: Vec<Vec<u8>> = Vec::new();
-    for v in &mut written {
-        masks_all.append(&mut v.masks);
-        sources_all.push(std::mem::take(&mut v.source_image));
-        views_all.append(&mut v.views);
-    }
-    let written: Vec<&FrameViews> = written.iter().map(|v| v.as_ref()).collect();
-    let dims = ShardDims {
-        frames: written.len(),
+    Ok(())
+}
+
+/// Shapes of a shard of `frames` frames.
+fn shard_dims(plan: &Plan<'_>, frames: usize) -> ShardDims {
+    ShardDims {
+        frames,
         views: plan.config.views as usize,
         height: plan.out_h as usize,
         width: plan.out_w as usize,
-        actions: ds.actions_shape,
-        state: ds.state_len,
-    };
-    let frame_of = |v: &FrameViews| &ds.frames[v.frame_index];
-    let mut tensors = Vec::new();
-    for spec in schema::shard_tensors(&dims) {
-        let chunks: Vec<Cow<'_, [u8]>> = match spec.name {
-            tensor::CAM_FROM_ROBOT => written
-                .iter()
-                .map(|v| Cow::Owned(f64_bytes(row_major4(&v.cam_from_robot))))
-                .collect(),
-            tensor::CAM_K_FROM_CAM => written
-                .iter()
-                .map(|v| Cow::Owned(f64_bytes(v.cam_k_from_cam.iter().flat_map(row_major4))))
-                .collect(),
-            tensor::CAM_K_FROM_ROBOT => written
-                .iter()
-                .map(|v| Cow::Owned(f64_bytes(v.cam_k_from_robot.iter().flat_map(row_major4))))
-                .collect(),
-            tensor::INTRINSICS => written
-                .iter()
-                .map(|v| {
-                    let k = v.intrinsics.matrix();
-                    Cow::Owned(f64_bytes(
-                        (0..3).flat_map(|i| (0..3).map(move |j| k[(i, j)])),
-                    ))
-                })
-                .collect(),
-            tensor::FRAME_INDEX => vec![Cow::Owned(
-                written
-                    .iter()
-                    .flat_map(|v| (v.frame_index as i64).to_le_bytes())
-                    .collect(),
-            )],
-            tensor::ACTIONS => written
-                .iter()
-                .map(|v| {
-                    Cow::Owned(f32_bytes(
-                        frame_of(v)
-                            .actions
-                            .as_ref()
-                            .map(|a| a.data.clone())
-                            .unwrap_or_default(),
-                    ))
-                })
-                .collect(),
-            tensor::COVERAGE => written
-                .iter()
-                .map(|v| Cow::Owned(f32_bytes(v.coverage.iter().copied())))
-                .collect(),
-            tensor::STATE => written
-                .iter()
-                .map(|v| Cow::Owned(f32_bytes(frame_of(v).state.clone().unwrap_or_default())))
-                .collect(),
-            tensor::MASKS => std::mem::take(&mut masks_all)
-                .into_iter()
-                .map(Cow::Owned)
-                .collect(),
-            tensor::SOURCE_IMAGE => std::mem::take(&mut sources_all)
-                .into_iter()
-                .map(Cow::Owned)
-                .collect(),
-            tensor::VIEWS => std::mem::take(&mut views_all)
-                .into_iter()
-                .map(Cow::Owned)
-                .collect(),
-            other => {
-                return Err(Error::bank(
-                    plan.out(),
-                    format!("no data for tensor {other}"),
-                ));
-            }
-        };
-        tensors.push(TensorData { spec, chunks });
+        actions: plan.dataset.actions_shape,
+        state: plan.dataset.state_len,
     }
+}
+
+/// The header metadata of shard `shard` holding `written` (in manifest order) and `failures`.
+fn shard_metadata(
+    plan: &Plan<'_>,
+    shard: usize,
+    first_frame_index: usize,
+    written: &[&Frame],
+    failures: &[FailedFrame],
+) -> BTreeMap<String, String> {
+    let ds = &plan.dataset;
     let json = |v: serde_json::Value| v.to_string();
     let mut metadata = BTreeMap::new();
     metadata.insert(meta::FORMAT.to_string(), schema::FORMAT.to_string());
     metadata.insert(meta::CONFIG.to_string(), plan.config.canonical_json());
-    metadata.insert(meta::SHARD.to_string(), job.shard.to_string());
+    metadata.insert(meta::SHARD.to_string(), shard.to_string());
     metadata.insert(
         meta::FIRST_FRAME_INDEX.to_string(),
-        job.first_frame_index.to_string(),
+        first_frame_index.to_string(),
     );
     metadata.insert(
         meta::MANIFEST_FRAMES.to_string(),
@@ -979,12 +996,12 @@ fn write_shard_job(
     metadata.insert(
         meta::FRAME_IDS.to_string(),
         json(serde_json::json!(
-            written.iter().map(|v| v.id.clone()).collect::<Vec<_>>()
+            written.iter().map(|f| f.id.clone()).collect::<Vec<_>>()
         )),
     );
     metadata.insert(
         meta::FAILED.to_string(),
-        json(serde_json::to_value(&failures).unwrap_or_default()),
+        json(serde_json::to_value(failures).unwrap_or_default()),
     );
     if ds.frames.iter().any(|f| f.episode.is_some()) {
         metadata.insert(
@@ -992,7 +1009,7 @@ fn write_shard_job(
             json(serde_json::json!(
                 written
                     .iter()
-                    .map(|v| frame_of(v).episode.clone())
+                    .map(|f| f.episode.clone())
                     .collect::<Vec<_>>()
             )),
         );
@@ -1003,18 +1020,93 @@ fn write_shard_job(
             json(serde_json::json!(
                 written
                     .iter()
-                    .map(|v| frame_of(v).instruction.clone())
+                    .map(|f| f.instruction.clone())
                     .collect::<Vec<_>>()
             )),
         );
     }
-    let w = write_shard(
-        &plan.out(),
-        &schema::shard_file_name(job.shard),
-        &metadata,
-        tensors,
-    )?;
-    Ok((w, failures))
+    metadata
+}
+
+/// The data of tensor `name` for the frames `written`, as chunks in order. The image buffers
+/// (views, masks, source images) move out of `written`, so that each is freed once on disk.
+fn tensor_chunks(
+    plan: &Plan<'_>,
+    name: &str,
+    written: &mut [Box<FrameViews>],
+) -> Result<Vec<Cow<'static, [u8]>>> {
+    let ds = &plan.dataset;
+    let frame_of = |v: &FrameViews| &ds.frames[v.frame_index];
+    let owned = |v: Vec<u8>| Cow::Owned(v);
+    Ok(match name {
+        tensor::CAM_FROM_ROBOT => written
+            .iter()
+            .map(|v| owned(f64_bytes(row_major4(&v.cam_from_robot))))
+            .collect(),
+        tensor::CAM_K_FROM_CAM => written
+            .iter()
+            .map(|v| owned(f64_bytes(v.cam_k_from_cam.iter().flat_map(row_major4))))
+            .collect(),
+        tensor::CAM_K_FROM_ROBOT => written
+            .iter()
+            .map(|v| owned(f64_bytes(v.cam_k_from_robot.iter().flat_map(row_major4))))
+            .collect(),
+        tensor::INTRINSICS => written
+            .iter()
+            .map(|v| {
+                let k = v.intrinsics.matrix();
+                owned(f64_bytes(
+                    (0..3).flat_map(|i| (0..3).map(move |j| k[(i, j)])),
+                ))
+            })
+            .collect(),
+        tensor::FRAME_INDEX => vec![owned(
+            written
+                .iter()
+                .flat_map(|v| (v.frame_index as i64).to_le_bytes())
+                .collect(),
+        )],
+        tensor::ACTIONS => written
+            .iter()
+            .map(|v| {
+                owned(f32_bytes(
+                    frame_of(v)
+                        .actions
+                        .as_ref()
+                        .map(|a| a.data.clone())
+                        .unwrap_or_default(),
+                ))
+            })
+            .collect(),
+        tensor::COVERAGE => written
+            .iter()
+            .map(|v| owned(f32_bytes(v.coverage.iter().copied())))
+            .collect(),
+        tensor::STATE => written
+            .iter()
+            .map(|v| owned(f32_bytes(frame_of(v).state.clone().unwrap_or_default())))
+            .collect(),
+        tensor::MASKS => written
+            .iter_mut()
+            .flat_map(|v| std::mem::take(&mut v.masks))
+            .map(owned)
+            .collect(),
+        tensor::SOURCE_IMAGE => written
+            .iter_mut()
+            .map(|v| owned(std::mem::take(&mut v.source_image)))
+            .collect(),
+        tensor::VIEWS => written
+            .iter_mut()
+            .flat_map(|v| std::mem::take(&mut v.views))
+            .map(owned)
+            .collect(),
+        other => {
+            return Err(Error::bank(
+                plan.out(),
+                format!("no data for tensor {other}"),
+            ));
+        }
+    })
 }
 
 #[cfg(test)]

@@ -118,8 +118,12 @@ pub struct ShardDims {
     pub state: Option<usize>,
 }
 
-/// The tensors of a shard in file order: widest alignment first (F64, I64, F32, then bytes),
-/// so every tensor's data starts at an offset that is a multiple of its element size.
+/// The tensors of a shard in file order. Every tensor's data starts at an offset that is a
+/// multiple of its element size: when H·W is a multiple of 8 (so each frame's images and masks
+/// take a multiple of 8 bytes), the images come first — views, masks, source image — and then
+/// the F64, I64 and F32 tensors; otherwise the widest elements come first (F64, I64, F32, then
+/// the bytes). The views-first order lets `generate` stream a shard's views to disk frame by
+/// frame. Readers use the header's offsets, never this order.
 pub fn shard_tensors(d: &ShardDims) -> Vec<TensorSpec> {
     let (f, k, h, w) = (d.frames, d.views, d.height, d.width);
     let spec = |name, dtype, shape: &[usize]| TensorSpec {
@@ -127,7 +131,12 @@ pub fn shard_tensors(d: &ShardDims) -> Vec<TensorSpec> {
         dtype,
         shape: shape.to_vec(),
     };
-    let mut v = vec![
+    let images = [
+        spec(tensor::VIEWS, DType::U8, &[f, k, h, w, 3]),
+        spec(tensor::MASKS, DType::Bool, &[f, k, h, w]),
+        spec(tensor::SOURCE_IMAGE, DType::U8, &[f, h, w, 3]),
+    ];
+    let mut wide = vec![
         spec(tensor::CAM_FROM_ROBOT, DType::F64, &[f, 4, 4]),
         spec(tensor::CAM_K_FROM_CAM, DType::F64, &[f, k, 4, 4]),
         spec(tensor::CAM_K_FROM_ROBOT, DType::F64, &[f, k, 4, 4]),
@@ -135,16 +144,22 @@ pub fn shard_tensors(d: &ShardDims) -> Vec<TensorSpec> {
         spec(tensor::FRAME_INDEX, DType::I64, &[f]),
     ];
     if let Some((t, dd)) = d.actions {
-        v.push(spec(tensor::ACTIONS, DType::F32, &[f, t, dd]));
+        wide.push(spec(tensor::ACTIONS, DType::F32, &[f, t, dd]));
     }
-    v.push(spec(tensor::COVERAGE, DType::F32, &[f, k]));
+    wide.push(spec(tensor::COVERAGE, DType::F32, &[f, k]));
     if let Some(s) = d.state {
-        v.push(spec(tensor::STATE, DType::F32, &[f, s]));
+        wide.push(spec(tensor::STATE, DType::F32, &[f, s]));
     }
-    v.push(spec(tensor::MASKS, DType::Bool, &[f, k, h, w]));
-    v.push(spec(tensor::SOURCE_IMAGE, DType::U8, &[f, h, w, 3]));
-    v.push(spec(tensor::VIEWS, DType::U8, &[f, k, h, w, 3]));
-    v
+    if views_first(d) {
+        images.into_iter().chain(wide).collect()
+    } else {
+        wide.into_iter().chain(images).collect()
+    }
+}
+
+/// Whether a shard of these dimensions stores its images first (see [`shard_tensors`]).
+pub fn views_first(d: &ShardDims) -> bool {
+    (d.height * d.width).is_multiple_of(8)
 }
 
 /// File name of shard s: `shard-NNNNN.safetensors`.
@@ -183,18 +198,30 @@ mod tests {
 
     #[test]
     fn file_order_keeps_alignment() {
-        let d = ShardDims {
-            frames: 3,
-            views: 2,
-            height: 5,
-            width: 7,
-            actions: Some((4, 8)),
-            state: Some(3),
-        };
-        let mut offset = 0;
-        for t in shard_tensors(&d) {
-            assert_eq!(offset % t.dtype.size(), 0, "{} misaligned", t.name);
-            offset += t.bytes();
+        for (frames, height, width, actions, state) in [
+            (3, 5, 7, Some((4, 8)), Some(3)),
+            (1, 1, 1, Some((3, 1)), Some(1)),
+            (16, 480, 640, Some((8, 7)), Some(5)),
+            (5, 72, 96, None, None),
+            (2, 6, 4, Some((1, 1)), None),
+            (7, 3, 3, None, Some(1)),
+        ] {
+            let d = ShardDims {
+                frames,
+                views: 3,
+                height,
+                width,
+                actions,
+                state,
+            };
+            let order = shard_tensors(&d);
+            assert_eq!(order[0].name == tensor::VIEWS, views_first(&d));
+            assert_eq!(views_first(&d), (height * width) % 8 == 0);
+            let mut offset = 0;
+            for t in order {
+                assert_eq!(offset % t.dtype.size(), 0, "{} misaligned in {d:?}", t.name);
+                offset += t.bytes();
+            }
         }
     }
 }

@@ -502,6 +502,25 @@ fn a_frame_short_of_coverage_is_skipped_and_the_run_goes_on() {
     assert_eq!(shard.shape("actions")[0], 5);
     assert_eq!(shard.shape("views"), vec![5, 10, 72, 96, 3]);
     assert_verifies(&bank);
+    // ep0/000's views went to disk before ep0/001 failed; the shard was then rewritten with
+    // five frames. Every frame holds what a run without the failure gives it.
+    let clean = tmp.path().join("clean");
+    generate_ok(&fixtures(), &clean, &["--quiet"]);
+    let clean = Shard::of(&clean, 0);
+    for name in [
+        "views",
+        "masks",
+        "source_image",
+        "coverage",
+        "cam_k_from_cam",
+    ] {
+        for (i, j) in [(0, 0), (1, 2), (4, 5)] {
+            assert!(
+                shard.frame_raw(name, i) == clean.frame_raw(name, j),
+                "{name} of frame {j} differs"
+            );
+        }
+    }
 }
 
 #[test]
@@ -869,6 +888,17 @@ fn resize_renders_at_the_new_size_with_scaled_intrinsics() {
         );
         assert_eq!(index["config"]["resize"], json!([w2, h2]));
         let shard = Shard::of(&bank, 0);
+        // Images first when W·H is a multiple of 8, else last; every tensor's data starts at a
+        // multiple of its element size.
+        assert_eq!(
+            shard.header.order[0] == "views",
+            (w2 * h2) % 8 == 0,
+            "{size}"
+        );
+        for (name, t) in &shard.header.tensors {
+            let at = shard.header.data_start as usize + t.data_offsets.0;
+            assert_eq!(at % t.dtype.size(), 0, "{size}: {name} at {at}");
+        }
         assert_eq!(shard.shape("source_image"), vec![6, h2, w2, 3]);
         assert_eq!(shard.shape("views"), vec![6, 3, h2, w2, 3]);
         assert_eq!(shard.shape("masks"), vec![6, 3, h2, w2]);

@@ -143,3 +143,48 @@ fn golden_inspect_text() {
         &run.stdout.replace(&version, "viewbank <version>)"),
     );
 }
+
+/// `generate` streams a shard's views to disk as frames arrive (header written first); encoding
+/// the same tensors in one go with `write_shard` must give the same bytes, for a shard whose
+/// images come first (96×72) and one whose images come last (W·H = 7500, not a multiple of 8).
+#[test]
+fn a_streamed_shard_equals_the_same_tensors_written_at_once() {
+    use std::borrow::Cow;
+    use viewbank::bank::{TensorData, write_shard};
+    use viewbank::schema::{ShardDims, shard_tensors, views_first};
+    let tmp = tempfile::tempdir().unwrap();
+    for (resize, images_first) in [(None, true), (Some("100x75"), false)] {
+        let bank = tmp.path().join(format!("bank-{images_first}"));
+        let mut args = vec!["--quiet"];
+        if let Some(r) = resize {
+            args.extend(["--resize", r]);
+        }
+        generate_ok(&fixtures(), &bank, &args);
+        let shard = Shard::of(&bank, 0);
+        let views = shard.shape("views");
+        let dims = ShardDims {
+            frames: views[0],
+            views: views[1],
+            height: views[2],
+            width: views[3],
+            actions: Some((8, 8)),
+            state: Some(8),
+        };
+        assert_eq!(views_first(&dims), images_first);
+        assert_eq!(shard.header.order[0] == "views", images_first);
+        let tensors: Vec<TensorData<'_>> = shard_tensors(&dims)
+            .into_iter()
+            .map(|spec| TensorData {
+                chunks: vec![Cow::Borrowed(shard.raw(spec.name))],
+                spec,
+            })
+            .collect();
+        let again = tmp.path().join(format!("again-{images_first}"));
+        std::fs::create_dir_all(&again).unwrap();
+        write_shard(&again, "s.safetensors", &shard.header.metadata, tensors).unwrap();
+        assert!(
+            std::fs::read(again.join("s.safetensors")).unwrap() == shard.bytes,
+            "{resize:?}: the streamed shard differs from write_shard's"
+        );
+    }
+}

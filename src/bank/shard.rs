@@ -13,7 +13,7 @@ use sha2::{Digest, Sha256};
 use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::io::{BufWriter, Read, Write};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// A tensor to write: its spec and its data as a list of byte chunks (concatenated in order).
 pub struct TensorData<'a> {
@@ -28,58 +28,234 @@ pub struct Written {
     pub sha256: String,
 }
 
-/// Write buffer of [`write_shard`]: chunks of this size or larger bypass it.
+/// Write buffer of a [`ShardStream`]: chunks of this size or larger bypass it.
 const WRITE_BUFFER_BYTES: usize = 64 << 10;
 
-/// Writes a shard to `dir/name` atomically and returns its size and sha256. Each chunk is
-/// dropped as soon as it is written, so owned chunks free their memory progressively.
+/// Writes a shard to `dir/name` atomically (temporary file, sync, rename) and returns its size
+/// and sha256. Each chunk is dropped as soon as it is written, so owned chunks free their memory
+/// progressively.
 pub fn write_shard(
     dir: &Path,
     name: &str,
     metadata: &BTreeMap<String, String>,
     tensors: Vec<TensorData<'_>>,
 ) -> Result<Written> {
-    let header = encode_header(metadata, &tensors).map_err(|m| Error::bank(dir.join(name), m))?;
-    let tmp = dir.join(temp_name(name));
-    let fin = dir.join(name);
-    let res = (|| -> std::io::Result<Written> {
-        let file = std::fs::File::create(&tmp)?;
-        let mut hasher = Sha256::new();
-        let mut total = 0u64;
-        // Small tensors are buffered; anything of at least the buffer's size (every image)
-        // goes straight to the file instead of being copied through the buffer first.
-        let mut w = BufWriter::with_capacity(WRITE_BUFFER_BYTES, file);
-        let mut put = |w: &mut BufWriter<std::fs::File>, b: &[u8]| -> std::io::Result<()> {
-            hasher.update(b);
-            total += b.len() as u64;
-            w.write_all(b)
-        };
-        put(&mut w, &(header.len() as u64).to_le_bytes())?;
-        put(&mut w, &header)?;
-        for t in tensors {
-            for c in t.chunks {
-                put(&mut w, &c)?;
-            }
-        }
-        let file = w.into_inner().map_err(|e| e.into_error())?;
-        file.sync_all()?;
-        drop(file);
-        std::fs::rename(&tmp, &fin)?;
-        Ok(Written {
-            bytes: total,
-            sha256: crate::dataset::hex(&hasher.finalize()),
-        })
-    })();
-    res.map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        Error::io("writing shard", fin, e)
-    })
+    write_shard_unsynced(dir, name, metadata, tensors)?.commit()
 }
 
-fn encode_header(
+/// [`write_shard`] without the final sync and rename: the caller [`PendingShard::commit`]s it
+/// (on another thread, so that the next shard is written while this one reaches the disk).
+pub fn write_shard_unsynced(
+    dir: &Path,
+    name: &str,
     metadata: &BTreeMap<String, String>,
-    tensors: &[TensorData<'_>],
-) -> std::result::Result<Vec<u8>, String> {
+    tensors: Vec<TensorData<'_>>,
+) -> Result<PendingShard> {
+    for t in &tensors {
+        let len: usize = t.chunks.iter().map(|c| c.len()).sum();
+        if len != t.spec.bytes() {
+            return Err(Error::bank(
+                dir.join(name),
+                format!(
+                    "tensor {} has {len} bytes, shape {:?} of {} needs {}",
+                    t.spec.name,
+                    t.spec.shape,
+                    t.spec.dtype.name(),
+                    t.spec.bytes()
+                ),
+            ));
+        }
+    }
+    let specs: Vec<TensorSpec> = tensors.iter().map(|t| t.spec.clone()).collect();
+    let mut stream = ShardStream::create(dir, name, metadata, &specs)?;
+    for t in tensors {
+        for c in t.chunks {
+            stream.write(&c)?;
+        }
+    }
+    stream.finish()
+}
+
+/// A shard written front to back: [`ShardStream::create`] writes the header (from the tensors'
+/// specs), the caller appends the tensors' data in spec order, and [`ShardStream::finish`]
+/// checks that exactly the declared bytes came. The sha256 is computed on the way. Dropped
+/// before `finish`, it removes its temporary file.
+pub struct ShardStream {
+    w: Option<BufWriter<std::fs::File>>,
+    hasher: Sha256,
+    tmp: PathBuf,
+    fin: PathBuf,
+    /// File bytes written so far.
+    pos: u64,
+    data_start: u64,
+    /// File bytes the header declares.
+    total: u64,
+}
+
+impl ShardStream {
+    /// Creates the temporary file of `dir/name` and writes the header.
+    pub fn create(
+        dir: &Path,
+        name: &str,
+        metadata: &BTreeMap<String, String>,
+        specs: &[TensorSpec],
+    ) -> Result<ShardStream> {
+        let header = encode_header(metadata, specs);
+        let tmp = dir.join(temp_name(name));
+        let fin = dir.join(name);
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create_new(true)
+            .open(&tmp)
+            .map_err(|e| Error::io("creating shard", &tmp, e))?;
+        let data_start = 8 + header.len() as u64;
+        let mut stream = ShardStream {
+            w: Some(BufWriter::with_capacity(WRITE_BUFFER_BYTES, file)),
+            hasher: Sha256::new(),
+            tmp,
+            fin,
+            pos: 0,
+            data_start,
+            total: data_start + specs.iter().map(|s| s.bytes() as u64).sum::<u64>(),
+        };
+        stream.put(&(header.len() as u64).to_le_bytes())?;
+        stream.put(&header)?;
+        Ok(stream)
+    }
+
+    fn put(&mut self, b: &[u8]) -> Result<()> {
+        let w = self.w.as_mut().ok_or_else(|| {
+            Error::Internal(format!("{} was already finished", self.fin.display()))
+        })?;
+        // Small tensors are buffered; anything of at least the buffer's size (every image)
+        // goes straight to the file instead of being copied through the buffer first.
+        w.write_all(b)
+            .map_err(|e| Error::io("writing shard", &self.fin, e))?;
+        self.hasher.update(b);
+        self.pos += b.len() as u64;
+        Ok(())
+    }
+
+    /// Appends tensor data (in spec order); more than the header declares is an error.
+    pub fn write(&mut self, b: &[u8]) -> Result<()> {
+        if self.pos + b.len() as u64 > self.total {
+            return Err(Error::bank(
+                &self.fin,
+                format!(
+                    "{} bytes of data past the {} the header declares",
+                    self.pos + b.len() as u64 - self.total,
+                    self.total - self.data_start
+                ),
+            ));
+        }
+        self.put(b)
+    }
+
+    /// Reads back `len` bytes of data already written, at `offset` from the data section's start.
+    pub fn read_back(&mut self, offset: u64, len: usize) -> Result<Vec<u8>> {
+        use std::io::{Seek, SeekFrom};
+        let at = self.data_start + offset;
+        if at + len as u64 > self.pos {
+            return Err(Error::Internal(format!(
+                "{}: reading back {len} bytes at {at}, only {} written",
+                self.fin.display(),
+                self.pos
+            )));
+        }
+        let w = self.w.as_mut().ok_or_else(|| {
+            Error::Internal(format!("{} was already finished", self.fin.display()))
+        })?;
+        let res = (|| -> std::io::Result<Vec<u8>> {
+            w.flush()?;
+            let f = w.get_mut();
+            f.seek(SeekFrom::Start(at))?;
+            let mut out = vec![0u8; len];
+            f.read_exact(&mut out)?;
+            f.seek(SeekFrom::End(0))?;
+            Ok(out)
+        })();
+        res.map_err(|e| Error::io("reading back shard", &self.tmp, e))
+    }
+
+    /// Flushes the data and checks its size; the shard is complete but not yet durable nor under
+    /// its final name.
+    pub fn finish(mut self) -> Result<PendingShard> {
+        if self.pos != self.total {
+            return Err(Error::bank(
+                &self.fin,
+                format!(
+                    "{} bytes of data, the header declares {}",
+                    self.pos.saturating_sub(self.data_start),
+                    self.total - self.data_start
+                ),
+            ));
+        }
+        let w = self.w.take().ok_or_else(|| {
+            Error::Internal(format!("{} was already finished", self.fin.display()))
+        })?;
+        let file = w
+            .into_inner()
+            .map_err(|e| Error::io("writing shard", &self.fin, e.into_error()))?;
+        let hasher = std::mem::take(&mut self.hasher);
+        Ok(PendingShard {
+            file: Some(file),
+            tmp: std::mem::take(&mut self.tmp),
+            fin: std::mem::take(&mut self.fin),
+            written: Written {
+                bytes: self.pos,
+                sha256: crate::dataset::hex(&hasher.finalize()),
+            },
+        })
+    }
+}
+
+impl Drop for ShardStream {
+    fn drop(&mut self) {
+        if self.w.take().is_some() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
+}
+
+/// A complete shard under its temporary name. [`PendingShard::commit`] makes it durable and
+/// renames it; dropped uncommitted, it removes the temporary file.
+pub struct PendingShard {
+    file: Option<std::fs::File>,
+    tmp: PathBuf,
+    fin: PathBuf,
+    /// Its size and sha256.
+    pub written: Written,
+}
+
+impl PendingShard {
+    /// Syncs the file to disk and renames it to its final name.
+    pub fn commit(mut self) -> Result<Written> {
+        let res = (|| -> std::io::Result<()> {
+            if let Some(f) = self.file.take() {
+                f.sync_all()?;
+            }
+            std::fs::rename(&self.tmp, &self.fin)
+        })();
+        match res {
+            Ok(()) => {
+                self.tmp = PathBuf::new();
+                Ok(self.written.clone())
+            }
+            Err(e) => Err(Error::io("writing shard", &self.fin, e)),
+        }
+    }
+}
+
+impl Drop for PendingShard {
+    fn drop(&mut self) {
+        if !self.tmp.as_os_str().is_empty() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
+}
+
+fn encode_header(metadata: &BTreeMap<String, String>, specs: &[TensorSpec]) -> Vec<u8> {
     // serde_json's Map is ordered by key; write the JSON by hand for a fixed tensor order.
     let mut out = String::from("{\"__metadata__\":");
     let meta: Map<String, Value> = metadata
@@ -88,22 +264,13 @@ fn encode_header(
         .collect();
     out.push_str(&Value::Object(meta).to_string());
     let mut offset = 0usize;
-    for t in tensors {
-        let len: usize = t.chunks.iter().map(|c| c.len()).sum();
-        if len != t.spec.bytes() {
-            return Err(format!(
-                "tensor {} has {len} bytes, shape {:?} of {} needs {}",
-                t.spec.name,
-                t.spec.shape,
-                t.spec.dtype.name(),
-                t.spec.bytes()
-            ));
-        }
+    for t in specs {
+        let len = t.bytes();
         out.push_str(&format!(
             ",{}:{{\"dtype\":\"{}\",\"shape\":{},\"data_offsets\":[{},{}]}}",
-            Value::String(t.spec.name.to_string()),
-            t.spec.dtype.name(),
-            serde_json::to_string(&t.spec.shape).unwrap_or_default(),
+            Value::String(t.name.to_string()),
+            t.dtype.name(),
+            serde_json::to_string(&t.shape).unwrap_or_default(),
             offset,
             offset + len
         ));
@@ -112,7 +279,7 @@ fn encode_header(
     out.push('}');
     let mut bytes = out.into_bytes();
     bytes.resize(bytes.len().next_multiple_of(8), b' ');
-    Ok(bytes)
+    bytes
 }
 
 /// One tensor's entry in a shard header.

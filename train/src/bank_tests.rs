@@ -122,8 +122,12 @@ fn shapes_that_disagree_with_the_index() {
             actual,
             ..
         }) => {
-            assert_eq!(tensor, "cam_k_from_cam");
-            assert_eq!((expected, actual), (vec![6, 9, 4, 4], vec![6, 10, 4, 4]));
+            // The first tensor in file order with a K dimension.
+            assert_eq!(tensor, "views");
+            assert_eq!(
+                (expected, actual),
+                (vec![6, 9, 48, 64, 3], vec![6, 10, 48, 64, 3])
+            );
         }
         other => panic!("{other:?}"),
     }
