@@ -274,6 +274,46 @@ struct Plan<'a> {
     config: BankConfig,
     out_w: u32,
     out_h: u32,
+    /// View (and source image) buffers, H·W·3 bytes.
+    rgb_buffers: BufferPool,
+    /// Mask buffers, H·W bytes.
+    mask_buffers: BufferPool,
+}
+
+/// Image buffers recycled from the writer back to the renderers. After the first frames a run
+/// allocates no more image memory, so its peak RSS does not depend on how long it runs, and
+/// recycled buffers need neither zeroing nor fresh pages (the splat writes every byte).
+struct BufferPool {
+    free: std::sync::Mutex<Vec<Vec<u8>>>,
+    len: usize,
+    /// Buffers kept at most (more are freed).
+    cap: usize,
+}
+
+impl BufferPool {
+    fn new(len: usize, cap: usize) -> Self {
+        BufferPool {
+            free: std::sync::Mutex::new(Vec::new()),
+            len,
+            cap,
+        }
+    }
+
+    /// A buffer of `len` bytes with unspecified contents.
+    fn get(&self) -> Vec<u8> {
+        let recycled = self.free.lock().ok().and_then(|mut f| f.pop());
+        recycled.unwrap_or_else(|| vec![0u8; self.len])
+    }
+
+    /// Gives a buffer back (one of another size is just freed).
+    fn put(&self, buf: Vec<u8>) {
+        if buf.len() == self.len
+            && let Ok(mut f) = self.free.lock()
+            && f.len() < self.cap
+        {
+            f.push(buf);
+        }
+    }
 }
 
 /// Runs `generate`. Frames that fail (coverage, no geometry) are recorded and skipped; bad
@@ -304,14 +344,24 @@ pub fn generate(
         resize: opts.resize.map(|(w, h)| [w, h]),
         geometry: geometry.describe(),
     };
+    let fps = opts.frames_per_shard as usize;
+    let n_pix = out_w as usize * out_h as usize;
+    // Frames in flight (render window, writer queue, the writer's own) with their candidates'
+    // buffers, plus a shard's masks, which wait for the end of the shard.
+    let threads = match opts.threads {
+        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        n => n,
+    };
+    let in_flight = (threads + 8) * (opts.views as usize + 2);
     let plan = Plan {
         opts,
         dataset,
         config,
         out_w,
         out_h,
+        rgb_buffers: BufferPool::new(3 * n_pix, in_flight),
+        mask_buffers: BufferPool::new(n_pix, in_flight + fps * opts.views as usize),
     };
-    let fps = opts.frames_per_shard as usize;
     let n_frames = plan.dataset.frames.len();
     let n_shards = n_frames.div_ceil(fps);
     let mine: Vec<usize> = (0..n_shards).filter(|&s| opts.partition.owns(s)).collect();
@@ -597,6 +647,15 @@ impl Plan<'_> {
     fn out(&self) -> PathBuf {
         self.opts.out.clone()
     }
+
+    /// Gives an image or mask buffer back to its pool (other buffers are freed).
+    fn recycle(&self, buf: Vec<u8>) {
+        if buf.len() == self.rgb_buffers.len {
+            self.rgb_buffers.put(buf);
+        } else {
+            self.mask_buffers.put(buf);
+        }
+    }
 }
 
 /// The bank's image size: `--resize`, or the one size all frames share.
@@ -775,7 +834,6 @@ fn render_frame(plan: &Plan<'_>, frame: &Frame, prepared: Prepared) -> Result<Fr
     }
     let cfg = &plan.config;
     let views = cfg.views as usize;
-    let n_pix = ow as usize * oh as usize;
     let mut rng = frame_rng(cfg.seed, &frame.id);
     let mut kept: Vec<RenderedView> = Vec::with_capacity(views);
     // Buffers of rejected candidates are reused by the next ones (the splat writes every byte).
@@ -787,7 +845,7 @@ fn render_frame(plan: &Plan<'_>, frame: &Frame, prepared: Prepared) -> Result<Fr
             .map(|_| {
                 let bufs = spare
                     .pop()
-                    .unwrap_or_else(|| (vec![0u8; 3 * n_pix], vec![0u8; n_pix]));
+                    .unwrap_or_else(|| (plan.rgb_buffers.get(), plan.mask_buffers.get()));
                 (cfg.bounds.sample(&mut rng), bufs)
             })
             .collect();
@@ -818,7 +876,15 @@ fn render_frame(plan: &Plan<'_>, frame: &Frame, prepared: Prepared) -> Result<Fr
             }
         }
     }
+    for (rgb, mask) in spare {
+        plan.recycle(rgb);
+        plan.recycle(mask);
+    }
     if kept.len() < views {
+        for (_, rgb, mask, _) in kept {
+            plan.recycle(rgb);
+            plan.recycle(mask);
+        }
         return failed(REASON_COVERAGE);
     }
     let mut out = FrameViews {
@@ -899,6 +965,7 @@ fn write_stage(
                     if let (Some(st), true) = (stream.as_mut(), failures.is_empty()) {
                         for view in std::mem::take(&mut v.views) {
                             st.write(&view)?;
+                            plan.recycle(view);
                         }
                     }
                     written.push(v);
@@ -915,6 +982,10 @@ fn write_stage(
                 {
                     for c in tensor_chunks(plan, spec.name, &mut written)? {
                         st.write(&c)?;
+                        // (source images are not recycled: each frame makes a new one)
+                        if let (Cow::Owned(b), tensor::MASKS) = (c, spec.name) {
+                            plan.recycle(b);
+                        }
                     }
                 }
                 st.finish()?

@@ -405,17 +405,19 @@ mod tests {
             let mut m = Matrix4::identity();
             let (c, s) = (ry.cos(), ry.sin());
             m[(0, 0)] = c; m[(0, 2)] = s; m[(2, 0)] = -s; m[(2, 2)] = c; m[(0, 3)] = tx;
-            let render = |level| {
-                let mut out = vec![9u8; (3 * w * h) as usize];
-                let mut mask = vec![9u8; (w * h) as usize];
+            let render = |level, fill: u8| {
+                let mut out = vec![fill; (3 * w * h) as usize];
+                let mut mask = vec![fill; (w * h) as usize];
                 let mut scratch = SplatScratch { keys: Vec::new(), level };
                 let valid = splat_view(&cloud, &m, &kk, w, h, &mut scratch, &mut out, &mut mask);
                 (valid, out, mask)
             };
-            let reference = render(simd::Level::Baseline);
+            let reference = render(simd::Level::Baseline, 0);
             for level in simd::available() {
-                prop_assert_eq!(&render(level), &reference, "level {:?}", level);
+                prop_assert_eq!(&render(level, 9), &reference, "level {:?}", level);
             }
+            // Every byte of the outputs is written: the pipeline renders into recycled buffers.
+            prop_assert_eq!(&render(simd::Level::Baseline, 0xa5), &reference);
         }
 
         #[test]
