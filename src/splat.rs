@@ -7,8 +7,8 @@
 //! the smallest z wins (on an exact tie, the point that comes first in row-major source order).
 //! Untouched pixels are (0, 0, 0) and invalid. Coverage = valid pixels / (W·H).
 //!
-//! The hot loop allocates nothing: the z-buffer and winner index live in a [`SplatScratch`] that
-//! a worker reuses across views.
+//! The hot loop allocates nothing: the z-buffer (depth and colour of the nearest point per pixel)
+//! lives in a [`SplatScratch`] that a worker reuses across views.
 
 use crate::camera::Intrinsics;
 use nalgebra::Matrix4;
@@ -124,10 +124,15 @@ impl PointCloud {
 }
 
 /// Reusable per-worker z-buffer. Each pixel holds one `u64` key: the depth's f32 bits (which
-/// order like the values for positive z) in the high half and the point index in the low half,
-/// so one compare-and-store keeps the nearest point and, on an exact depth tie, the first one.
+/// order like the values for positive z) in the high half and the point's packed colour in the
+/// low half. Points are scattered in index order and a point replaces the pixel's key only when
+/// its depth is strictly smaller, so the nearest point wins and, on an exact depth tie, the first
+/// one; the resolve pass then reads the colour from the key itself (no gather from the cloud).
 pub struct SplatScratch {
     keys: Vec<u64>,
+    /// Whether every key is [`EMPTY`] (the resolve pass leaves them so, instead of a separate
+    /// clearing pass per view).
+    clean: bool,
     /// Instruction-set level of the projection, detected once per scratch.
     level: simd::Level,
 }
@@ -136,12 +141,15 @@ impl Default for SplatScratch {
     fn default() -> Self {
         SplatScratch {
             keys: Vec::new(),
+            clean: false,
             level: simd::best(),
         }
     }
 }
 
 const EMPTY: u64 = u64::MAX;
+/// The depth half of a key.
+const DEPTH_HALF: u64 = 0xffff_ffff_0000_0000;
 /// Points per projection block.
 const BLOCK: usize = 256;
 /// Pixel index of a point that lands nowhere.
@@ -177,8 +185,12 @@ pub fn splat_view(
         "too many points: {}",
         cloud.len()
     );
-    scratch.keys.clear();
-    scratch.keys.resize(n_pix, EMPTY);
+    if !scratch.clean || scratch.keys.len() != n_pix {
+        scratch.keys.clear();
+        scratch.keys.resize(n_pix, EMPTY);
+    }
+    // Until the resolve pass has reset every key (a panic in between leaves it false).
+    scratch.clean = false;
 
     // P = K · [R | t]: one 3×4 product per point. Rows 0 and 1 are offset by +0.5 · row 2 so
     // that (P0·p)/z = u + 0.5, and the pixel index is the floor of that.
@@ -205,37 +217,39 @@ pub fn splat_view(
         .x
         .chunks(BLOCK)
         .zip(cloud.y.chunks(BLOCK))
-        .zip(cloud.z.chunks(BLOCK));
-    for (b, ((xs, ys), zs)) in blocks.enumerate() {
+        .zip(cloud.z.chunks(BLOCK))
+        .zip(cloud.rgb.chunks(BLOCK));
+    for (((xs, ys), zs), colours) in blocks {
         simd::project_block(level, &proj, xs, ys, zs, &mut pix_of, &mut z_bits);
-        let base = b * BLOCK;
-        for (j, (&pix, &zb)) in pix_of[..xs.len()].iter().zip(&z_bits).enumerate() {
+        for ((&pix, &zb), &c) in pix_of[..xs.len()].iter().zip(&z_bits).zip(colours) {
             if pix == OUTSIDE {
                 continue;
             }
-            let key = (u64::from(zb) << 32) | (base + j) as u64;
+            let key = (u64::from(zb) << 32) | u64::from(c);
             let slot = &mut keys[pix as usize];
-            if key < *slot {
+            // Strictly nearer than the key's depth (an empty key's depth half is above any
+            // finite positive depth's bits).
+            if key < (*slot & DEPTH_HALF) {
                 *slot = key;
             }
         }
     }
 
-    // Resolve, branch-free: an empty pixel reads any colour and masks it to black.
+    // Resolve, branch-free: an empty pixel's key masks to black. Each key is reset on the way.
     let mut valid = 0u64;
-    let last = cloud.rgb.len().saturating_sub(1);
-    let colour_of = |i: usize| cloud.rgb.get(i.min(last)).copied().unwrap_or(0);
-    for ((&key, rgb), m) in keys
-        .iter()
+    for ((slot, rgb), m) in keys
+        .iter_mut()
         .zip(rgb_out.chunks_exact_mut(3))
         .zip(mask_out.iter_mut())
     {
+        let key = std::mem::replace(slot, EMPTY);
         let hit = key != EMPTY;
-        let c = colour_of((key & 0xffff_ffff) as usize) & 0u32.wrapping_sub(u32::from(hit));
+        let c = (key as u32) & 0u32.wrapping_sub(u32::from(hit));
         rgb.copy_from_slice(&c.to_le_bytes()[..3]);
         *m = u8::from(hit);
         valid += u64::from(hit);
     }
+    scratch.clean = true;
     valid
 }
 
@@ -408,7 +422,7 @@ mod tests {
             let render = |level, fill: u8| {
                 let mut out = vec![fill; (3 * w * h) as usize];
                 let mut mask = vec![fill; (w * h) as usize];
-                let mut scratch = SplatScratch { keys: Vec::new(), level };
+                let mut scratch = SplatScratch { keys: Vec::new(), clean: false, level };
                 let valid = splat_view(&cloud, &m, &kk, w, h, &mut scratch, &mut out, &mut mask);
                 (valid, out, mask)
             };
@@ -465,6 +479,88 @@ mod tests {
             let pix = (row * 16 + col) as usize;
             prop_assert_eq!(&out[3 * pix..3 * pix + 3], &[255u8, 0, 0]);
         }
+    }
+
+    #[test]
+    fn on_an_exact_depth_tie_the_first_point_wins() {
+        let kk = k(16, 12);
+        let dir = kk.unproject(5.0, 4.0, 1.0);
+        let p = [dir[0] as f32 * 2.0, dir[1] as f32 * 2.0, 2.0];
+        // Colours chosen so that either order of the packed colours would pick the other one.
+        for (first, second) in [([10, 0, 0], [0, 0, 200]), ([0, 0, 200], [10, 0, 0])] {
+            let cloud = PointCloud::from_points(&[p, p], &[first, second]);
+            let mut out = vec![0u8; 16 * 12 * 3];
+            let mut mask = vec![0u8; 16 * 12];
+            let mut scratch = SplatScratch::default();
+            let valid = splat_view(
+                &cloud,
+                &Matrix4::identity(),
+                &kk,
+                16,
+                12,
+                &mut scratch,
+                &mut out,
+                &mut mask,
+            );
+            assert_eq!(valid, 1);
+            let pix = 4 * 16 + 5;
+            assert_eq!(&out[3 * pix..3 * pix + 3], &first);
+        }
+    }
+
+    #[test]
+    fn a_reused_scratch_gives_what_a_fresh_one_gives() {
+        let (w, h) = (20u32, 15u32);
+        let kk = k(w, h);
+        let xyz: Vec<[f32; 3]> = (0..300)
+            .map(|i| {
+                let (a, b) = ((i % 17) as f32 / 17.0, (i % 13) as f32 / 13.0);
+                [a - 0.5, b - 0.5, 1.0 + (i % 7) as f32 * 0.1]
+            })
+            .collect();
+        let rgb: Vec<[u8; 3]> = (0..300).map(|i| [i as u8, 3, (i / 3) as u8]).collect();
+        let cloud = PointCloud::from_points(&xyz, &rgb);
+        let mut shifted = Matrix4::identity();
+        shifted[(0, 3)] = 0.2;
+        let render = |scratch: &mut SplatScratch, m: &Matrix4<f64>| {
+            let mut out = vec![0u8; (3 * w * h) as usize];
+            let mut mask = vec![0u8; (w * h) as usize];
+            let valid = splat_view(&cloud, m, &kk, w, h, scratch, &mut out, &mut mask);
+            (valid, out, mask)
+        };
+        let mut reused = SplatScratch::default();
+        for m in [Matrix4::identity(), shifted, Matrix4::identity()] {
+            assert_eq!(
+                render(&mut reused, &m),
+                render(&mut SplatScratch::default(), &m)
+            );
+        }
+        // A different size after the others.
+        let mut out = vec![0u8; 3 * 8 * 6];
+        let mut mask = vec![0u8; 8 * 6];
+        let a = splat_view(
+            &cloud,
+            &shifted,
+            &k(8, 6),
+            8,
+            6,
+            &mut reused,
+            &mut out,
+            &mut mask,
+        );
+        let mut out2 = vec![0u8; 3 * 8 * 6];
+        let mut mask2 = vec![0u8; 8 * 6];
+        let b = splat_view(
+            &cloud,
+            &shifted,
+            &k(8, 6),
+            8,
+            6,
+            &mut SplatScratch::default(),
+            &mut out2,
+            &mut mask2,
+        );
+        assert_eq!((a, out, mask), (b, out2, mask2));
     }
 
     #[test]
