@@ -46,8 +46,10 @@ fn benches(c: &mut Criterion) {
     let n = (W * H) as u64;
     let mut g = c.benchmark_group("kernels");
     g.throughput(Throughput::Elements(n));
+    // Into a reused cloud, as the pipeline does (a fresh one costs page faults on top).
+    let mut reused = PointCloud::default();
     g.bench_function("unproject_640x480", |b| {
-        b.iter(|| PointCloud::from_depth(black_box(&depth), &rgb, W, H, &k))
+        b.iter(|| reused.fill_from_depth(black_box(&depth), &rgb, W, H, &k))
     });
 
     let cloud = PointCloud::from_depth(&depth, &rgb, W, H, &k);

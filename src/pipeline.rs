@@ -278,6 +278,7 @@ struct Plan<'a> {
     rgb_buffers: BufferPool,
     /// Mask buffers, H·W bytes.
     mask_buffers: BufferPool,
+    clouds: CloudPool,
 }
 
 /// Image buffers recycled from the writer back to the renderers. After the first frames a run
@@ -312,6 +313,54 @@ impl BufferPool {
             && f.len() < self.cap
         {
             f.push(buf);
+        }
+    }
+}
+
+/// Point clouds recycled across frames (their memory is the largest per-frame allocation).
+#[derive(Default)]
+struct CloudPool {
+    free: std::sync::Mutex<Vec<PointCloud>>,
+}
+
+impl CloudPool {
+    /// A cloud (possibly recycled), given back when the returned guard drops.
+    fn take(&self) -> PooledCloud<'_> {
+        let cloud = self
+            .free
+            .lock()
+            .ok()
+            .and_then(|mut f| f.pop())
+            .unwrap_or_default();
+        PooledCloud { cloud, pool: self }
+    }
+}
+
+/// A cloud borrowed from a [`CloudPool`].
+struct PooledCloud<'a> {
+    cloud: PointCloud,
+    pool: &'a CloudPool,
+}
+
+impl std::ops::Deref for PooledCloud<'_> {
+    type Target = PointCloud;
+    fn deref(&self) -> &PointCloud {
+        &self.cloud
+    }
+}
+
+impl std::ops::DerefMut for PooledCloud<'_> {
+    fn deref_mut(&mut self) -> &mut PointCloud {
+        &mut self.cloud
+    }
+}
+
+impl Drop for PooledCloud<'_> {
+    fn drop(&mut self) {
+        if let Ok(mut f) = self.pool.free.lock()
+            && f.len() < 64
+        {
+            f.push(std::mem::take(&mut self.cloud));
         }
     }
 }
@@ -361,6 +410,7 @@ pub fn generate(
         out_h,
         rgb_buffers: BufferPool::new(3 * n_pix, in_flight),
         mask_buffers: BufferPool::new(n_pix, in_flight + fps * opts.views as usize),
+        clouds: CloudPool::default(),
     };
     let n_frames = plan.dataset.frames.len();
     let n_shards = n_frames.div_ceil(fps);
@@ -802,17 +852,23 @@ fn render_frame(plan: &Plan<'_>, frame: &Frame, prepared: Prepared) -> Result<Fr
     let Prepared { image, depth } = prepared;
     let (ow, oh) = (plan.out_w, plan.out_h);
     let k_out = frame.k.scaled(frame.width, frame.height, ow, oh);
-    let source_out: Rgb8 = resize_rgb(&image, ow, oh);
-    let cloud = if (depth.width, depth.height) == (frame.width, frame.height) {
-        PointCloud::from_depth(
+    let (image, source_out) = if (image.width, image.height) == (ow, oh) {
+        (None, image)
+    } else {
+        let resized = resize_rgb(&image, ow, oh);
+        (Some(image), resized)
+    };
+    let mut cloud = plan.clouds.take();
+    if (depth.width, depth.height) == (frame.width, frame.height) {
+        cloud.fill_from_depth(
             &depth.depth_m,
-            &image.data,
+            &image.as_ref().unwrap_or(&source_out).data,
             frame.width,
             frame.height,
             &frame.k,
-        )
+        );
     } else if (depth.width, depth.height) == (ow, oh) {
-        PointCloud::from_depth(&depth.depth_m, &source_out.data, ow, oh, &k_out)
+        cloud.fill_from_depth(&depth.depth_m, &source_out.data, ow, oh, &k_out);
     } else {
         return Err(Error::Geometry {
             frame_id: frame.id.clone(),
@@ -821,7 +877,8 @@ fn render_frame(plan: &Plan<'_>, frame: &Frame, prepared: Prepared) -> Result<Fr
                 depth.width, depth.height, frame.width, frame.height
             ),
         });
-    };
+    }
+    drop((image, depth));
     let failed = |reason: &str| {
         Ok(FrameOutcome::Failed(FailedFrame {
             id: frame.id.clone(),

@@ -40,20 +40,37 @@ impl PointCloud {
         height: u32,
         k: &Intrinsics,
     ) -> Self {
+        let mut cloud = PointCloud::default();
+        cloud.fill_from_depth(depth_m, rgb, width, height, k);
+        cloud
+    }
+
+    /// [`PointCloud::from_depth`] into this cloud, reusing its memory.
+    pub fn fill_from_depth(
+        &mut self,
+        depth_m: &[f32],
+        rgb: &[u8],
+        width: u32,
+        height: u32,
+        k: &Intrinsics,
+    ) {
         let n = (width as usize) * (height as usize);
         debug_assert_eq!(depth_m.len(), n);
         debug_assert_eq!(rgb.len(), 3 * n);
-        let valid = depth_m
-            .iter()
-            .filter(|d| d.is_finite() && **d > 0.0)
-            .count();
+        let is_valid = |d: f32| d.is_finite() && d > 0.0;
         // Local vectors (not the struct's fields), so their lengths can stay in registers.
-        let (mut xs, mut ys, mut zs) = (
-            Vec::with_capacity(valid),
-            Vec::with_capacity(valid),
-            Vec::with_capacity(valid),
+        let (mut xs, mut ys, mut zs, mut cols) = (
+            std::mem::take(&mut self.x),
+            std::mem::take(&mut self.y),
+            std::mem::take(&mut self.z),
+            std::mem::take(&mut self.rgb),
         );
-        let mut cols = Vec::with_capacity(valid);
+        for v in [&mut xs, &mut ys, &mut zs] {
+            v.clear();
+            v.reserve(n);
+        }
+        cols.clear();
+        cols.reserve(n);
         let w = width as usize;
         for (row, (depth_row, rgb_row)) in depth_m
             .chunks_exact(w.max(1))
@@ -63,8 +80,24 @@ impl PointCloud {
         {
             let y = (row as f64 - k.cy) / k.fy;
             let x0 = (-k.cx - k.skew * y) / k.fx;
+            if depth_row.iter().all(|&d| is_valid(d)) {
+                // The common case, without a branch per pixel (so it vectorizes); the same
+                // arithmetic as below.
+                xs.extend(depth_row.iter().enumerate().map(|(col, &d)| {
+                    let x = x0 + col as f64 / k.fx;
+                    (x * f64::from(d)) as f32
+                }));
+                ys.extend(depth_row.iter().map(|&d| (y * f64::from(d)) as f32));
+                zs.extend_from_slice(depth_row);
+                cols.extend(
+                    rgb_row
+                        .chunks_exact(3)
+                        .map(|c| pack_rgb([c[0], c[1], c[2]])),
+                );
+                continue;
+            }
             for (col, (&d, c)) in depth_row.iter().zip(rgb_row.chunks_exact(3)).enumerate() {
-                if !(d.is_finite() && d > 0.0) {
+                if !is_valid(d) {
                     continue;
                 }
                 let d = f64::from(d);
@@ -75,12 +108,12 @@ impl PointCloud {
                 cols.push(pack_rgb([c[0], c[1], c[2]]));
             }
         }
-        PointCloud {
+        *self = PointCloud {
             x: xs,
             y: ys,
             z: zs,
             rgb: cols,
-        }
+        };
     }
 
     /// A cloud from explicit points (source camera frame, metres) and colours, in that order
