@@ -149,7 +149,8 @@ pub struct GenerateOptions {
     /// `(W, H)` to render at.
     pub resize: Option<(u32, u32)>,
     pub partition: Partition,
-    /// Worker threads (0 = all cores).
+    /// Worker threads for decoding and rendering; 0 = one per core less one, at least one (see
+    /// [`GenerateOptions::render_threads`]).
     pub threads: usize,
     pub overwrite: bool,
     pub fail_fast: bool,
@@ -174,6 +175,21 @@ impl GenerateOptions {
             overwrite: false,
             fail_fast: false,
             strict_manifest: false,
+        }
+    }
+
+    /// The worker threads a run uses: `threads`, or for 0 one per core (as the process sees
+    /// them) less one, at least one. The writer thread hashes and writes everything the workers
+    /// render and needs a core of its own: on a 2-core machine one worker plus the writer is
+    /// ~10 % faster than two workers plus the writer (docs/PERFORMANCE.md); on big machines one
+    /// core less does not matter.
+    pub fn render_threads(&self) -> usize {
+        match self.threads {
+            0 => std::thread::available_parallelism()
+                .map_or(1, |n| n.get())
+                .saturating_sub(1)
+                .max(1),
+            n => n,
         }
     }
 
@@ -397,10 +413,7 @@ pub fn generate(
     let n_pix = out_w as usize * out_h as usize;
     // Frames in flight (render window, writer queue, the writer's own) with their candidates'
     // buffers, plus a shard's masks, which wait for the end of the shard.
-    let threads = match opts.threads {
-        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
-        n => n,
-    };
+    let threads = opts.render_threads();
     let in_flight = (threads + 8) * (opts.views as usize + 2);
     let plan = Plan {
         opts,
@@ -464,9 +477,9 @@ pub fn generate(
     progress.start(frames_todo as u64);
 
     let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(opts.threads)
+        .num_threads(threads)
         .build()
-        .map_err(|e| Error::Config(format!("cannot start {} threads ({e})", opts.threads)))?;
+        .map_err(|e| Error::Config(format!("cannot start {threads} threads ({e})")))?;
 
     // Rendered frames go to the writer one by one, in manifest order; a small bound keeps memory
     // flat. Finished shards go to the syncer, which makes them durable and renames them while the
@@ -1240,6 +1253,15 @@ fn tensor_chunks(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn default_threads_leave_a_core_to_the_writer() {
+        let mut opts = GenerateOptions::new("d", "o");
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        assert_eq!(opts.render_threads(), (cores - 1).max(1));
+        opts.threads = 3;
+        assert_eq!(opts.render_threads(), 3);
+    }
 
     #[test]
     fn partition_parsing() {

@@ -4,8 +4,9 @@
 #
 # Builds release, makes a synthetic 640x480 RGB-D dataset of FRAMES frames (default 100) with
 # the fixture generator, and times on the same frames: viewbank generate --threads 1 and with
-# all cores; the NumPy baseline (scripts/bench/numpy_baseline.py); the I/O floor (decode the same
-# inputs, write the same bytes: examples/io_floor.rs). With --rss-check it also runs 1000 frames
+# all cores (the default threads, and --threads $(nproc)); the NumPy baseline
+# (scripts/bench/numpy_baseline.py); the I/O floor (decode the same inputs, write the same
+# bytes: examples/io_floor.rs). With --rss-check it also runs 1000 frames
 # to compare peak RSS. Then a slow geometry model (fixtures/models/slow_plane.onnx, >= 50 ms a
 # frame) to check that decode, splat and write hide behind inference. Runs the criterion kernel
 # benches, and writes everything to docs/PERFORMANCE.md with the machine and the command.
@@ -35,14 +36,18 @@ measure() { $PY scripts/bench/measure.py "$@"; }
 
 DS=$(dataset "$FRAMES")
 rm -rf "$WORK"/out-* "$WORK"/m-*.json
-# The three disk-bound runs are repeated REPEAT times, interleaved (t1, all cores, floor, t1, ...),
-# and each is reported by its median wall time: single runs vary by +-50 % on a VM's disk.
+# The disk-bound runs are repeated REPEAT times, interleaved (t1, default, --threads nproc,
+# floor, t1, ...), and each is reported by its median wall time: single runs vary by +-50 % on a
+# VM's disk.
 for r in $(seq 1 "$REPEAT"); do
   echo "generate --threads 1 (run $r/$REPEAT)" >&2
   measure "$VB" generate "$DS" --out "$WORK/out-t1" --threads 1 --quiet --json > "$WORK/m-t1-$r.json"
   rm -rf "$WORK/out-t1"
-  echo "generate, all cores (run $r/$REPEAT)" >&2
+  echo "generate, default threads (run $r/$REPEAT)" >&2
   measure "$VB" generate "$DS" --out "$WORK/out-tn" --quiet --json > "$WORK/m-tn-$r.json"
+  rm -rf "$WORK/out-tn"
+  echo "generate --threads $(nproc) (run $r/$REPEAT)" >&2
+  measure "$VB" generate "$DS" --out "$WORK/out-tn" --threads "$(nproc)" --quiet --json > "$WORK/m-tall-$r.json"
   BYTES=$($PY -c "import json,sys; print(json.loads(json.load(open(sys.argv[1]))['stdout'])['bytes_written'])" "$WORK/m-tn-$r.json")
   SHARDS=$($PY -c "import json,sys; print(json.loads(json.load(open(sys.argv[1]))['stdout'])['shards_written'])" "$WORK/m-tn-$r.json")
   rm -rf "$WORK/out-tn"
@@ -77,7 +82,7 @@ def runs(name):
     rs.sort(key=lambda r: r["wall_s"])
     med = rs[(len(rs) - 1) // 2]
     return med, [r["wall_s"] for r in rs]
-(g1, w1), (gn, wn), (fl, wfl) = runs("t1"), runs("tn"), runs("floor")
+(g1, w1), (gn, wn), (ga, wa), (fl, wfl) = runs("t1"), runs("tn"), runs("tall"), runs("floor")
 s1, sn, ssm = (json.loads(x["stdout"]) for x in (g1, gn, sm))
 sfl = json.loads(fl["stdout"])
 cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
@@ -92,17 +97,18 @@ lines = [
     f"Command: `{cmd}` (everything below comes from that one run; numbers vary with other load on the machine).", "",
     f"## Whole process: {frames} synthetic 640×480 RGB-D frames, 10 views each, default flags", "",
     f"The viewbank and I/O-floor rows are the median of {repeat} interleaved runs (every run's wall time in the last column); NumPy ran once.", "",
-    "`--threads 1` is one worker thread (decoding and rendering) plus the pipeline's geometry and writer threads, so it can use more than one core; CPU s (user + system) shows how much.", "",
+    "Besides its worker threads (`--threads`: decoding and rendering) a run has a writer thread (hashing and writing), a geometry thread and a syncer, so `--threads 1` uses more than one core (CPU s = user + system shows how much). The default, `--threads 0`, is one worker per core less one for the writer, at least one.", "",
     "| run | frames/s | views/s | MB/s written | peak RSS (MB) | wall (s) | CPU (s) | every run's wall (s) |", "|---|---|---|---|---|---|---|---|",
     row("viewbank generate --threads 1", g1, g1["wall_s"], w1),
-    row(f"viewbank generate (all {os.cpu_count()} cores)", gn, gn["wall_s"], wn),
+    row(f"viewbank generate, default threads (all {os.cpu_count()} cores: {max(os.cpu_count() - 1, 1)} worker(s) + writer)", gn, gn["wall_s"], wn),
+    row(f"viewbank generate --threads {os.cpu_count()}", ga, ga["wall_s"], wa),
     row("NumPy baseline (scripts/bench/numpy_baseline.py)", np_, np_["wall_s"]),
     row("I/O floor (examples/io_floor.rs: decode + write the same bytes)", fl, fl["wall_s"], wfl), "",
 ]
 r_np = np_["wall_s"] / g1["wall_s"]
 r_floor = gn["wall_s"] / fl["wall_s"]
 lines += [f"- viewbank/NumPy speed-up (`--threads 1` vs NumPy, same frames): **{r_np:.1f}×** (target ≥ 30×: {'met' if r_np >= 30 else 'NOT met'}).",
-          f"- viewbank (all cores) / I/O floor wall time: **{r_floor:.2f}×** (target ≤ 1.5×: {'met' if r_floor <= 1.5 else 'NOT met'}); floor = decode {sfl['decode_s']:.2f} s + write {sfl['write_s']:.2f} s."]
+          f"- viewbank (all cores, default threads) / I/O floor wall time: **{r_floor:.2f}×** (target ≤ 1.5×: {'met' if r_floor <= 1.5 else 'NOT met'}); floor = decode {sfl['decode_s']:.2f} s + write {sfl['write_s']:.2f} s."]
 if rss1000:
     r = json.loads(rss1000)
     d = abs(r["max_rss_mb"] - gn["max_rss_mb"]) / gn["max_rss_mb"]

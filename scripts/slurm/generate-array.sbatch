@@ -19,7 +19,8 @@
 # Rerunning a task is safe: complete shards whose config matches are kept, temporary files of
 # the task's own shards left by a killed run are removed, and every file is written under a
 # temporary name and renamed, so a killed task never leaves a truncated shard (docs/SCALING.md).
-# Without --threads in the flags, the task uses SLURM_CPUS_PER_TASK threads (all cores when unset).
+# Without --threads in the flags, the task uses SLURM_CPUS_PER_TASK - 1 worker threads (at least
+# 1; the writer thread takes the last CPU), or viewbank's default when it is unset.
 # Exit code 3 of viewbank generate (finished, some frames failed: they are recorded in the bank)
 # counts as success so that the dependent index job runs; `viewbank inspect` lists those frames.
 #
@@ -41,7 +42,10 @@ tasks=${VIEWBANK_TASKS:-${SLURM_ARRAY_TASK_COUNT:?generate-array.sbatch: SLURM_A
 threads=()
 case " $* " in
   *" --threads "* | *" --threads="*) ;;
-  *) threads=(--threads "${SLURM_CPUS_PER_TASK:-0}") ;;
+  *)
+    cpus=${SLURM_CPUS_PER_TASK:-0}
+    threads=(--threads "$(( cpus > 1 ? cpus - 1 : cpus ))")
+    ;;
 esac
 
 echo "viewbank task ${task}/${tasks} (job ${SLURM_ARRAY_JOB_ID:-?}_${task}) on $(hostname): $dataset -> $bank" >&2
