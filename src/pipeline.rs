@@ -484,7 +484,7 @@ pub fn generate(
     // Rendered frames go to the writer one by one, in manifest order; a small bound keeps memory
     // flat. Finished shards go to the syncer, which makes them durable and renames them while the
     // writer goes on with the next shard.
-    let (tx, rx) = std::sync::mpsc::sync_channel::<FrameOutcome>(2);
+    let (tx, rx) = std::sync::mpsc::sync_channel::<FrameOutcome>(1);
     let (stx, srx) = std::sync::mpsc::channel::<(PendingShard, ShardWritten)>();
     let geometry_ns = std::sync::atomic::AtomicU64::new(0);
     let geometry_ns_ref = &geometry_ns;
@@ -558,7 +558,7 @@ pub fn generate(
         let total = todo_frames.len();
         // Enough frames to keep every thread busy (a frame's candidate views also run in
         // parallel), and never more than two shards' worth.
-        let window = (pool.current_num_threads() + 2).min(2 * fps).max(3);
+        let window = (pool.current_num_threads() + 1).min(2 * fps).max(2);
         let compute = || -> Result<()> {
             let (dtx, drx) = std::sync::mpsc::channel::<(usize, Result<FrameOutcome>)>();
             let mut ready: BTreeMap<usize, Result<FrameOutcome>> = BTreeMap::new();
