@@ -1,7 +1,7 @@
 //! `generate`: the pipeline from a dataset to a bank.
 //!
-//! Four stages overlap: a geometry thread decodes frames (on the rayon pool) and gets their
-//! metric depth (depth files or the model); frames are rendered in parallel on the pool (and a
+//! Four stages overlap: a geometry thread decodes frames' images and gets their metric depth
+//! (depth files, read in parallel, or the model); frames are rendered in parallel on the pool (and a
 //! frame's candidate views in parallel too), a bounded window of them at a time; a writer
 //! thread receives them in manifest order and streams each shard to its temporary file; a
 //! syncer thread makes finished shards durable and renames them while the next one is
@@ -506,20 +506,21 @@ pub fn generate(
             }
             Ok(done)
         });
-        // Stage 1 (own thread): decode frames in parallel and get their geometry, in manifest
-        // order, in chunks of the geometry source's batch size. A model runs here, overlapping
+        // Stage 1 (own thread): decode frames and get their geometry, in manifest order, in
+        // chunks of the geometry source's batch size. A model runs here, overlapping
         // the rendering of earlier frames. The bounded channel keeps memory bounded.
         let chunk = geometry
             .batch_size()
             .max(2 * pool.current_num_threads())
             .max(1);
         let (ptx, prx) = std::sync::mpsc::sync_channel::<Result<Prepared>>(2 * chunk);
-        let pool_ref = &pool;
         let out_size = (plan.out_w, plan.out_h);
         scope.spawn(move || {
             for frames in todo_frames.chunks(chunk) {
-                let decoded: Vec<Result<Rgb8>> =
-                    pool_ref.install(|| frames.par_iter().map(|f| decode_frame(f)).collect());
+                // On this thread, not on the workers: it is otherwise idle while depth files are
+                // read (a model is another matter, but its cost dwarfs the decoding), and one
+                // thread decodes faster than a task's writer can write (docs/PERFORMANCE.md).
+                let decoded: Vec<Result<Rgb8>> = frames.iter().map(|f| decode_frame(f)).collect();
                 let mut images = Vec::with_capacity(frames.len());
                 for d in decoded {
                     match d {

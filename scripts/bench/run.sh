@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Whole-process benchmark, one command:  bash scripts/bench/run.sh [FRAMES] [--rss-check]
-# (BENCH_REPEAT=N: interleaved repeats of the disk-bound runs, median reported; default 3)
+# (BENCH_REPEAT=N: interleaved rounds of the timed runs, medians reported; default 3)
 #
 # Builds release, makes a synthetic 640x480 RGB-D dataset of FRAMES frames (default 100) with
 # the fixture generator, and times on the same frames: viewbank generate --threads 1 and with
@@ -36,9 +36,9 @@ measure() { $PY scripts/bench/measure.py "$@"; }
 
 DS=$(dataset "$FRAMES")
 rm -rf "$WORK"/out-* "$WORK"/m-*.json
-# The disk-bound runs are repeated REPEAT times, interleaved (t1, default, --threads nproc,
-# floor, t1, ...), and each is reported by its median wall time: single runs vary by +-50 % on a
-# VM's disk.
+# Every timed run is repeated in REPEAT rounds (t1, default, --threads nproc, floor, NumPy) and
+# reported by its median wall time; the ratios are taken round by round (runs back to back see
+# the same machine: on a VM, CPU and disk speeds drift by tens of per cent over minutes).
 for r in $(seq 1 "$REPEAT"); do
   echo "generate --threads 1 (run $r/$REPEAT)" >&2
   measure "$VB" generate "$DS" --out "$WORK/out-t1" --threads 1 --quiet --json > "$WORK/m-t1-$r.json"
@@ -54,10 +54,10 @@ for r in $(seq 1 "$REPEAT"); do
   echo "I/O floor (run $r/$REPEAT)" >&2
   measure target/release/examples/io_floor "$DS" "$WORK/out-floor" "$BYTES" "$SHARDS" > "$WORK/m-floor-$r.json"
   rm -rf "$WORK/out-floor"
+  echo "numpy baseline (run $r/$REPEAT)" >&2
+  measure "$PY" scripts/bench/numpy_baseline.py "$DS" "$WORK/out-np" > "$WORK/m-np-$r.json"
+  rm -rf "$WORK/out-np"
 done
-echo "numpy baseline" >&2
-NP=$(measure "$PY" scripts/bench/numpy_baseline.py "$DS" "$WORK/out-np")
-rm -rf "$WORK/out-np"
 RSS1000=""
 if [ "$RSS_CHECK" = 1 ]; then
   DS1000=$(dataset 1000)
@@ -72,17 +72,22 @@ echo "criterion kernels" >&2
 KERNELS=$(cargo bench -q -p viewbank --bench kernels -- --warm-up-time 1 --measurement-time 4 2>/dev/null | grep -E "^kernels/|time:|thrpt:" | grep -v "%" || true)
 rm -rf "$WORK"/out-*
 
-$PY - "$FRAMES" "$WORK" "$NP" "$SM" "$SLOWN" "$RSS1000" "$KERNELS" "$CMD" "$REPEAT" <<'PYEOF'
+$PY - "$FRAMES" "$WORK" "$SM" "$SLOWN" "$RSS1000" "$KERNELS" "$CMD" "$REPEAT" <<'PYEOF'
 import glob, json, os, platform, statistics, subprocess, sys, datetime
-frames, work, np_, sm, slown, rss1000, kernels, cmd, repeat = sys.argv[1:]
+frames, work, sm, slown, rss1000, kernels, cmd, repeat = sys.argv[1:]
 frames, slown = int(frames), int(slown)
-np_, sm = (json.loads(x) for x in (np_, sm))
+sm = json.loads(sm)
+def by_run(name):
+    return [json.load(open(f"{work}/m-{name}-{r}.json")) for r in range(1, int(repeat) + 1)]
 def runs(name):
-    rs = [json.load(open(p)) for p in sorted(glob.glob(f"{work}/m-{name}-*.json"))]
-    rs.sort(key=lambda r: r["wall_s"])
+    rs = sorted(by_run(name), key=lambda r: r["wall_s"])
     med = rs[(len(rs) - 1) // 2]
     return med, [r["wall_s"] for r in rs]
-(g1, w1), (gn, wn), (ga, wa), (fl, wfl) = runs("t1"), runs("tn"), runs("tall"), runs("floor")
+def paired(a, b):
+    """Median and range of a's wall / b's wall, run by run (both ran back to back)."""
+    q = sorted(x["wall_s"] / y["wall_s"] for x, y in zip(by_run(a), by_run(b)))
+    return statistics.median(q), q
+(g1, w1), (gn, wn), (ga, wa), (fl, wfl), (np_, wnp) = runs("t1"), runs("tn"), runs("tall"), runs("floor"), runs("np")
 s1, sn, ssm = (json.loads(x["stdout"]) for x in (g1, gn, sm))
 sfl = json.loads(fl["stdout"])
 cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
@@ -96,19 +101,20 @@ lines = [
     f"Measured {datetime.date.today()} on `{platform.node()}`: {os.cpu_count()} cores (`nproc`), {cpu}.",
     f"Command: `{cmd}` (everything below comes from that one run; numbers vary with other load on the machine).", "",
     f"## Whole process: {frames} synthetic 640×480 RGB-D frames, 10 views each, default flags", "",
-    f"The viewbank and I/O-floor rows are the median of {repeat} interleaved runs (every run's wall time in the last column); NumPy ran once.", "",
+    f"Every row is the median of {repeat} interleaved runs (every run's wall time in the last column): one round runs `--threads 1`, the default, `--threads {os.cpu_count()}`, the I/O floor and NumPy back to back, and the ratios below are taken round by round (this VM's CPU and disk speeds drift by tens of per cent over minutes).", "",
     "Besides its worker threads (`--threads`: decoding and rendering) a run has a writer thread (hashing and writing), a geometry thread and a syncer, so `--threads 1` uses more than one core (CPU s = user + system shows how much). The default, `--threads 0`, is one worker per core less one for the writer, at least one.", "",
     "| run | frames/s | views/s | MB/s written | peak RSS (MB) | wall (s) | CPU (s) | every run's wall (s) |", "|---|---|---|---|---|---|---|---|",
     row("viewbank generate --threads 1", g1, g1["wall_s"], w1),
     row(f"viewbank generate, default threads (all {os.cpu_count()} cores: {max(os.cpu_count() - 1, 1)} worker(s) + writer)", gn, gn["wall_s"], wn),
     row(f"viewbank generate --threads {os.cpu_count()}", ga, ga["wall_s"], wa),
-    row("NumPy baseline (scripts/bench/numpy_baseline.py)", np_, np_["wall_s"]),
+    row("NumPy baseline (scripts/bench/numpy_baseline.py)", np_, np_["wall_s"], wnp),
     row("I/O floor (examples/io_floor.rs: decode + write the same bytes)", fl, fl["wall_s"], wfl), "",
 ]
-r_np = np_["wall_s"] / g1["wall_s"]
-r_floor = gn["wall_s"] / fl["wall_s"]
-lines += [f"- viewbank/NumPy speed-up (`--threads 1` vs NumPy, same frames): **{r_np:.1f}×** (target ≥ 30×: {'met' if r_np >= 30 else 'NOT met'}).",
-          f"- viewbank (all cores, default threads) / I/O floor wall time: **{r_floor:.2f}×** (target ≤ 1.5×: {'met' if r_floor <= 1.5 else 'NOT met'}); floor = decode {sfl['decode_s']:.2f} s + write {sfl['write_s']:.2f} s."]
+r_np, q_np = paired("np", "t1")
+r_floor, q_floor = paired("tn", "floor")
+each = lambda q, f: ", ".join(f.format(x) for x in q)
+lines += [f"- viewbank/NumPy speed-up (`--threads 1` vs NumPy, same frames): **{r_np:.1f}×** median of the rounds ({each(q_np, '{:.1f}')}) (target ≥ 30×: {'met' if r_np >= 30 else 'NOT met'}).",
+          f"- viewbank (all cores, default threads) / I/O floor wall time: **{r_floor:.2f}×** median of the rounds ({each(q_floor, '{:.2f}')}) (target ≤ 1.5×: {'met' if r_floor <= 1.5 else 'NOT met'}); the median floor run = decode {sfl['decode_s']:.2f} s + write {sfl['write_s']:.2f} s."]
 if rss1000:
     r = json.loads(rss1000)
     d = abs(r["max_rss_mb"] - gn["max_rss_mb"]) / gn["max_rss_mb"]
