@@ -149,8 +149,7 @@ pub struct GenerateOptions {
     /// `(W, H)` to render at.
     pub resize: Option<(u32, u32)>,
     pub partition: Partition,
-    /// Worker threads for decoding and rendering; 0 = one per core less one, at least one (see
-    /// [`GenerateOptions::render_threads`]).
+    /// Worker threads for rendering; 0 = chosen from the cores (see [`worker_threads`]).
     pub threads: usize,
     pub overwrite: bool,
     pub fail_fast: bool,
@@ -175,21 +174,6 @@ impl GenerateOptions {
             overwrite: false,
             fail_fast: false,
             strict_manifest: false,
-        }
-    }
-
-    /// The worker threads a run uses: `threads`, or for 0 one per core (as the process sees
-    /// them) less one, at least one. The writer thread hashes and writes everything the workers
-    /// render and needs a core of its own: on a 2-core machine one worker plus the writer is
-    /// ~10 % faster than two workers plus the writer (docs/PERFORMANCE.md); on big machines one
-    /// core less does not matter.
-    pub fn render_threads(&self) -> usize {
-        match self.threads {
-            0 => std::thread::available_parallelism()
-                .map_or(1, |n| n.get())
-                .saturating_sub(1)
-                .max(1),
-            n => n,
         }
     }
 
@@ -251,6 +235,8 @@ pub struct GenerateSummary {
     /// Seconds spent inside the geometry source (depth-file reads, or model inference and
     /// post-processing), on its own thread, overlapping the rest.
     pub geometry_s: f64,
+    /// Worker threads used (see [`worker_threads`]).
+    pub worker_threads: usize,
 }
 
 /// A frame's finished views.
@@ -381,6 +367,39 @@ impl Drop for PooledCloud<'_> {
     }
 }
 
+/// The worker threads of a run: `requested`, or for 0 one per core (of [`available_cores`]),
+/// less one when the bank keeps at least half the source's pixels. The writer thread hashes and
+/// writes everything the workers render: at full size that is about a core's work, and on
+/// 2 cores one worker plus the writer is ~10 % faster than two workers plus the writer; when
+/// `--resize` shrinks the output, rendering dominates and every core renders (two workers are
+/// 15–25 % faster there). On big machines one core more or less does not matter.
+pub fn worker_threads(
+    requested: usize,
+    cores: usize,
+    out_pixels: u64,
+    source_pixels: u64,
+) -> usize {
+    if requested > 0 {
+        return requested;
+    }
+    if 2 * out_pixels >= source_pixels {
+        cores.saturating_sub(1).max(1)
+    } else {
+        cores.max(1)
+    }
+}
+
+/// The cores this process may use: `SLURM_CPUS_PER_TASK` inside a Slurm job (which need not
+/// bind the task to its CPUs), else the cores it can see.
+pub fn available_cores() -> usize {
+    let slurm = std::env::var("SLURM_JOB_ID")
+        .ok()
+        .and_then(|_| std::env::var("SLURM_CPUS_PER_TASK").ok())
+        .and_then(|c| c.trim().parse::<usize>().ok())
+        .filter(|&c| c > 0);
+    slurm.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
 /// Runs `generate`. Frames that fail (coverage, no geometry) are recorded and skipped; bad
 /// input is an error that leaves no shard of the affected range under its final name.
 pub fn generate(
@@ -413,7 +432,18 @@ pub fn generate(
     let n_pix = out_w as usize * out_h as usize;
     // Frames in flight (render window, writer queue, the writer's own) with their candidates'
     // buffers, plus a shard's masks, which wait for the end of the shard.
-    let threads = opts.render_threads();
+    let source_pixels = dataset
+        .frames
+        .iter()
+        .map(|f| u64::from(f.width) * u64::from(f.height))
+        .max()
+        .unwrap_or(0);
+    let threads = worker_threads(
+        opts.threads,
+        available_cores(),
+        u64::from(out_w) * u64::from(out_h),
+        source_pixels,
+    );
     let in_flight = (threads + 8) * (opts.views as usize + 2);
     let plan = Plan {
         opts,
@@ -704,6 +734,7 @@ pub fn generate(
         frames_per_s: frames_processed as f64 / elapsed_s.max(1e-9),
         views_per_s: views_written as f64 / elapsed_s.max(1e-9),
         geometry_s: geometry_ns.load(std::sync::atomic::Ordering::Relaxed) as f64 / 1e9,
+        worker_threads: threads,
     })
 }
 
@@ -1256,12 +1287,14 @@ mod tests {
     use super::*;
 
     #[test]
-    fn default_threads_leave_a_core_to_the_writer() {
-        let mut opts = GenerateOptions::new("d", "o");
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        assert_eq!(opts.render_threads(), (cores - 1).max(1));
-        opts.threads = 3;
-        assert_eq!(opts.render_threads(), 3);
+    fn default_threads_leave_a_core_to_the_writer_at_full_size() {
+        let full = 640 * 480;
+        assert_eq!(worker_threads(0, 2, full, full), 1);
+        assert_eq!(worker_threads(0, 1, full, full), 1);
+        assert_eq!(worker_threads(0, 16, full / 2, full), 15);
+        assert_eq!(worker_threads(0, 2, 320 * 240, full), 2);
+        assert_eq!(worker_threads(0, 16, 128 * 128, full), 16);
+        assert_eq!(worker_threads(3, 16, full, full), 3);
     }
 
     #[test]

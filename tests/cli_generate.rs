@@ -400,6 +400,33 @@ fn json_summary_goes_to_stdout() {
 }
 
 #[test]
+fn worker_threads_follow_the_task_cores_and_the_output_size() {
+    let tmp = tempfile::tempdir().unwrap();
+    let slurm = [("SLURM_JOB_ID", "7"), ("SLURM_CPUS_PER_TASK", "3")];
+    let cases: [(&[&str], u64); 3] = [
+        // Full size: one core is left to the writer.
+        (&[], 2),
+        // A quarter of the pixels: rendering dominates, every core renders.
+        (&["--resize", "48x36"], 3),
+        (&["--threads", "5"], 5),
+    ];
+    for (i, (extra, expected)) in cases.into_iter().enumerate() {
+        let bank = tmp.path().join(format!("bank{i}"));
+        let mut args: Vec<std::ffi::OsString> = vec![
+            "generate".into(),
+            fixtures().into(),
+            "--out".into(),
+            bank.into(),
+            "--json".into(),
+        ];
+        args.extend(extra.iter().map(Into::into));
+        let run = viewbank_env(&args, &slurm);
+        run.expect_code(0);
+        assert_eq!(run.json()["worker_threads"], expected, "{extra:?}");
+    }
+}
+
+#[test]
 fn quiet_prints_nothing() {
     let tmp = tempfile::tempdir().unwrap();
     let run = generate_ok(&fixtures(), &tmp.path().join("a"), &["--quiet"]);

@@ -92,6 +92,7 @@ s1, sn, ssm = (json.loads(x["stdout"]) for x in (g1, gn, sm))
 sfl = json.loads(fl["stdout"])
 cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
 views = s1["views_written"]
+workers = max(os.cpu_count() - 1, 1)
 mb = sn["bytes_written"] / 1e6
 def row(name, r, wall, walls=None):
     every = ", ".join(f"{w:.2f}" for w in (walls or [wall]))
@@ -105,7 +106,7 @@ lines = [
     "Besides its worker threads (`--threads`: decoding and rendering) a run has a writer thread (hashing and writing), a geometry thread and a syncer, so `--threads 1` uses more than one core (CPU s = user + system shows how much). The default, `--threads 0`, is one worker per core less one for the writer, at least one.", "",
     "| run | frames/s | views/s | MB/s written | peak RSS (MB) | wall (s) | CPU (s) | every run's wall (s) |", "|---|---|---|---|---|---|---|---|",
     row("viewbank generate --threads 1", g1, g1["wall_s"], w1),
-    row(f"viewbank generate, default threads (all {os.cpu_count()} cores: {max(os.cpu_count() - 1, 1)} worker(s) + writer)", gn, gn["wall_s"], wn),
+    row(f"viewbank generate, default threads (all {os.cpu_count()} cores: {workers} worker{'s' if workers > 1 else ''} + writer)", gn, gn["wall_s"], wn),
     row(f"viewbank generate --threads {os.cpu_count()}", ga, ga["wall_s"], wa),
     row("NumPy baseline (scripts/bench/numpy_baseline.py)", np_, np_["wall_s"], wnp),
     row("I/O floor (examples/io_floor.rs: decode + write the same bytes)", fl, fl["wall_s"], wfl), "",

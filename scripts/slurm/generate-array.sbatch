@@ -19,8 +19,8 @@
 # Rerunning a task is safe: complete shards whose config matches are kept, temporary files of
 # the task's own shards left by a killed run are removed, and every file is written under a
 # temporary name and renamed, so a killed task never leaves a truncated shard (docs/SCALING.md).
-# Without --threads in the flags, the task uses SLURM_CPUS_PER_TASK - 1 worker threads (at least
-# 1; the writer thread takes the last CPU), or viewbank's default when it is unset.
+# Without --threads in the flags, viewbank sizes its worker threads from SLURM_CPUS_PER_TASK
+# (all cores the node shows when it is unset; see `viewbank generate --help`).
 # Exit code 3 of viewbank generate (finished, some frames failed: they are recorded in the bank)
 # counts as success so that the dependent index job runs; `viewbank inspect` lists those frames.
 #
@@ -39,18 +39,9 @@ vb=${VIEWBANK:-viewbank}
 task=${SLURM_ARRAY_TASK_ID:?generate-array.sbatch: SLURM_ARRAY_TASK_ID is not set (submit it with sbatch --array=0-<N-1>)}
 tasks=${VIEWBANK_TASKS:-${SLURM_ARRAY_TASK_COUNT:?generate-array.sbatch: SLURM_ARRAY_TASK_COUNT is not set}}
 
-threads=()
-case " $* " in
-  *" --threads "* | *" --threads="*) ;;
-  *)
-    cpus=${SLURM_CPUS_PER_TASK:-0}
-    threads=(--threads "$(( cpus > 1 ? cpus - 1 : cpus ))")
-    ;;
-esac
-
 echo "viewbank task ${task}/${tasks} (job ${SLURM_ARRAY_JOB_ID:-?}_${task}) on $(hostname): $dataset -> $bank" >&2
 rc=0
-"$vb" generate "$dataset" --out "$bank" --partition "${task}/${tasks}" "${threads[@]}" "$@" || rc=$?
+"$vb" generate "$dataset" --out "$bank" --partition "${task}/${tasks}" "$@" || rc=$?
 if [ "$rc" -eq 3 ]; then
   echo "viewbank task ${task}/${tasks}: some frames failed (recorded in the bank); counting the task as done" >&2
   rc=0

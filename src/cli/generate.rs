@@ -68,8 +68,9 @@ pub struct GenerateArgs {
     /// "slurm/N" takes I = SLURM_ARRAY_TASK_ID as is (safe when one task is resubmitted alone).
     #[arg(long, value_name = "I/N|slurm|slurm/N", allow_hyphen_values = true)]
     pub partition: Option<String>,
-    /// Worker threads for decoding and rendering (0 = one per core less one, for the writer
-    /// thread; at least 1). Output does not depend on it.
+    /// Worker threads for rendering (0 = one per core, less one for the writer thread when the
+    /// bank keeps at least half the frames' pixels; inside a Slurm job the cores are
+    /// SLURM_CPUS_PER_TASK). Output does not depend on it.
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
     /// Replace a bank of a different config in --out.

@@ -80,7 +80,9 @@ where
         .stdin(std::process::Stdio::null())
         .env_remove("SLURM_ARRAY_TASK_ID")
         .env_remove("SLURM_ARRAY_TASK_COUNT")
-        .env_remove("SLURM_ARRAY_TASK_MIN");
+        .env_remove("SLURM_ARRAY_TASK_MIN")
+        .env_remove("SLURM_JOB_ID")
+        .env_remove("SLURM_CPUS_PER_TASK");
     for (k, v) in env {
         cmd.env(k, v);
     }
