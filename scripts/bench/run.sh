@@ -17,6 +17,7 @@ RSS_CHECK=0
 for a in "$@"; do [ "$a" = --rss-check ] && RSS_CHECK=1; done
 REPEAT=${BENCH_REPEAT:-3}
 CMD="bash scripts/bench/run.sh $*"
+[ -n "${BENCH_REPEAT:-}" ] && CMD="BENCH_REPEAT=$BENCH_REPEAT $CMD"
 bash scripts/setup-venv.sh
 cargo build --release --locked -p viewbank --examples --bins -q
 PY=.venv/bin/python
@@ -103,7 +104,7 @@ lines = [
     f"Command: `{cmd}` (everything below comes from that one run; numbers vary with other load on the machine).", "",
     f"## Whole process: {frames} synthetic 640×480 RGB-D frames, 10 views each, default flags", "",
     f"Every row is the median of {repeat} interleaved runs (every run's wall time in the last column): one round runs `--threads 1`, the default, `--threads {os.cpu_count()}`, the I/O floor and NumPy back to back, and the ratios below are taken round by round (this VM's CPU and disk speeds drift by tens of per cent over minutes).", "",
-    "Besides its worker threads (`--threads`: decoding and rendering) a run has a writer thread (hashing and writing), a geometry thread (decoding images; depth files are read on rayon's global pool) and a syncer, so `--threads 1` uses more than one core (CPU s = user + system shows how much). The default, `--threads 0`, is one worker per core less one for the writer at this (full) output size, at least one.", "",
+    "Besides its worker threads (`--threads`: rendering) a run has a writer thread (hashing and writing), a geometry thread (decoding images; depth files are read on rayon's global pool) and a syncer, so `--threads 1` uses more than one core (CPU s = user + system shows how much). The default, `--threads 0`, is one worker per core less one for the writer at this (full) output size, at least one.", "",
     "| run | frames/s | views/s | MB/s written | peak RSS (MB) | wall (s) | CPU (s) | every run's wall (s) |", "|---|---|---|---|---|---|---|---|",
     row("viewbank generate --threads 1", g1, g1["wall_s"], w1),
     row(f"viewbank generate, default threads (all {os.cpu_count()} cores: {workers} worker{'s' if workers > 1 else ''} + writer)", gn, gn["wall_s"], wn),
