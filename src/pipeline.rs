@@ -276,72 +276,51 @@ struct Plan<'a> {
     config: BankConfig,
     out_w: u32,
     out_h: u32,
-    /// View (and source image) buffers, H·W·3 bytes.
-    rgb_buffers: BufferPool,
+    /// View buffers, H·W·3 bytes.
+    rgb_buffers: Pool<Vec<u8>>,
     /// Mask buffers, H·W bytes.
-    mask_buffers: BufferPool,
-    clouds: CloudPool,
+    mask_buffers: Pool<Vec<u8>>,
+    clouds: Pool<PointCloud>,
 }
 
-/// Image buffers recycled from the writer back to the renderers. After the first frames a run
-/// allocates no more image memory, so its peak RSS does not depend on how long it runs, and
-/// recycled buffers need neither zeroing nor fresh pages (the splat writes every byte).
-struct BufferPool {
-    free: std::sync::Mutex<Vec<Vec<u8>>>,
-    len: usize,
-    /// Buffers kept at most (more are freed).
+/// Things recycled across frames instead of allocated anew: image and mask buffers (handed back
+/// by the writer) and point clouds. After the first frames a run allocates no more of them, so
+/// its peak RSS does not depend on how long it runs, and recycled buffers need neither zeroing
+/// nor fresh pages (the splat writes every byte).
+struct Pool<T> {
+    free: std::sync::Mutex<Vec<T>>,
+    /// Items kept at most (more are dropped).
     cap: usize,
 }
 
-impl BufferPool {
-    fn new(len: usize, cap: usize) -> Self {
-        BufferPool {
+impl<T> Pool<T> {
+    fn new(cap: usize) -> Self {
+        Pool {
             free: std::sync::Mutex::new(Vec::new()),
-            len,
             cap,
         }
     }
 
-    /// A buffer of `len` bytes with unspecified contents.
-    fn get(&self) -> Vec<u8> {
+    /// A recycled item, or `make()`.
+    fn take_or(&self, make: impl FnOnce() -> T) -> T {
         let recycled = self.free.lock().ok().and_then(|mut f| f.pop());
-        recycled.unwrap_or_else(|| vec![0u8; self.len])
+        recycled.unwrap_or_else(make)
     }
 
-    /// Gives a buffer back (one of another size is just freed).
-    fn put(&self, buf: Vec<u8>) {
-        if buf.len() == self.len
-            && let Ok(mut f) = self.free.lock()
+    /// Gives an item back.
+    fn put(&self, item: T) {
+        if let Ok(mut f) = self.free.lock()
             && f.len() < self.cap
         {
-            f.push(buf);
+            f.push(item);
         }
     }
 }
 
-/// Point clouds recycled across frames (their memory is the largest per-frame allocation).
-#[derive(Default)]
-struct CloudPool {
-    free: std::sync::Mutex<Vec<PointCloud>>,
-}
-
-impl CloudPool {
-    /// A cloud (possibly recycled), given back when the returned guard drops.
-    fn take(&self) -> PooledCloud<'_> {
-        let cloud = self
-            .free
-            .lock()
-            .ok()
-            .and_then(|mut f| f.pop())
-            .unwrap_or_default();
-        PooledCloud { cloud, pool: self }
-    }
-}
-
-/// A cloud borrowed from a [`CloudPool`].
+/// A cloud taken from the plan's pool, given back when dropped.
 struct PooledCloud<'a> {
     cloud: PointCloud,
-    pool: &'a CloudPool,
+    pool: &'a Pool<PointCloud>,
 }
 
 impl std::ops::Deref for PooledCloud<'_> {
@@ -359,11 +338,7 @@ impl std::ops::DerefMut for PooledCloud<'_> {
 
 impl Drop for PooledCloud<'_> {
     fn drop(&mut self) {
-        if let Ok(mut f) = self.pool.free.lock()
-            && f.len() < 64
-        {
-            f.push(std::mem::take(&mut self.cloud));
-        }
+        self.pool.put(std::mem::take(&mut self.cloud));
     }
 }
 
@@ -429,7 +404,6 @@ pub fn generate(
         geometry: geometry.describe(),
     };
     let fps = opts.frames_per_shard as usize;
-    let n_pix = out_w as usize * out_h as usize;
     // Frames in flight (render window, writer queue, the writer's own) with their candidates'
     // buffers, plus a shard's masks, which wait for the end of the shard.
     let source_pixels = dataset
@@ -451,9 +425,9 @@ pub fn generate(
         config,
         out_w,
         out_h,
-        rgb_buffers: BufferPool::new(3 * n_pix, in_flight),
-        mask_buffers: BufferPool::new(n_pix, in_flight + fps * opts.views as usize),
-        clouds: CloudPool::default(),
+        rgb_buffers: Pool::new(in_flight),
+        mask_buffers: Pool::new(in_flight + fps * opts.views as usize),
+        clouds: Pool::new(64),
     };
     let n_frames = plan.dataset.frames.len();
     let n_shards = n_frames.div_ceil(fps);
@@ -745,10 +719,28 @@ impl Plan<'_> {
 
     /// Gives an image or mask buffer back to its pool (other buffers are freed).
     fn recycle(&self, buf: Vec<u8>) {
-        if buf.len() == self.rgb_buffers.len {
+        let n_pix = self.out_w as usize * self.out_h as usize;
+        if buf.len() == 3 * n_pix {
             self.rgb_buffers.put(buf);
-        } else {
+        } else if buf.len() == n_pix {
             self.mask_buffers.put(buf);
+        }
+    }
+
+    /// An H·W·3 view buffer and an H·W mask buffer, with unspecified contents.
+    fn view_buffers(&self) -> ViewBuffers {
+        let n_pix = self.out_w as usize * self.out_h as usize;
+        (
+            self.rgb_buffers.take_or(|| vec![0u8; 3 * n_pix]),
+            self.mask_buffers.take_or(|| vec![0u8; n_pix]),
+        )
+    }
+
+    /// A point cloud (possibly recycled), given back when dropped.
+    fn cloud(&self) -> PooledCloud<'_> {
+        PooledCloud {
+            cloud: self.clouds.take_or(PointCloud::default),
+            pool: &self.clouds,
         }
     }
 }
@@ -903,7 +895,7 @@ fn render_frame(plan: &Plan<'_>, frame: &Frame, prepared: Prepared) -> Result<Fr
         let resized = resize_rgb(&image, ow, oh);
         (Some(image), resized)
     };
-    let mut cloud = plan.clouds.take();
+    let mut cloud = plan.cloud();
     if (depth.width, depth.height) == (frame.width, frame.height) {
         cloud.fill_from_depth(
             &depth.depth_m,
@@ -945,9 +937,7 @@ fn render_frame(plan: &Plan<'_>, frame: &Frame, prepared: Prepared) -> Result<Fr
         let batch = ((views - kept.len()) as u32).min(cfg.max_attempts - attempts);
         let candidates: Vec<(Matrix4<f64>, ViewBuffers)> = (0..batch)
             .map(|_| {
-                let bufs = spare
-                    .pop()
-                    .unwrap_or_else(|| (plan.rgb_buffers.get(), plan.mask_buffers.get()));
+                let bufs = spare.pop().unwrap_or_else(|| plan.view_buffers());
                 (cfg.bounds.sample(&mut rng), bufs)
             })
             .collect();

@@ -543,8 +543,6 @@ mod tests {
 
     #[test]
     fn a_reused_scratch_gives_what_a_fresh_one_gives() {
-        let (w, h) = (20u32, 15u32);
-        let kk = k(w, h);
         let xyz: Vec<[f32; 3]> = (0..300)
             .map(|i| {
                 let (a, b) = ((i % 17) as f32 / 17.0, (i % 13) as f32 / 13.0);
@@ -555,45 +553,25 @@ mod tests {
         let cloud = PointCloud::from_points(&xyz, &rgb);
         let mut shifted = Matrix4::identity();
         shifted[(0, 3)] = 0.2;
-        let render = |scratch: &mut SplatScratch, m: &Matrix4<f64>| {
+        let render = |scratch: &mut SplatScratch, m: &Matrix4<f64>, (w, h): (u32, u32)| {
             let mut out = vec![0u8; (3 * w * h) as usize];
             let mut mask = vec![0u8; (w * h) as usize];
-            let valid = splat_view(&cloud, m, &kk, w, h, scratch, &mut out, &mut mask);
+            let valid = splat_view(&cloud, m, &k(w, h), w, h, scratch, &mut out, &mut mask);
             (valid, out, mask)
         };
         let mut reused = SplatScratch::default();
-        for m in [Matrix4::identity(), shifted, Matrix4::identity()] {
+        // The same size three times, then a different size after the others.
+        for (m, size) in [
+            (Matrix4::identity(), (20, 15)),
+            (shifted, (20, 15)),
+            (Matrix4::identity(), (20, 15)),
+            (shifted, (8, 6)),
+        ] {
             assert_eq!(
-                render(&mut reused, &m),
-                render(&mut SplatScratch::default(), &m)
+                render(&mut reused, &m, size),
+                render(&mut SplatScratch::default(), &m, size)
             );
         }
-        // A different size after the others.
-        let mut out = vec![0u8; 3 * 8 * 6];
-        let mut mask = vec![0u8; 8 * 6];
-        let a = splat_view(
-            &cloud,
-            &shifted,
-            &k(8, 6),
-            8,
-            6,
-            &mut reused,
-            &mut out,
-            &mut mask,
-        );
-        let mut out2 = vec![0u8; 3 * 8 * 6];
-        let mut mask2 = vec![0u8; 8 * 6];
-        let b = splat_view(
-            &cloud,
-            &shifted,
-            &k(8, 6),
-            8,
-            6,
-            &mut SplatScratch::default(),
-            &mut out2,
-            &mut mask2,
-        );
-        assert_eq!((a, out, mask), (b, out2, mask2));
     }
 
     #[test]
