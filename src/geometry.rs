@@ -2,8 +2,9 @@
 //!
 //! A [`GeometrySource`] turns a frame (and its decoded RGB image) into a metric depth map
 //! (z in metres, OpenCV camera frame, 0 = missing). The pipeline unprojects it with the frame's
-//! calibrated K — at the source size, or at the output size when the source returns depth at
-//! that size (a model run at `--resize`) — and splats as usual.
+//! calibrated K scaled to the depth map's size (per axis, docs/FORMAT.md's rescale rule), with the
+//! source image's colours resampled to that size when it differs, and splats into the output
+//! camera as usual. Depth files come at the source size; a model may return its own inference size.
 
 use crate::dataset::Frame;
 use crate::error::{Error, Result};
@@ -22,8 +23,9 @@ pub trait GeometrySource: Send + Sync {
         1
     }
 
-    /// Metric depth for each `(frame, decoded source image)`, in order, each at the frame's
-    /// source size or at `out_size` (W, H). A frame without any geometry gets an all-zero map.
+    /// Metric depth for each `(frame, decoded source image)`, in order, each at any non-empty
+    /// size (the pipeline scales K to it); `out_size` (W, H) is the bank's output size. A frame
+    /// without any geometry gets an all-zero map.
     fn metric_depth_batch(
         &self,
         items: &[(&Frame, &Rgb8)],

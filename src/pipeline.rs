@@ -906,12 +906,19 @@ fn render_frame(plan: &Plan<'_>, frame: &Frame, prepared: Prepared) -> Result<Fr
         );
     } else if (depth.width, depth.height) == (ow, oh) {
         cloud.fill_from_depth(&depth.depth_m, &source_out.data, ow, oh, &k_out);
+    } else if depth.width > 0 && depth.height > 0 {
+        // Geometry at a third size (a model run at its own inference size): unproject at that
+        // size with K scaled to it, colours resampled to it.
+        let (dw, dh) = (depth.width, depth.height);
+        let k_depth = frame.k.scaled(frame.width, frame.height, dw, dh);
+        let colours = resize_rgb(image.as_ref().unwrap_or(&source_out), dw, dh);
+        cloud.fill_from_depth(&depth.depth_m, &colours.data, dw, dh, &k_depth);
     } else {
         return Err(Error::Geometry {
             frame_id: frame.id.clone(),
             msg: format!(
-                "depth is {}x{}, expected {}x{} or {ow}x{oh}",
-                depth.width, depth.height, frame.width, frame.height
+                "depth is {}x{}, expected a non-empty map",
+                depth.width, depth.height
             ),
         });
     }
