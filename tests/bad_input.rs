@@ -1,6 +1,6 @@
 //! Every bad-input case of issue 2 ("Bad input"): a copy of `fixtures/tabletop` is corrupted in
 //! a temporary directory and `viewbank generate` must
-//! - exit non-zero (1; usage errors are covered in cli_generate.rs),
+//! - exit non-zero (1; usage errors are covered in generate_cli.rs),
 //! - print exactly one line on stderr (with `--quiet`, so no progress lines) that names the
 //!   offending file and the manifest line or the frame id (or, for cameras.json, the line and
 //!   the camera),

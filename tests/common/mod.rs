@@ -10,6 +10,8 @@ use std::collections::BTreeMap;
 use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::process::Command;
+pub mod math;
+
 use viewbank::bank::{ShardHeader, read_shard_header};
 
 /// The `viewbank` binary under test.
