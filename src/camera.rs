@@ -7,9 +7,13 @@ use nalgebra::Matrix3;
 /// Calibrated pinhole intrinsics (pixels).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Intrinsics {
+    /// Focal length along x (K[0][0]), pixels.
     pub fx: f64,
+    /// Focal length along y (K[1][1]), pixels.
     pub fy: f64,
+    /// Principal point column (K[0][2]), pixels.
     pub cx: f64,
+    /// Principal point row (K[1][2]), pixels.
     pub cy: f64,
     /// Skew `s` (K[0][1]).
     pub skew: f64,

@@ -9,15 +9,22 @@ use serde::{Deserialize, Serialize};
 /// Settings that determine a bank's content.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BankConfig {
+    /// The format tag, `viewbank/1`.
     pub format: String,
     /// sha256 of `cameras.json` followed by `frames.jsonl`.
     pub dataset_sha256: String,
+    /// Synthesized views kept per frame (`--views`).
     pub views: u32,
+    /// Smallest coverage a kept view must reach, a fraction in [0, 1] (`--min-coverage`).
     pub min_coverage: f64,
+    /// Candidate perturbations drawn per frame before it fails (`--max-attempts`).
     pub max_attempts: u32,
+    /// Perturbation bounds (metres, degrees); serialized as four flat keys.
     #[serde(flatten)]
     pub bounds: PerturbationBounds,
+    /// Global seed of the per-frame generators (`--seed`).
     pub seed: u64,
+    /// Manifest frames per shard F (`--frames-per-shard`).
     pub frames_per_shard: u32,
     /// `[W, H]` when `--resize` was given.
     pub resize: Option<[u32; 2]>,

@@ -41,11 +41,17 @@ const FRAME_KEYS: &[&str] = &[
 /// One calibrated camera of `cameras.json`.
 #[derive(Clone, Debug)]
 pub struct Camera {
+    /// The camera's key in `cameras.json`.
     pub name: String,
+    /// Image width, pixels.
     pub width: u32,
+    /// Image height, pixels.
     pub height: u32,
+    /// Calibrated intrinsics K (pixels).
     pub k: Intrinsics,
+    /// Extrinsics: maps robot-frame points (metres) into the OpenCV camera frame.
     pub cam_from_robot: Matrix4<f64>,
+    /// Metres per 16-bit PNG depth unit (default [`DEFAULT_DEPTH_SCALE`]).
     pub depth_scale: f64,
 }
 
@@ -56,29 +62,42 @@ pub struct Frame {
     pub index: usize,
     /// 1-based line number in `frames.jsonl`.
     pub line: usize,
+    /// Unique frame id.
     pub id: String,
+    /// Name of the frame's camera (a key of `cameras.json`).
     pub camera: String,
     /// Resolved image path.
     pub image: PathBuf,
     /// Resolved depth path, if any.
     pub depth: Option<PathBuf>,
+    /// Image width, pixels (the camera's).
     pub width: u32,
+    /// Image height, pixels (the camera's).
     pub height: u32,
+    /// Intrinsics K (pixels): the camera's, or the frame's `K` override.
     pub k: Intrinsics,
+    /// Extrinsics, robot frame → camera frame: the camera's, or the frame's override.
     pub cam_from_robot: Matrix4<f64>,
+    /// Metres per 16-bit PNG depth unit (the camera's).
     pub depth_scale: f64,
+    /// Episode name, passed through to the bank.
     pub episode: Option<String>,
+    /// Language instruction, passed through to the bank.
     pub instruction: Option<String>,
     /// Actions `T×D`, robot frame.
     pub actions: Option<Actions>,
+    /// State vector (S numbers), passed through to the bank.
     pub state: Option<Vec<f32>>,
 }
 
 /// A frame's action chunk: `steps × dims` numbers, row-major, robot frame.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Actions {
+    /// Chunk length T (rows).
     pub steps: usize,
+    /// Numbers per step D (columns).
     pub dims: usize,
+    /// The `steps · dims` values, row-major.
     pub data: Vec<f32>,
 }
 
@@ -102,8 +121,11 @@ impl Frame {
 /// A loaded and validated dataset.
 #[derive(Clone, Debug)]
 pub struct Dataset {
+    /// The dataset directory.
     pub root: PathBuf,
+    /// The cameras of `cameras.json`, by name.
     pub cameras: BTreeMap<String, Camera>,
+    /// The frames, in manifest order.
     pub frames: Vec<Frame>,
     /// `(T, D)` of the actions when the manifest has them.
     pub actions_shape: Option<(usize, usize)>,
@@ -398,6 +420,51 @@ fn resolve(root: &Path, rel: &str) -> std::result::Result<PathBuf, String> {
     Ok(root.join(p))
 }
 
+/// A frame's `actions`: a non-empty T×D array of finite numbers (`None` when absent or null).
+fn parse_actions(v: Option<&Value>) -> std::result::Result<Option<Actions>, String> {
+    let Some(v) = v.filter(|v| !v.is_null()) else {
+        return Ok(None);
+    };
+    let bad = || "`actions` must be a non-empty T×D array of numbers".to_string();
+    let rows = v.as_array().filter(|r| !r.is_empty()).ok_or_else(bad)?;
+    let d = rows[0].as_array().map_or(0, Vec::len);
+    if d == 0 {
+        return Err(bad());
+    }
+    let mut flat = Vec::with_capacity(rows.len() * d);
+    for (t, row) in rows.iter().enumerate() {
+        let row = row
+            .as_array()
+            .filter(|r| r.len() == d)
+            .ok_or_else(|| format!("`actions` row {t} must have {d} numbers like row 0"))?;
+        for x in row {
+            flat.push(
+                crate::transform::finite_number(x).map_err(|m| format!("`actions`: {m}"))? as f32,
+            );
+        }
+    }
+    Ok(Some(Actions {
+        steps: rows.len(),
+        dims: d,
+        data: flat,
+    }))
+}
+
+/// A frame's `state`: an array of finite numbers (`None` when absent or null).
+fn parse_state(v: Option<&Value>) -> std::result::Result<Option<Vec<f32>>, String> {
+    let Some(v) = v.filter(|v| !v.is_null()) else {
+        return Ok(None);
+    };
+    let arr = v
+        .as_array()
+        .ok_or_else(|| "`state` must be an array of numbers".to_string())?;
+    arr.iter()
+        .map(|x| crate::transform::finite_number(x).map(|x| x as f32))
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map(Some)
+        .map_err(|m| format!("`state`: {m}"))
+}
+
 fn parse_frame(
     line: &str,
     line_no: usize,
@@ -457,55 +524,8 @@ fn parse_frame(
         Some(v) => Intrinsics::from_json(v).map_err(e)?,
     };
     let cam_from_robot = pose_from(m).map_err(e)?.unwrap_or(camera.cam_from_robot);
-    let actions = match m.get("actions") {
-        None | Some(Value::Null) => None,
-        Some(v) => {
-            let rows = v
-                .as_array()
-                .filter(|r| !r.is_empty())
-                .ok_or_else(|| e("`actions` must be a non-empty T×D array of numbers".into()))?;
-            let d = rows[0].as_array().map_or(0, Vec::len);
-            if d == 0 {
-                return Err(e(
-                    "`actions` must be a non-empty T×D array of numbers".into()
-                ));
-            }
-            let mut flat = Vec::with_capacity(rows.len() * d);
-            for (t, row) in rows.iter().enumerate() {
-                let row = row.as_array().filter(|r| r.len() == d).ok_or_else(|| {
-                    e(format!(
-                        "`actions` row {t} must have {d} numbers like row 0"
-                    ))
-                })?;
-                for x in row {
-                    flat.push(
-                        crate::transform::finite_number(x)
-                            .map_err(|m| e(format!("`actions`: {m}")))?
-                            as f32,
-                    );
-                }
-            }
-            Some(Actions {
-                steps: rows.len(),
-                dims: d,
-                data: flat,
-            })
-        }
-    };
-    let state = match m.get("state") {
-        None | Some(Value::Null) => None,
-        Some(v) => {
-            let arr = v
-                .as_array()
-                .ok_or_else(|| e("`state` must be an array of numbers".into()))?;
-            Some(
-                arr.iter()
-                    .map(|x| crate::transform::finite_number(x).map(|x| x as f32))
-                    .collect::<std::result::Result<Vec<_>, _>>()
-                    .map_err(|m| e(format!("`state`: {m}")))?,
-            )
-        }
-    };
+    let actions = parse_actions(m.get("actions")).map_err(e)?;
+    let state = parse_state(m.get("state")).map_err(e)?;
     let episode = str_field("episode").map_err(e)?;
     let instruction = str_field("instruction").map_err(e)?;
     Ok(Frame {

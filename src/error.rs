@@ -51,9 +51,36 @@ pub enum Error {
     /// The output directory holds a bank made with other settings.
     #[error("{} holds a bank made with a different config ({diff}); pass --overwrite to replace it", path.display())]
     ConfigMismatch { path: PathBuf, diff: String },
-    /// A bank file violates the format.
+    /// A bank (`index.json` or a shard) has another format version than this tool reads.
+    #[error("format is `{found}`, this tool reads `{expected}`: {}", path.display())]
+    FormatVersion {
+        found: String,
+        expected: &'static str,
+        path: PathBuf,
+    },
+    /// `index.json` is unreadable or malformed.
     #[error("{msg}: {}", path.display())]
-    Bank { msg: String, path: PathBuf },
+    BankIndex { msg: String, path: PathBuf },
+    /// A shard file is corrupt, truncated or not safetensors.
+    #[error("{msg}: {}", path.display())]
+    ShardFile { msg: String, path: PathBuf },
+    /// A shard's `__metadata__` lacks a key or holds an unreadable value.
+    #[error("shard metadata `{key}` {msg}: {}", path.display())]
+    ShardMetadata {
+        key: &'static str,
+        msg: String,
+        path: PathBuf,
+    },
+    /// A shard's tensors do not follow the schema.
+    #[error("{violation}: {}", path.display())]
+    Schema {
+        violation: crate::bank::reader::SchemaViolation,
+        path: PathBuf,
+    },
+    /// The shards of one bank disagree with each other or with the manifest (config, missing or
+    /// extra shards, no shards at all).
+    #[error("{msg}: {}", path.display())]
+    BankLayout { msg: String, path: PathBuf },
     /// The ONNX Runtime library could not be found or loaded.
     #[error("{msg}")]
     Runtime { msg: String },
@@ -81,9 +108,17 @@ impl Error {
         }
     }
 
-    /// A bank format error.
-    pub fn bank(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
-        Error::Bank {
+    /// A corrupt or unreadable shard file.
+    pub fn shard_file(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
+        Error::ShardFile {
+            msg: msg.into(),
+            path: path.into(),
+        }
+    }
+
+    /// A problem with the set of shards of a bank.
+    pub fn bank_layout(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
+        Error::BankLayout {
             msg: msg.into(),
             path: path.into(),
         }

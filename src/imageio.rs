@@ -7,16 +7,22 @@ use std::path::Path;
 /// A decoded RGB8 image (row-major, 3 bytes a pixel).
 #[derive(Clone, Debug)]
 pub struct Rgb8 {
+    /// Width, pixels.
     pub width: u32,
+    /// Height, pixels.
     pub height: u32,
+    /// RGB bytes, `width · height · 3`, row-major.
     pub data: Vec<u8>,
 }
 
 /// A metric depth map (row-major metres; `0.0` marks a missing pixel).
 #[derive(Clone, Debug)]
 pub struct DepthMap {
+    /// Width, pixels.
     pub width: u32,
+    /// Height, pixels.
     pub height: u32,
+    /// Depth (z) per pixel, metres, row-major; `0.0` = missing.
     pub depth_m: Vec<f32>,
 }
 

@@ -1,7 +1,7 @@
 //! `inspect`: a summary of a bank — frames, shards, views, size, coverage histogram, failures.
 
 use crate::bank::index::read_coverage;
-use crate::bank::{BankIndex, CoverageSummary, FailedFrame, read_shard_header};
+use crate::bank::{BankIndex, CoverageSummary, FailedFrame, ShardFile};
 use crate::error::Result;
 use serde::Serialize;
 use std::fmt::Write as _;
@@ -13,21 +13,35 @@ pub const HISTOGRAM_BINS: usize = 10;
 /// What `inspect` reports.
 #[derive(Clone, Debug, Serialize)]
 pub struct InspectReport {
+    /// The format tag from `index.json`, `viewbank/1`.
     pub format: String,
+    /// Version of the viewbank that wrote the index.
     pub tool_version: String,
+    /// Frames in the manifest.
     pub manifest_frames: usize,
+    /// Frames in the shards.
     pub frames_written: usize,
+    /// Frames recorded as failed.
     pub frames_failed: usize,
+    /// Number of shard files.
     pub shards: usize,
+    /// Synthesized views per frame K.
     pub views_per_frame: u32,
+    /// Synthesized views in the bank: `frames_written · views_per_frame`.
     pub views: usize,
+    /// Image width, pixels.
     pub width: u32,
+    /// Image height, pixels.
     pub height: u32,
+    /// Total size of the shard files, bytes.
     pub bytes: u64,
+    /// Coverage (fraction of pixels in [0, 1]) over all views; `None` without views.
     pub coverage: Option<CoverageSummary>,
     /// Counts of views with coverage in `[i/10, (i+1)/10)` (the last bin includes 1.0).
     pub coverage_histogram: Vec<usize>,
+    /// The failed frames with their reasons.
     pub failed: Vec<FailedFrame>,
+    /// The bank's config (every setting that affects its bytes).
     pub config: crate::config::BankConfig,
 }
 
@@ -37,8 +51,7 @@ pub fn inspect_bank(bank: &Path) -> Result<InspectReport> {
     let mut hist = vec![0usize; HISTOGRAM_BINS];
     for s in &index.shards {
         let path = bank.join(&s.file);
-        let header = read_shard_header(&path)?;
-        for c in read_coverage(&path, &header)? {
+        for c in read_coverage(&ShardFile::open_header(&path)?)? {
             let bin = ((c * HISTOGRAM_BINS as f32) as usize).min(HISTOGRAM_BINS - 1);
             hist[bin] += 1;
         }

@@ -4,8 +4,11 @@
 /// A 2-D array read from `.npy`, converted to f32.
 #[derive(Debug, Clone)]
 pub struct Npy2 {
+    /// First dimension (e.g. image height H).
     pub rows: usize,
+    /// Second dimension (e.g. image width W).
     pub cols: usize,
+    /// The `rows · cols` values, row-major (C order).
     pub data: Vec<f32>,
 }
 

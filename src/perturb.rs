@@ -16,19 +16,28 @@ use sha2::{Digest, Sha256};
 /// Bounds of the perturbation set (metres and degrees).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PerturbationBounds {
+    /// Smallest translation norm ‖t‖, metres (default 0).
     pub min_translation_m: f64,
+    /// Largest translation norm ‖t‖ (the camera-centre displacement), metres.
     pub max_translation_m: f64,
+    /// Smallest rotation angle of R, degrees (default 0).
     pub min_rotation_deg: f64,
+    /// Largest rotation angle of R, degrees (at most 180).
     pub max_rotation_deg: f64,
 }
+
+/// Default maximum camera translation, metres (the paper's 15 cm).
+pub const DEFAULT_MAX_TRANSLATION_M: f64 = 0.15;
+/// Default maximum camera rotation angle, degrees (the paper's 10°).
+pub const DEFAULT_MAX_ROTATION_DEG: f64 = 10.0;
 
 impl Default for PerturbationBounds {
     fn default() -> Self {
         PerturbationBounds {
             min_translation_m: 0.0,
-            max_translation_m: 0.15,
+            max_translation_m: DEFAULT_MAX_TRANSLATION_M,
             min_rotation_deg: 0.0,
-            max_rotation_deg: 10.0,
+            max_rotation_deg: DEFAULT_MAX_ROTATION_DEG,
         }
     }
 }

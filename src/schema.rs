@@ -1,6 +1,11 @@
 //! The bank schema, in ONE place: format version, tensor names, dtypes, shapes, metadata keys
 //! and file names. The shard writer, `verify`, `index`, `inspect` and the training crate's reader
 //! all use these definitions, so they cannot drift. docs/FORMAT.md describes the same schema.
+//! Adding a tensor: an entry in [`TENSORS`] and a field of [`FrameRecord`].
+
+use crate::camera::Intrinsics;
+use nalgebra::Matrix4;
+use std::borrow::Cow;
 
 /// The format tag in every shard's `__metadata__` and in `index.json`.
 pub const FORMAT: &str = "viewbank/1";
@@ -9,16 +14,27 @@ pub const INDEX_FILE: &str = "index.json";
 
 /// Tensor names.
 pub mod tensor {
+    /// U8 `[f, H, W, 3]`: the original image at the bank size.
     pub const SOURCE_IMAGE: &str = "source_image";
+    /// U8 `[f, K, H, W, 3]`: the synthesized views (holes black).
     pub const VIEWS: &str = "views";
+    /// BOOL `[f, K, H, W]`: 1 where a view pixel was hit by a point.
     pub const MASKS: &str = "masks";
+    /// F32 `[f, K]`: valid pixels / all pixels per view.
     pub const COVERAGE: &str = "coverage";
+    /// F64 `[f, K, 4, 4]`: the sampled ΔT of each view.
     pub const CAM_K_FROM_CAM: &str = "cam_k_from_cam";
+    /// F64 `[f, K, 4, 4]`: `cam_k_from_cam · cam_from_robot`.
     pub const CAM_K_FROM_ROBOT: &str = "cam_k_from_robot";
+    /// F64 `[f, 4, 4]`: the calibrated extrinsics.
     pub const CAM_FROM_ROBOT: &str = "cam_from_robot";
+    /// F64 `[f, 3, 3]`: K at the bank size.
     pub const INTRINSICS: &str = "intrinsics";
+    /// I64 `[f]`: the frame's 0-based manifest position.
     pub const FRAME_INDEX: &str = "frame_index";
+    /// F32 `[f, T, D]`: robot-frame action chunk (when the manifest has actions).
     pub const ACTIONS: &str = "actions";
+    /// F32 `[f, S]`: robot state (when the manifest has it).
     pub const STATE: &str = "state";
 }
 
@@ -91,8 +107,11 @@ impl DType {
 /// One tensor's name, dtype and shape.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct TensorSpec {
+    /// The tensor's name.
     pub name: &'static str,
+    /// Element type.
     pub dtype: DType,
+    /// Shape.
     pub shape: Vec<usize>,
 }
 
@@ -110,12 +129,168 @@ pub struct ShardDims {
     pub frames: usize,
     /// Views per frame.
     pub views: usize,
+    /// Image height, pixels.
     pub height: usize,
+    /// Image width, pixels.
     pub width: usize,
     /// `(T, D)` of the actions when the manifest has them.
     pub actions: Option<(usize, usize)>,
     /// `S` of the state when the manifest has it.
     pub state: Option<usize>,
+}
+
+/// One frame's contribution to a shard: the value of every per-frame tensor. The writer turns a
+/// shard's records into its tensors through [`TENSORS`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameRecord {
+    /// The frame's 0-based position in the manifest (`frame_index`).
+    pub frame_index: usize,
+    /// The original image at the bank's size, RGB8 `[H, W, 3]`.
+    pub source_image: Vec<u8>,
+    /// One RGB8 `[H, W, 3]` buffer per kept view (K of them).
+    pub views: Vec<Vec<u8>>,
+    /// One 0/1 `[H, W]` mask per kept view.
+    pub masks: Vec<Vec<u8>>,
+    /// Coverage (valid pixels / all pixels) per view.
+    pub coverage: Vec<f32>,
+    /// The sampled ΔT of each view (maps the original camera frame into view k's).
+    pub cam_k_from_cam: Vec<Matrix4<f64>>,
+    /// `cam_k_from_cam · cam_from_robot` of each view.
+    pub cam_k_from_robot: Vec<Matrix4<f64>>,
+    /// The frame's calibrated extrinsics (robot frame → camera frame).
+    pub cam_from_robot: Matrix4<f64>,
+    /// K at the bank's image size.
+    pub intrinsics: Intrinsics,
+    /// `T×D` robot-frame action chunk, row-major, when the dataset has actions.
+    pub actions: Option<Vec<f32>>,
+    /// `S` state values, when the dataset has a state.
+    pub state: Option<Vec<f32>>,
+}
+
+/// Byte chunks of a tensor's data, concatenated in order.
+pub type Chunks = Vec<Cow<'static, [u8]>>;
+
+/// One tensor of the schema: its name, dtype, shape, where it goes in the file, and how a
+/// frame's value is written. Adding a tensor is one entry in [`TENSORS`] (and a field of
+/// [`FrameRecord`]); the writer, `verify` and every reader follow this table.
+pub struct TensorDef {
+    /// The tensor's name in the shard.
+    pub name: &'static str,
+    /// Its element type.
+    pub dtype: DType,
+    /// Its shape in a shard of these dimensions; `None` when the shard has no such tensor.
+    pub shape: fn(&ShardDims) -> Option<Vec<usize>>,
+    /// An image tensor (views, masks, source image): stored first when H·W is a multiple of 8.
+    pub image: bool,
+    /// Appends one frame's data (little-endian); image buffers move out of the record.
+    pub encode: fn(&mut FrameRecord, &mut Chunks),
+}
+
+fn f64_chunk(out: &mut Chunks, values: impl IntoIterator<Item = f64>) {
+    out.push(Cow::Owned(
+        values.into_iter().flat_map(f64::to_le_bytes).collect(),
+    ));
+}
+
+fn f32_chunk(out: &mut Chunks, values: impl IntoIterator<Item = f32>) {
+    out.push(Cow::Owned(
+        values.into_iter().flat_map(f32::to_le_bytes).collect(),
+    ));
+}
+
+/// Row-major entries of 4×4 matrices.
+fn row_major4(ms: &[Matrix4<f64>]) -> impl Iterator<Item = f64> + '_ {
+    ms.iter()
+        .flat_map(|m| (0..4).flat_map(move |i| (0..4).map(move |j| m[(i, j)])))
+}
+
+/// Every tensor of the schema, in file order within each group (images, then the rest).
+pub static TENSORS: [TensorDef; 11] = [
+    TensorDef {
+        name: tensor::VIEWS,
+        dtype: DType::U8,
+        shape: |d| Some(vec![d.frames, d.views, d.height, d.width, 3]),
+        image: true,
+        encode: |r, out| out.extend(std::mem::take(&mut r.views).into_iter().map(Cow::Owned)),
+    },
+    TensorDef {
+        name: tensor::MASKS,
+        dtype: DType::Bool,
+        shape: |d| Some(vec![d.frames, d.views, d.height, d.width]),
+        image: true,
+        encode: |r, out| out.extend(std::mem::take(&mut r.masks).into_iter().map(Cow::Owned)),
+    },
+    TensorDef {
+        name: tensor::SOURCE_IMAGE,
+        dtype: DType::U8,
+        shape: |d| Some(vec![d.frames, d.height, d.width, 3]),
+        image: true,
+        encode: |r, out| out.push(Cow::Owned(std::mem::take(&mut r.source_image))),
+    },
+    TensorDef {
+        name: tensor::CAM_FROM_ROBOT,
+        dtype: DType::F64,
+        shape: |d| Some(vec![d.frames, 4, 4]),
+        image: false,
+        encode: |r, out| f64_chunk(out, row_major4(std::slice::from_ref(&r.cam_from_robot))),
+    },
+    TensorDef {
+        name: tensor::CAM_K_FROM_CAM,
+        dtype: DType::F64,
+        shape: |d| Some(vec![d.frames, d.views, 4, 4]),
+        image: false,
+        encode: |r, out| f64_chunk(out, row_major4(&r.cam_k_from_cam)),
+    },
+    TensorDef {
+        name: tensor::CAM_K_FROM_ROBOT,
+        dtype: DType::F64,
+        shape: |d| Some(vec![d.frames, d.views, 4, 4]),
+        image: false,
+        encode: |r, out| f64_chunk(out, row_major4(&r.cam_k_from_robot)),
+    },
+    TensorDef {
+        name: tensor::INTRINSICS,
+        dtype: DType::F64,
+        shape: |d| Some(vec![d.frames, 3, 3]),
+        image: false,
+        encode: |r, out| {
+            let k = r.intrinsics.matrix();
+            f64_chunk(out, (0..3).flat_map(|i| (0..3).map(move |j| k[(i, j)])));
+        },
+    },
+    TensorDef {
+        name: tensor::FRAME_INDEX,
+        dtype: DType::I64,
+        shape: |d| Some(vec![d.frames]),
+        image: false,
+        encode: |r, out| out.push(Cow::Owned((r.frame_index as i64).to_le_bytes().to_vec())),
+    },
+    TensorDef {
+        name: tensor::ACTIONS,
+        dtype: DType::F32,
+        shape: |d| d.actions.map(|(t, dd)| vec![d.frames, t, dd]),
+        image: false,
+        encode: |r, out| f32_chunk(out, r.actions.clone().unwrap_or_default()),
+    },
+    TensorDef {
+        name: tensor::COVERAGE,
+        dtype: DType::F32,
+        shape: |d| Some(vec![d.frames, d.views]),
+        image: false,
+        encode: |r, out| f32_chunk(out, r.coverage.iter().copied()),
+    },
+    TensorDef {
+        name: tensor::STATE,
+        dtype: DType::F32,
+        shape: |d| d.state.map(|s| vec![d.frames, s]),
+        image: false,
+        encode: |r, out| f32_chunk(out, r.state.clone().unwrap_or_default()),
+    },
+];
+
+/// The definition of tensor `name`, if the schema has one.
+pub fn tensor_def(name: &str) -> Option<&'static TensorDef> {
+    TENSORS.iter().find(|t| t.name == name)
 }
 
 /// The tensors of a shard in file order. Every tensor's data starts at an offset that is a
@@ -125,36 +300,31 @@ pub struct ShardDims {
 /// the bytes). The views-first order lets `generate` stream a shard's views to disk frame by
 /// frame. Readers use the header's offsets, never this order.
 pub fn shard_tensors(d: &ShardDims) -> Vec<TensorSpec> {
-    let (f, k, h, w) = (d.frames, d.views, d.height, d.width);
-    let spec = |name, dtype, shape: &[usize]| TensorSpec {
-        name,
-        dtype,
-        shape: shape.to_vec(),
+    let group = |image: bool| {
+        TENSORS
+            .iter()
+            .filter(move |t| t.image == image)
+            .filter_map(|t| {
+                (t.shape)(d).map(|shape| TensorSpec {
+                    name: t.name,
+                    dtype: t.dtype,
+                    shape,
+                })
+            })
     };
-    let images = [
-        spec(tensor::VIEWS, DType::U8, &[f, k, h, w, 3]),
-        spec(tensor::MASKS, DType::Bool, &[f, k, h, w]),
-        spec(tensor::SOURCE_IMAGE, DType::U8, &[f, h, w, 3]),
-    ];
-    let mut wide = vec![
-        spec(tensor::CAM_FROM_ROBOT, DType::F64, &[f, 4, 4]),
-        spec(tensor::CAM_K_FROM_CAM, DType::F64, &[f, k, 4, 4]),
-        spec(tensor::CAM_K_FROM_ROBOT, DType::F64, &[f, k, 4, 4]),
-        spec(tensor::INTRINSICS, DType::F64, &[f, 3, 3]),
-        spec(tensor::FRAME_INDEX, DType::I64, &[f]),
-    ];
-    if let Some((t, dd)) = d.actions {
-        wide.push(spec(tensor::ACTIONS, DType::F32, &[f, t, dd]));
+    let first = views_first(d);
+    group(first).chain(group(!first)).collect()
+}
+
+/// The data of tensor `name` for `records` (in order), as chunks. The image buffers move out of
+/// the records, so that each is freed as soon as it is on disk.
+pub fn encode_tensor(name: &str, records: &mut [FrameRecord]) -> Option<Chunks> {
+    let def = tensor_def(name)?;
+    let mut out = Vec::with_capacity(records.len());
+    for r in records {
+        (def.encode)(r, &mut out);
     }
-    wide.push(spec(tensor::COVERAGE, DType::F32, &[f, k]));
-    if let Some(s) = d.state {
-        wide.push(spec(tensor::STATE, DType::F32, &[f, s]));
-    }
-    if views_first(d) {
-        images.into_iter().chain(wide).collect()
-    } else {
-        wide.into_iter().chain(images).collect()
-    }
+    Some(out)
 }
 
 /// Whether a shard of these dimensions stores its images first (see [`shard_tensors`]).

@@ -9,17 +9,19 @@
 //! cam_from_robot`; coverage equals the mask mean and reaches the minimum; masks are 0/1 and
 //! invalid pixels are black. Then the index's totals and coverage summary are recomputed.
 
-use crate::bank::index::{coverage_summary, file_sha256};
-use crate::bank::shard::{read_f32s, read_f64s, read_i64s};
-use crate::bank::{BankIndex, read_shard_header};
+use crate::bank::index::coverage_summary;
+use crate::bank::reader::{ShardData, ShardFile, read_f32s, read_f64s, read_i64s, read_index};
+use crate::bank::{BankIndex, ShardEntry};
 use crate::error::{Error, Result};
-use crate::schema::{self, ShardDims, meta, tensor};
+use crate::pipeline::ShardLayout;
+use crate::schema::{self, meta, tensor};
 use crate::splat::coverage;
 use crate::transform::{
     ROTATION_TOL, orthonormality_error, rotation_angle_deg, rotation_of, translation_of,
 };
 use nalgebra::Matrix4;
 use serde::Serialize;
+use sha2::{Digest, Sha256};
 use std::path::Path;
 
 /// Tolerance on rigidity and composition (absolute, on matrix entries).
@@ -46,181 +48,182 @@ impl VerifyReport {
 }
 
 /// Verifies the bank in `bank`. I/O errors and an unreadable index are errors; format
-/// violations are collected in the report.
+/// violations are collected in the report. Each shard is read once.
 pub fn verify_bank(bank: &Path) -> Result<VerifyReport> {
-    let index = BankIndex::read(bank)?;
+    let index = read_index(bank)?;
     let mut report = VerifyReport::default();
     let mut coverage_all = Vec::new();
     for entry in &index.shards {
-        let path = bank.join(&entry.file);
-        let mut problem = |msg: String| report.problems.push(format!("{}: {msg}", entry.file));
-        let bytes = match std::fs::read(&path) {
-            Ok(b) => b,
-            Err(e) => {
-                problem(format!("cannot read ({e})"));
-                continue;
-            }
-        };
-        if bytes.len() as u64 != entry.bytes {
-            problem(format!(
-                "size is {} bytes, index says {}",
-                bytes.len(),
-                entry.bytes
-            ));
+        let mut problems = Vec::new();
+        if let Some(frames) = verify_shard(bank, &index, entry, &mut problems, &mut coverage_all)? {
+            report.shards += 1;
+            report.frames += frames;
+            report.views += frames * index.views as usize;
         }
-        let sha = file_sha256(&path)?;
-        if sha != entry.sha256 {
-            problem(format!(
-                "sha256 {sha} does not match the index ({})",
-                entry.sha256
-            ));
-        }
-        if let Err(e) = safetensors::SafeTensors::deserialize(&bytes) {
-            problem(format!("not valid safetensors ({e})"));
-            continue;
-        }
-        let header = match read_shard_header(&path) {
-            Ok(h) => h,
-            Err(e) => {
-                problem(e.to_string());
-                continue;
-            }
-        };
-        let problems = check_shard(
-            &index,
-            entry.first_frame_index,
-            &header,
-            &bytes,
-            &mut coverage_all,
-        );
-        for p in problems {
-            problem(p);
-        }
-        let frames = header
-            .tensors
-            .get(tensor::FRAME_INDEX)
-            .map_or(0, |t| t.shape[0]);
-        if frames != entry.frames {
-            problem(format!(
-                "holds {frames} frames, index says {}",
-                entry.frames
-            ));
-        }
-        report.shards += 1;
-        report.frames += frames;
-        report.views += frames * index.views as usize;
+        let file = &entry.file;
+        report
+            .problems
+            .extend(problems.into_iter().map(|p| format!("{file}: {p}")));
     }
-    let idx_path = bank.join(schema::INDEX_FILE);
+    report
+        .problems
+        .extend(index_problems(&index, &coverage_all));
+    Ok(report)
+}
+
+/// Checks one shard; returns its frame count when it could be parsed (its problems go to
+/// `problems`, its coverage values to `coverage_all`).
+fn verify_shard(
+    bank: &Path,
+    index: &BankIndex,
+    entry: &ShardEntry,
+    problems: &mut Vec<String>,
+    coverage_all: &mut Vec<f32>,
+) -> Result<Option<usize>> {
+    let path = bank.join(&entry.file);
+    let bytes = match std::fs::read(&path) {
+        Ok(b) => b,
+        Err(e) => {
+            problems.push(format!("cannot read ({e})"));
+            return Ok(None);
+        }
+    };
+    if bytes.len() as u64 != entry.bytes {
+        problems.push(format!(
+            "size is {} bytes, index says {}",
+            bytes.len(),
+            entry.bytes
+        ));
+    }
+    let sha = crate::dataset::hex(&Sha256::digest(&bytes));
+    if sha != entry.sha256 {
+        problems.push(format!(
+            "sha256 {sha} does not match the index ({})",
+            entry.sha256
+        ));
+    }
+    if let Err(e) = safetensors::SafeTensors::deserialize(&bytes) {
+        problems.push(format!("not valid safetensors ({e})"));
+        return Ok(None);
+    }
+    let shard = match ShardData::from_bytes(&path, bytes) {
+        Ok(s) => s,
+        Err(e) => {
+            problems.push(e.to_string());
+            return Ok(None);
+        }
+    };
+    problems.extend(check_shard(
+        index,
+        entry.first_frame_index,
+        &shard,
+        coverage_all,
+    ));
+    let frames = shard.file.frames();
+    if frames != entry.frames {
+        problems.push(format!(
+            "holds {frames} frames, index says {}",
+            entry.frames
+        ));
+    }
+    Ok(Some(frames))
+}
+
+/// The index's own totals against the shards.
+fn index_problems(index: &BankIndex, coverage_all: &[f32]) -> Vec<String> {
+    let mut p = Vec::new();
     let total: usize = index.shards.iter().map(|s| s.frames).sum();
     if total != index.frames_written {
-        report.problems.push(format!(
+        p.push(format!(
             "index.json: frames_written is {}, shards hold {total}",
             index.frames_written
         ));
     }
     if index.frames_written + index.failed.len() != index.manifest_frames {
-        report.problems.push(format!(
+        p.push(format!(
             "index.json: {} written + {} failed ≠ {} manifest frames",
             index.frames_written,
             index.failed.len(),
             index.manifest_frames
         ));
     }
-    let expected_shards = index
-        .manifest_frames
-        .div_ceil(index.config.frames_per_shard as usize);
+    let expected_shards = ShardLayout::new(
+        index.config.frames_per_shard as usize,
+        index.manifest_frames,
+    )
+    .shards();
     if index.shards.len() != expected_shards {
-        report.problems.push(format!(
+        p.push(format!(
             "index.json lists {} shards, the manifest needs {expected_shards}",
             index.shards.len()
         ));
     }
-    if coverage_summary(&coverage_all) != index.coverage {
-        report
-            .problems
-            .push("index.json: coverage summary does not match the shards".into());
+    if coverage_summary(coverage_all) != index.coverage {
+        p.push("index.json: coverage summary does not match the shards".into());
     }
-    let _ = idx_path;
-    Ok(report)
+    p
 }
 
+/// Every check of one parsed shard: metadata, schema, then (when the schema holds) frame
+/// indices, intrinsics, poses and pixels.
 fn check_shard(
     index: &BankIndex,
     first: usize,
-    header: &crate::bank::ShardHeader,
-    bytes: &[u8],
+    shard: &ShardData<Vec<u8>>,
     coverage_all: &mut Vec<f32>,
 ) -> Vec<String> {
+    let mut p = check_metadata(index, &shard.file);
+    let dims = shard.file.dims(
+        index.views as usize,
+        index.height as usize,
+        index.width as usize,
+    );
+    let violations = shard.file.schema_violations(&dims);
+    if !violations.is_empty() || !p.is_empty() {
+        p.extend(violations.iter().map(ToString::to_string));
+        return p;
+    }
+    let f = dims.frames;
+    let ids: Vec<String> = shard.file.frame_ids().unwrap_or_default();
+    if ids.len() != f {
+        p.push(format!("frame_ids lists {} ids for {f} frames", ids.len()));
+    }
+    let id = |fi: usize| ids.get(fi).map_or("?", String::as_str).to_string();
+    p.extend(check_frame_indices(index, first, shard));
+    p.extend(check_intrinsics(shard, f, &id));
+    p.extend(check_poses(index, shard, f, &id));
+    let cov = read_f32s(shard.tensor_bytes(tensor::COVERAGE));
+    p.extend(check_pixels(index, shard, &cov, f, &id));
+    coverage_all.extend_from_slice(&cov);
+    p
+}
+
+/// Format and config against the index.
+fn check_metadata(index: &BankIndex, shard: &ShardFile) -> Vec<String> {
     let mut p = Vec::new();
-    let cfg = &index.config;
-    match header.metadata.get(meta::FORMAT) {
+    match shard.header.metadata.get(meta::FORMAT) {
         Some(f) if f == schema::FORMAT => {}
         other => p.push(format!(
             "metadata format is {other:?}, expected {}",
             schema::FORMAT
         )),
     }
-    match header
-        .metadata
-        .get(meta::CONFIG)
-        .map(|c| crate::config::BankConfig::from_json(c))
-    {
-        Some(Ok(c)) if c == *cfg => {}
-        Some(Ok(c)) => p.push(format!("config differs from index.json ({})", c.diff(cfg))),
-        _ => p.push("metadata lacks a readable config".into()),
+    match shard.config() {
+        Ok(c) if c == index.config => {}
+        Ok(c) => p.push(format!(
+            "config differs from index.json ({})",
+            c.diff(&index.config)
+        )),
+        Err(_) => p.push("metadata lacks a readable config".into()),
     }
-    let f = header
-        .tensors
-        .get(tensor::FRAME_INDEX)
-        .map_or(0, |t| t.shape.first().copied().unwrap_or(0));
-    let dims = ShardDims {
-        frames: f,
-        views: cfg.views as usize,
-        height: index.height as usize,
-        width: index.width as usize,
-        actions: header
-            .tensors
-            .get(tensor::ACTIONS)
-            .and_then(|t| (t.shape.len() == 3).then(|| (t.shape[1], t.shape[2]))),
-        state: header
-            .tensors
-            .get(tensor::STATE)
-            .and_then(|t| (t.shape.len() == 2).then(|| t.shape[1])),
-    };
-    let expected = schema::shard_tensors(&dims);
-    for spec in &expected {
-        match header.tensors.get(spec.name) {
-            None => p.push(format!("missing tensor `{}`", spec.name)),
-            Some(t) if t.dtype != spec.dtype || t.shape != spec.shape => p.push(format!(
-                "tensor `{}` is {} {:?}, expected {} {:?}",
-                spec.name,
-                t.dtype.name(),
-                t.shape,
-                spec.dtype.name(),
-                spec.shape
-            )),
-            _ => {}
-        }
-    }
-    for name in header.tensors.keys() {
-        if !expected.iter().any(|s| s.name == name) {
-            p.push(format!("unexpected tensor `{name}`"));
-        }
-    }
-    if !p.is_empty() {
-        return p;
-    }
-    let ids: Vec<String> = header
-        .metadata
-        .get(meta::FRAME_IDS)
-        .and_then(|s| serde_json::from_str(s).ok())
-        .unwrap_or_default();
-    if ids.len() != f {
-        p.push(format!("frame_ids lists {} ids for {f} frames", ids.len()));
-    }
-    let get = |name| header.tensor_bytes(bytes, name).unwrap_or(&[]);
-    let fps = cfg.frames_per_shard as usize;
-    let frame_index = read_i64s(get(tensor::FRAME_INDEX));
+    p
+}
+
+/// Frame indices increase within the shard's range.
+fn check_frame_indices(index: &BankIndex, first: usize, shard: &ShardData<Vec<u8>>) -> Vec<String> {
+    let fps = index.config.frames_per_shard as usize;
+    let frame_index = read_i64s(shard.tensor_bytes(tensor::FRAME_INDEX));
+    let mut p = Vec::new();
     for (i, &fi) in frame_index.iter().enumerate() {
         if fi < first as i64 || fi >= (first + fps) as i64 || (i > 0 && fi <= frame_index[i - 1]) {
             p.push(format!(
@@ -229,31 +232,51 @@ fn check_shard(
             ));
         }
     }
+    p
+}
+
+/// Every K is `[[fx,s,cx],[0,fy,cy],[0,0,1]]` with positive focal lengths.
+fn check_intrinsics(
+    shard: &ShardData<Vec<u8>>,
+    frames: usize,
+    id: &dyn Fn(usize) -> String,
+) -> Vec<String> {
+    let intr = read_f64s(shard.tensor_bytes(tensor::INTRINSICS));
+    (0..frames)
+        .filter(|&fi| {
+            let kk = &intr[9 * fi..9 * fi + 9];
+            kk[3] != 0.0
+                || kk[6] != 0.0
+                || kk[7] != 0.0
+                || kk[8] != 1.0
+                || kk[0] <= 0.0
+                || kk[4] <= 0.0
+        })
+        .map(|fi| {
+            format!(
+                "frame {}: intrinsics are not of the form [[fx,s,cx],[0,fy,cy],[0,0,1]]",
+                id(fi)
+            )
+        })
+        .collect()
+}
+
+/// Rigidity of every transform, ΔT within the bounds, and the composition.
+fn check_poses(
+    index: &BankIndex,
+    shard: &ShardData<Vec<u8>>,
+    frames: usize,
+    id: &dyn Fn(usize) -> String,
+) -> Vec<String> {
     let mat4 = |v: &[f64], i: usize| Matrix4::from_row_slice(&v[16 * i..16 * i + 16]);
-    let cam_from_robot = read_f64s(get(tensor::CAM_FROM_ROBOT));
-    let cam_k_from_cam = read_f64s(get(tensor::CAM_K_FROM_CAM));
-    let cam_k_from_robot = read_f64s(get(tensor::CAM_K_FROM_ROBOT));
-    let cov = read_f32s(get(tensor::COVERAGE));
-    let masks = get(tensor::MASKS);
-    let views = get(tensor::VIEWS);
-    let intr = read_f64s(get(tensor::INTRINSICS));
-    let k = cfg.views as usize;
-    let n_pix = index.width as usize * index.height as usize;
-    let b = &cfg.bounds;
-    for fi in 0..f {
-        let id = ids.get(fi).map_or("?", String::as_str);
-        let kk = &intr[9 * fi..9 * fi + 9];
-        if kk[3] != 0.0
-            || kk[6] != 0.0
-            || kk[7] != 0.0
-            || kk[8] != 1.0
-            || kk[0] <= 0.0
-            || kk[4] <= 0.0
-        {
-            p.push(format!(
-                "frame {id}: intrinsics are not of the form [[fx,s,cx],[0,fy,cy],[0,0,1]]"
-            ));
-        }
+    let cam_from_robot = read_f64s(shard.tensor_bytes(tensor::CAM_FROM_ROBOT));
+    let cam_k_from_cam = read_f64s(shard.tensor_bytes(tensor::CAM_K_FROM_CAM));
+    let cam_k_from_robot = read_f64s(shard.tensor_bytes(tensor::CAM_K_FROM_ROBOT));
+    let k = index.config.views as usize;
+    let b = &index.config.bounds;
+    let mut p = Vec::new();
+    for fi in 0..frames {
+        let id = id(fi);
         let c_r = mat4(&cam_from_robot, fi);
         // The calibration is stored as given, and input is accepted within ROTATION_TOL.
         if let Some(msg) = rigid_problem(&c_r, ROTATION_TOL) {
@@ -279,53 +302,66 @@ fn check_shard(
                     b.min_rotation_deg, b.max_rotation_deg
                 ));
             }
-            let composed = d * c_r;
-            let stored = mat4(&cam_k_from_robot, j);
-            if (composed - stored).abs().max() > MATRIX_TOL {
+            if (d * c_r - mat4(&cam_k_from_robot, j)).abs().max() > MATRIX_TOL {
                 p.push(format!(
                     "frame {id} view {v}: cam_k_from_robot ≠ cam_k_from_cam · cam_from_robot"
                 ));
             }
-            let m = &masks[j * n_pix..(j + 1) * n_pix];
-            let rgb = &views[3 * j * n_pix..3 * (j + 1) * n_pix];
-            let mut valid = 0u64;
-            let mut bad_mask = false;
-            let mut lit_invalid = false;
-            for (px, &mv) in m.iter().enumerate() {
-                match mv {
-                    1 => valid += 1,
-                    0 => {
-                        if rgb[3 * px..3 * px + 3] != [0, 0, 0] {
-                            lit_invalid = true;
-                        }
-                    }
-                    _ => bad_mask = true,
-                }
-            }
-            if bad_mask {
-                p.push(format!(
-                    "frame {id} view {v}: mask holds values other than 0/1"
-                ));
-            }
-            if lit_invalid {
-                p.push(format!("frame {id} view {v}: invalid pixels are not black"));
-            }
-            let expect = coverage(valid, index.width, index.height);
-            if cov[j] != expect {
-                p.push(format!(
-                    "frame {id} view {v}: coverage {} ≠ mask mean {expect}",
-                    cov[j]
-                ));
-            }
-            if f64::from(cov[j]) < cfg.min_coverage {
-                p.push(format!(
-                    "frame {id} view {v}: coverage {} below the minimum {}",
-                    cov[j], cfg.min_coverage
-                ));
-            }
         }
     }
-    coverage_all.extend_from_slice(&cov);
+    p
+}
+
+/// Masks are 0/1, invalid pixels black, coverage = mask mean ≥ the minimum.
+fn check_pixels(
+    index: &BankIndex,
+    shard: &ShardData<Vec<u8>>,
+    cov: &[f32],
+    frames: usize,
+    id: &dyn Fn(usize) -> String,
+) -> Vec<String> {
+    let masks = shard.tensor_bytes(tensor::MASKS);
+    let views = shard.tensor_bytes(tensor::VIEWS);
+    let k = index.config.views as usize;
+    let n_pix = index.width as usize * index.height as usize;
+    let mut p = Vec::new();
+    for j in 0..frames * k {
+        let (frame_id, v) = (id(j / k), j % k);
+        let m = &masks[j * n_pix..(j + 1) * n_pix];
+        let rgb = &views[3 * j * n_pix..3 * (j + 1) * n_pix];
+        let mut valid = 0u64;
+        let (mut bad_mask, mut lit_invalid) = (false, false);
+        for (px, &mv) in m.iter().enumerate() {
+            match mv {
+                1 => valid += 1,
+                0 => lit_invalid |= rgb[3 * px..3 * px + 3] != [0, 0, 0],
+                _ => bad_mask = true,
+            }
+        }
+        if bad_mask {
+            p.push(format!(
+                "frame {frame_id} view {v}: mask holds values other than 0/1"
+            ));
+        }
+        if lit_invalid {
+            p.push(format!(
+                "frame {frame_id} view {v}: invalid pixels are not black"
+            ));
+        }
+        let expect = coverage(valid, index.width, index.height);
+        if cov[j] != expect {
+            p.push(format!(
+                "frame {frame_id} view {v}: coverage {} ≠ mask mean {expect}",
+                cov[j]
+            ));
+        }
+        if f64::from(cov[j]) < index.config.min_coverage {
+            p.push(format!(
+                "frame {frame_id} view {v}: coverage {} below the minimum {}",
+                cov[j], index.config.min_coverage
+            ));
+        }
+    }
     p
 }
 
@@ -348,7 +384,7 @@ pub fn require_ok(bank: &Path, report: &VerifyReport) -> Result<()> {
     if report.ok() {
         Ok(())
     } else {
-        Err(Error::bank(
+        Err(Error::bank_layout(
             bank,
             format!(
                 "{} problems, first: {}",

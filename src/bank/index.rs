@@ -2,10 +2,11 @@
 //! partitions are merged). Built from the same function by `generate` and `viewbank index`, so
 //! N partition runs plus `index` give the same bytes as one single-process run.
 
-use super::shard::{read_f32s, read_shard_header};
+use super::reader::{SchemaViolation, ShardFile, read_f32s, read_tensor};
 use crate::config::BankConfig;
 use crate::error::{Error, Result};
-use crate::schema::{self, meta, tensor};
+use crate::pipeline::ShardLayout;
+use crate::schema::{self, tensor};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
@@ -15,7 +16,9 @@ use std::path::Path;
 /// A frame that was recorded as failed and skipped.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FailedFrame {
+    /// The frame's id.
     pub id: String,
+    /// Its 0-based position in the manifest.
     pub frame_index: usize,
     /// `coverage` or `no geometry`.
     pub reason: String,
@@ -24,17 +27,24 @@ pub struct FailedFrame {
 /// One shard's entry.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ShardEntry {
+    /// The shard's file name, `shard-NNNNN.safetensors`.
     pub file: String,
+    /// Frames it holds.
     pub frames: usize,
+    /// s · frames_per_shard: the first manifest frame index its range covers.
     pub first_frame_index: usize,
+    /// File size, bytes.
     pub bytes: u64,
+    /// sha256 of the whole file, hex.
     pub sha256: String,
 }
 
 /// Coverage over all kept views (fractions of the image).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CoverageSummary {
+    /// Mean coverage.
     pub mean: f64,
+    /// Smallest coverage.
     pub min: f64,
     /// 5th percentile, nearest-rank (the ⌈0.05·n⌉-th smallest value).
     pub p5: f64,
@@ -43,38 +53,34 @@ pub struct CoverageSummary {
 /// The contents of `index.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BankIndex {
+    /// The format tag, `viewbank/1`.
     pub format: String,
+    /// Version of the viewbank that wrote the index.
     pub tool_version: String,
+    /// Every setting that affects the bank's bytes.
     pub config: BankConfig,
+    /// Views per frame K.
     pub views: u32,
+    /// Image width, pixels.
     pub width: u32,
+    /// Image height, pixels.
     pub height: u32,
+    /// Frames in the manifest.
     pub manifest_frames: usize,
+    /// Frames in the shards.
     pub frames_written: usize,
+    /// Frames recorded as failed, by manifest position.
     pub failed: Vec<FailedFrame>,
+    /// The shards, in order.
     pub shards: Vec<ShardEntry>,
+    /// Coverage over all kept views (`None` for a bank without views).
     pub coverage: Option<CoverageSummary>,
 }
 
 impl BankIndex {
-    /// Reads `BANK/index.json`.
+    /// Reads `BANK/index.json` (through [`super::reader::read_index`]).
     pub fn read(bank: &Path) -> Result<BankIndex> {
-        let path = bank.join(schema::INDEX_FILE);
-        let text =
-            std::fs::read_to_string(&path).map_err(|e| Error::io("reading index", &path, e))?;
-        let idx: BankIndex = serde_json::from_str(&text)
-            .map_err(|e| Error::bank(&path, format!("bad index.json ({e})")))?;
-        if idx.format != schema::FORMAT {
-            return Err(Error::bank(
-                &path,
-                format!(
-                    "format is `{}`, this tool reads `{}`",
-                    idx.format,
-                    schema::FORMAT
-                ),
-            ));
-        }
-        Ok(idx)
+        super::reader::read_index(bank)
     }
 
     /// The JSON bytes written to `index.json` (pretty, trailing newline).
@@ -131,6 +137,62 @@ pub fn build_index(bank: &Path, allow_partial: bool) -> Result<BankIndex> {
     build_index_with_hashes(bank, allow_partial, &BTreeMap::new())
 }
 
+/// What the index takes from one shard.
+struct IndexedShard {
+    entry: ShardEntry,
+    config: BankConfig,
+    manifest_frames: usize,
+    failed: Vec<FailedFrame>,
+    coverage: Vec<f32>,
+    /// `(width, height)` of its source images.
+    size: Option<(u32, u32)>,
+}
+
+/// Reads shard `s` of `bank` for the index (`known`: see [`build_index_with_hashes`]).
+fn index_shard(
+    bank: &Path,
+    s: usize,
+    known: &BTreeMap<String, (u64, String)>,
+) -> Result<IndexedShard> {
+    let name = schema::shard_file_name(s);
+    let path = bank.join(&name);
+    let shard = ShardFile::open_header(&path)?;
+    shard.check_format()?;
+    if !shard.header.tensors.contains_key(tensor::FRAME_INDEX) {
+        return Err(Error::Schema {
+            violation: SchemaViolation::Missing {
+                tensor: tensor::FRAME_INDEX,
+            },
+            path,
+        });
+    }
+    let size = shard
+        .header
+        .tensors
+        .get(tensor::SOURCE_IMAGE)
+        .filter(|t| t.shape.len() == 4)
+        .map(|t| (t.shape[2] as u32, t.shape[1] as u32));
+    let bytes = shard.header.file_bytes;
+    let sha256 = match known.get(&name) {
+        Some((b, sha)) if *b == bytes => sha.clone(),
+        _ => file_sha256(&path)?,
+    };
+    Ok(IndexedShard {
+        entry: ShardEntry {
+            file: name,
+            frames: shard.frames(),
+            first_frame_index: shard.first_frame_index()?,
+            bytes,
+            sha256,
+        },
+        config: shard.config()?,
+        manifest_frames: shard.manifest_frames()?,
+        failed: shard.failed()?,
+        coverage: read_f32s(&read_tensor(&shard, tensor::COVERAGE)?),
+        size,
+    })
+}
+
 /// [`build_index`], taking the sha256 of shards this process has just written (file name →
 /// (bytes, sha256)) instead of reading them again; other shards are hashed from disk.
 pub fn build_index_with_hashes(
@@ -140,89 +202,68 @@ pub fn build_index_with_hashes(
 ) -> Result<BankIndex> {
     let present = shards_present(bank)?;
     if present.is_empty() {
-        return Err(Error::bank(
+        return Err(Error::bank_layout(
             bank,
             "no shard-NNNNN.safetensors files: not a bank (or nothing generated yet)",
         ));
     }
-    let mut config: Option<BankConfig> = None;
-    let mut manifest_frames = 0usize;
-    let (mut width, mut height) = (0u32, 0u32);
-    let mut shards = Vec::new();
-    let mut failed = Vec::new();
-    let mut coverage_all: Vec<f32> = Vec::new();
+    let mut shards: Vec<IndexedShard> = Vec::with_capacity(present.len());
     for &s in &present {
-        let name = schema::shard_file_name(s);
-        let path = bank.join(&name);
-        let header = read_shard_header(&path)?;
-        let fmt = header.meta(&path, meta::FORMAT)?;
-        if fmt != schema::FORMAT {
-            return Err(Error::bank(
-                &path,
-                format!("format is `{fmt}`, expected `{}`", schema::FORMAT),
+        let one = index_shard(bank, s, known)?;
+        if let Some(first) = shards.first()
+            && first.config != one.config
+        {
+            return Err(Error::bank_layout(
+                bank.join(&one.entry.file),
+                format!(
+                    "shard config differs from shard {} ({})",
+                    present[0],
+                    one.config.diff(&first.config)
+                ),
             ));
         }
-        let cfg = BankConfig::from_json(header.meta(&path, meta::CONFIG)?)
-            .map_err(|m| Error::bank(&path, m))?;
-        match &config {
-            None => config = Some(cfg),
-            Some(c) if *c != cfg => {
-                return Err(Error::bank(
-                    &path,
-                    format!(
-                        "shard config differs from shard {} ({})",
-                        present[0],
-                        cfg.diff(c)
-                    ),
-                ));
-            }
-            _ => {}
-        }
-        let parse_usize = |key: &str| -> Result<usize> {
-            header
-                .meta(&path, key)?
-                .parse()
-                .map_err(|_| Error::bank(&path, format!("metadata `{key}` is not a number")))
-        };
-        manifest_frames = parse_usize(meta::MANIFEST_FRAMES)?;
-        let first = parse_usize(meta::FIRST_FRAME_INDEX)?;
-        let mut shard_failed: Vec<FailedFrame> =
-            serde_json::from_str(header.meta(&path, meta::FAILED)?).map_err(|e| {
-                Error::bank(
-                    &path,
-                    format!("metadata `failed` is not a list of failures ({e})"),
-                )
-            })?;
-        failed.append(&mut shard_failed);
-        let frames = header
-            .tensors
-            .get(tensor::FRAME_INDEX)
-            .map(|t| t.shape.first().copied().unwrap_or(0))
-            .ok_or_else(|| Error::bank(&path, "shard lacks `frame_index`"))?;
-        if let Some(t) = header.tensors.get(tensor::SOURCE_IMAGE)
-            && t.shape.len() == 4
-        {
-            height = t.shape[1] as u32;
-            width = t.shape[2] as u32;
-        }
-        coverage_all.extend(read_coverage(&path, &header)?);
-        shards.push(ShardEntry {
-            file: name.clone(),
-            frames,
-            first_frame_index: first,
-            bytes: header.file_bytes,
-            sha256: match known.get(&name) {
-                Some((bytes, sha)) if *bytes == header.file_bytes => sha.clone(),
-                _ => file_sha256(&path)?,
-            },
-        });
+        shards.push(one);
     }
-    let config = config.ok_or_else(|| Error::bank(bank, "no shards"))?;
-    if let Some([w, h]) = config.resize {
-        width = w;
-        height = h;
-    }
-    let expected = manifest_frames.div_ceil(config.frames_per_shard as usize);
+    let last = shards
+        .last()
+        .ok_or_else(|| Error::bank_layout(bank, "no shards"))?;
+    let (config, manifest_frames) = (last.config.clone(), last.manifest_frames);
+    check_shard_set(bank, &present, &config, manifest_frames, allow_partial)?;
+    let (width, height) = match config.resize {
+        Some([w, h]) => (w, h),
+        None => last.size.unwrap_or((0, 0)),
+    };
+    let coverage: Vec<f32> = shards
+        .iter()
+        .flat_map(|s| s.coverage.iter().copied())
+        .collect();
+    Ok(BankIndex {
+        format: schema::FORMAT.to_string(),
+        tool_version: crate::TOOL_VERSION.to_string(),
+        views: config.views,
+        config,
+        width,
+        height,
+        manifest_frames,
+        frames_written: shards.iter().map(|s| s.entry.frames).sum(),
+        failed: shards
+            .iter_mut()
+            .flat_map(|s| std::mem::take(&mut s.failed))
+            .collect(),
+        coverage: coverage_summary(&coverage),
+        shards: shards.into_iter().map(|s| s.entry).collect(),
+    })
+}
+
+/// Refuses missing shards (unless `allow_partial`) and shards beyond the manifest.
+fn check_shard_set(
+    bank: &Path,
+    present: &[usize],
+    config: &BankConfig,
+    manifest_frames: usize,
+    allow_partial: bool,
+) -> Result<()> {
+    let expected = ShardLayout::new(config.frames_per_shard as usize, manifest_frames).shards();
     let missing: Vec<usize> = (0..expected).filter(|s| !present.contains(s)).collect();
     if !missing.is_empty() && !allow_partial {
         let list: Vec<String> = missing
@@ -230,7 +271,7 @@ pub fn build_index_with_hashes(
             .take(8)
             .map(|s| schema::shard_file_name(*s))
             .collect();
-        return Err(Error::bank(
+        return Err(Error::bank_layout(
             bank,
             format!(
                 "bank incomplete: {} of {expected} shards missing ({}{}); run the remaining partitions first",
@@ -241,7 +282,7 @@ pub fn build_index_with_hashes(
         ));
     }
     if let Some(&s) = present.iter().find(|&&s| s >= expected) {
-        return Err(Error::bank(
+        return Err(Error::bank_layout(
             bank,
             format!(
                 "{} is beyond the {expected} shards of a {manifest_frames}-frame manifest",
@@ -249,37 +290,12 @@ pub fn build_index_with_hashes(
             ),
         ));
     }
-    Ok(BankIndex {
-        format: schema::FORMAT.to_string(),
-        tool_version: crate::TOOL_VERSION.to_string(),
-        views: config.views,
-        config,
-        width,
-        height,
-        manifest_frames,
-        frames_written: shards.iter().map(|s| s.frames).sum(),
-        failed,
-        shards,
-        coverage: coverage_summary(&coverage_all),
-    })
+    Ok(())
 }
 
 /// Reads just the `coverage` tensor of a shard.
-pub fn read_coverage(path: &Path, header: &super::ShardHeader) -> Result<Vec<f32>> {
-    use std::io::Seek;
-    let cov = header
-        .tensors
-        .get(tensor::COVERAGE)
-        .ok_or_else(|| Error::bank(path, "shard lacks `coverage`"))?;
-    let mut f = std::fs::File::open(path).map_err(|e| Error::io("opening shard", path, e))?;
-    f.seek(std::io::SeekFrom::Start(
-        header.data_start + cov.data_offsets.0 as u64,
-    ))
-    .map_err(|e| Error::io("reading shard", path, e))?;
-    let mut buf = vec![0u8; cov.data_offsets.1 - cov.data_offsets.0];
-    f.read_exact(&mut buf)
-        .map_err(|e| Error::io("reading shard", path, e))?;
-    Ok(read_f32s(&buf))
+pub fn read_coverage(shard: &ShardFile) -> Result<Vec<f32>> {
+    Ok(read_f32s(&read_tensor(shard, tensor::COVERAGE)?))
 }
 
 /// Mean, min and nearest-rank 5th percentile.

@@ -1,12 +1,17 @@
-//! Bank files: shard writing and reading (safetensors) and `index.json`.
+//! Bank files: shard writing (safetensors), the one bank reader ([`reader`]) and `index.json`.
 //!
 //! Every file is written to a temporary name (`.NAME.tmp-PID`) in the bank directory, synced,
 //! and renamed when complete, so a crash or kill never leaves a truncated file under a final name.
 
+/// `index.json`.
 pub mod index;
+/// The one bank reader.
+pub mod reader;
+/// Shard files: writing and header parsing.
 pub mod shard;
 
 pub use index::{BankIndex, CoverageSummary, FailedFrame, ShardEntry};
+pub use reader::{SchemaViolation, ShardData, ShardFile, TensorView, check_format, read_index};
 pub use shard::{ShardHeader, TensorData, TensorInfo, read_shard_header, write_shard};
 
 use crate::error::{Error, Result};

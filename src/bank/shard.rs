@@ -17,14 +17,18 @@ use std::path::{Path, PathBuf};
 
 /// A tensor to write: its spec and its data as a list of byte chunks (concatenated in order).
 pub struct TensorData<'a> {
+    /// Name, dtype and shape.
     pub spec: TensorSpec,
+    /// The data, little-endian, as chunks concatenated in order.
     pub chunks: Vec<Cow<'a, [u8]>>,
 }
 
 /// Result of writing a shard.
 #[derive(Clone, Debug)]
 pub struct Written {
+    /// File size, bytes.
     pub bytes: u64,
+    /// sha256 of the file, hex.
     pub sha256: String,
 }
 
@@ -54,16 +58,14 @@ pub fn write_shard_unsynced(
     for t in &tensors {
         let len: usize = t.chunks.iter().map(|c| c.len()).sum();
         if len != t.spec.bytes() {
-            return Err(Error::bank(
-                dir.join(name),
-                format!(
-                    "tensor {} has {len} bytes, shape {:?} of {} needs {}",
-                    t.spec.name,
-                    t.spec.shape,
-                    t.spec.dtype.name(),
-                    t.spec.bytes()
-                ),
-            ));
+            return Err(Error::Internal(format!(
+                "{}: tensor {} has {len} bytes, shape {:?} of {} needs {}",
+                dir.join(name).display(),
+                t.spec.name,
+                t.spec.shape,
+                t.spec.dtype.name(),
+                t.spec.bytes()
+            )));
         }
     }
     let specs: Vec<TensorSpec> = tensors.iter().map(|t| t.spec.clone()).collect();
@@ -140,14 +142,12 @@ impl ShardStream {
     /// Appends tensor data (in spec order); more than the header declares is an error.
     pub fn write(&mut self, b: &[u8]) -> Result<()> {
         if self.pos + b.len() as u64 > self.total {
-            return Err(Error::bank(
-                &self.fin,
-                format!(
-                    "{} bytes of data past the {} the header declares",
-                    self.pos + b.len() as u64 - self.total,
-                    self.total - self.data_start
-                ),
-            ));
+            return Err(Error::Internal(format!(
+                "{}: {} bytes of data past the {} the header declares",
+                self.fin.display(),
+                self.pos + b.len() as u64 - self.total,
+                self.total - self.data_start
+            )));
         }
         self.put(b)
     }
@@ -182,14 +182,12 @@ impl ShardStream {
     /// its final name.
     pub fn finish(mut self) -> Result<PendingShard> {
         if self.pos != self.total {
-            return Err(Error::bank(
-                &self.fin,
-                format!(
-                    "{} bytes of data, the header declares {}",
-                    self.pos.saturating_sub(self.data_start),
-                    self.total - self.data_start
-                ),
-            ));
+            return Err(Error::Internal(format!(
+                "{}: {} bytes of data, the header declares {}",
+                self.fin.display(),
+                self.pos.saturating_sub(self.data_start),
+                self.total - self.data_start
+            )));
         }
         let w = self.w.take().ok_or_else(|| {
             Error::Internal(format!("{} was already finished", self.fin.display()))
@@ -285,7 +283,9 @@ fn encode_header(metadata: &BTreeMap<String, String>, specs: &[TensorSpec]) -> V
 /// One tensor's entry in a shard header.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TensorInfo {
+    /// Element type.
     pub dtype: DType,
+    /// Shape.
     pub shape: Vec<usize>,
     /// Byte range relative to the start of the data section.
     pub data_offsets: (usize, usize),
@@ -296,7 +296,9 @@ pub struct TensorInfo {
 pub struct ShardHeader {
     /// Offset of the data section in the file (8 + header length).
     pub data_start: u64,
+    /// `__metadata__` (string values; JSON where the schema says so).
     pub metadata: BTreeMap<String, String>,
+    /// Tensors by name.
     pub tensors: BTreeMap<String, TensorInfo>,
     /// Tensor names in data order.
     pub order: Vec<String>,
@@ -305,14 +307,6 @@ pub struct ShardHeader {
 }
 
 impl ShardHeader {
-    /// A metadata value, or a bank error naming the missing key.
-    pub fn meta(&self, path: &Path, key: &str) -> Result<&str> {
-        self.metadata
-            .get(key)
-            .map(String::as_str)
-            .ok_or_else(|| Error::bank(path, format!("shard metadata lacks `{key}`")))
-    }
-
     /// The bytes of a tensor from the file's full contents.
     pub fn tensor_bytes<'a>(&self, file: &'a [u8], name: &str) -> Option<&'a [u8]> {
         let t = self.tensors.get(name)?;
@@ -333,18 +327,37 @@ pub fn read_shard_header(path: &Path) -> Result<ShardHeader> {
         .len();
     let mut len_buf = [0u8; 8];
     f.read_exact(&mut len_buf)
-        .map_err(|_| Error::bank(path, "truncated shard: no header length"))?;
+        .map_err(|_| Error::shard_file(path, "truncated shard: no header length"))?;
     let n = u64::from_le_bytes(len_buf);
-    if n > 100_000_000 || 8 + n > file_bytes {
-        return Err(Error::bank(
-            path,
-            format!("truncated or corrupt shard: header length {n} exceeds file size {file_bytes}"),
-        ));
-    }
+    check_header_length(n, file_bytes).map_err(|m| Error::shard_file(path, m))?;
     let mut header = vec![0u8; n as usize];
     f.read_exact(&mut header)
         .map_err(|e| Error::io("reading shard header", path, e))?;
-    parse_header(&header, 8 + n, file_bytes).map_err(|m| Error::bank(path, m))
+    parse_header(&header, 8 + n, file_bytes).map_err(|m| Error::shard_file(path, m))
+}
+
+/// Largest shard header this tool reads, bytes.
+pub const MAX_HEADER_BYTES: u64 = 100_000_000;
+
+fn check_header_length(n: u64, file_bytes: u64) -> std::result::Result<(), String> {
+    if n > MAX_HEADER_BYTES || 8 + n > file_bytes {
+        return Err(format!(
+            "truncated or corrupt shard: header length {n} exceeds file size {file_bytes}"
+        ));
+    }
+    Ok(())
+}
+
+/// [`read_shard_header`] from a whole file already in memory.
+pub fn parse_header_bytes(file: &[u8]) -> std::result::Result<ShardHeader, String> {
+    let file_bytes = file.len() as u64;
+    let len: [u8; 8] = file
+        .get(..8)
+        .and_then(|b| b.try_into().ok())
+        .ok_or("truncated shard: no header length")?;
+    let n = u64::from_le_bytes(len);
+    check_header_length(n, file_bytes)?;
+    parse_header(&file[8..8 + n as usize], 8 + n, file_bytes)
 }
 
 fn parse_header(
@@ -443,26 +456,4 @@ pub fn f32_bytes(values: impl IntoIterator<Item = f32>) -> Vec<u8> {
     values.into_iter().flat_map(f32::to_le_bytes).collect()
 }
 
-/// Decodes little-endian f32 values.
-pub fn read_f32s(bytes: &[u8]) -> Vec<f32> {
-    bytes
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect()
-}
-
-/// Decodes little-endian f64 values.
-pub fn read_f64s(bytes: &[u8]) -> Vec<f64> {
-    bytes
-        .chunks_exact(8)
-        .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
-        .collect()
-}
-
-/// Decodes little-endian i64 values.
-pub fn read_i64s(bytes: &[u8]) -> Vec<i64> {
-    bytes
-        .chunks_exact(8)
-        .map(|c| i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
-        .collect()
-}
+pub use super::reader::{read_f32s, read_f64s, read_i64s};

@@ -7,7 +7,7 @@ use clap::Args;
 use std::path::PathBuf;
 use viewbank::geometry::{DepthFiles, GeometrySource};
 use viewbank::perturb::PerturbationBounds;
-use viewbank::pipeline::{GenerateOptions, Partition, generate};
+use viewbank::pipeline::{self, GenerateOptions, Partition, generate};
 
 /// Build a view bank from a dataset directory.
 ///
@@ -34,31 +34,31 @@ pub struct GenerateArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Views to keep per frame.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = pipeline::DEFAULT_VIEWS)]
     pub views: u32,
     /// Minimum coverage (valid pixels / all pixels, in [0, 1]) for a view to be kept.
-    #[arg(long, default_value_t = 0.6, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = pipeline::DEFAULT_MIN_COVERAGE, allow_negative_numbers = true)]
     pub min_coverage: f64,
     /// Candidate draws per frame before it fails with reason "coverage".
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = pipeline::DEFAULT_MAX_ATTEMPTS)]
     pub max_attempts: u32,
     /// Maximum camera translation, metres (the norm of cam_k_from_cam's t).
-    #[arg(long, default_value_t = 0.15, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = pipeline::DEFAULT_MAX_TRANSLATION_M, allow_negative_numbers = true)]
     pub max_translation: f64,
     /// Minimum camera translation, metres.
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub min_translation: f64,
     /// Maximum camera rotation angle, degrees.
-    #[arg(long, default_value_t = 10.0, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = pipeline::DEFAULT_MAX_ROTATION_DEG, allow_negative_numbers = true)]
     pub max_rotation: f64,
     /// Minimum camera rotation angle, degrees.
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub min_rotation: f64,
     /// Global seed; each frame's randomness comes from (seed, frame id) only.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = pipeline::DEFAULT_SEED)]
     pub seed: u64,
     /// Frames per shard: shard s covers manifest frames [s·F, (s+1)·F).
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = pipeline::DEFAULT_FRAMES_PER_SHARD)]
     pub frames_per_shard: u32,
     /// Render views (and store the source image) at WxH pixels, e.g. 128x128; K is scaled.
     #[arg(long, value_name = "WxH", value_parser = parse_resize)]
@@ -102,8 +102,9 @@ pub fn parse_resize(s: &str) -> Result<(u32, u32), String> {
         .ok_or_else(|| format!("expected WxH (e.g. 128x96), got `{s}`"))?;
     let w: u32 = w.parse().map_err(|_| format!("bad width in `{s}`"))?;
     let h: u32 = h.parse().map_err(|_| format!("bad height in `{s}`"))?;
-    if w == 0 || h == 0 || w > 16384 || h > 16384 {
-        return Err(format!("--resize sizes must be 1..16384, got `{s}`"));
+    let max = pipeline::MAX_RESIZE_SIDE;
+    if w == 0 || h == 0 || w > max || h > max {
+        return Err(format!("--resize sizes must be 1..{max}, got `{s}`"));
     }
     Ok((w, h))
 }
@@ -113,10 +114,7 @@ impl GenerateArgs {
     pub fn run(self) -> anyhow::Result<u8> {
         let partition = match self.partition.as_deref() {
             None => Partition::ALL,
-            Some("slurm") => {
-                Partition::from_slurm(|k| std::env::var(k).ok()).map_err(viewbank::Error::Config)?
-            }
-            Some(p) => Partition::parse(p).map_err(viewbank::Error::Config)?,
+            Some(p) => p.parse().map_err(viewbank::Error::Config)?,
         };
         let opts = GenerateOptions {
             bounds: PerturbationBounds {
@@ -137,8 +135,8 @@ impl GenerateArgs {
             fail_fast: self.fail_fast,
             strict_manifest: self.strict_manifest,
             ..GenerateOptions::new(&self.dataset, &self.out)
-        };
-        opts.validate()?;
+        }
+        .checked()?;
         let kind = match (self.geometry, &self.model.model) {
             (Some(GeometryKind::Depth), Some(_)) => {
                 return Err(viewbank::Error::Config(

@@ -25,6 +25,7 @@ pub struct GeometryArgs {
     /// Run the model at WxH instead of each frame's own size; K is scaled.
     #[arg(long, value_name = "WxH", value_parser = super::generate::parse_resize)]
     pub resize: Option<(u32, u32)>,
+    /// The MoGe-2 model options (`--model` etc.; clap ignores this comment on a flattened field).
     #[command(flatten)]
     pub model: ModelArgs,
     /// Worker threads for decoding and writing (0 = all cores).

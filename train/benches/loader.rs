@@ -17,7 +17,9 @@ fn maker(dir: &std::path::Path) -> Arc<BatchMaker> {
     let opts = viewbank::pipeline::GenerateOptions {
         resize: Some((64, 48)),
         ..viewbank::pipeline::GenerateOptions::new(fixtures, dir)
-    };
+    }
+    .checked()
+    .unwrap_or_else(|e| panic!("bad options: {e}"));
     viewbank::pipeline::generate(
         &opts,
         &viewbank::geometry::DepthFiles,

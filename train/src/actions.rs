@@ -46,8 +46,11 @@ impl std::str::FromStr for ActionRepr {
 /// `p ↦ pos · p + offset`, `q ↦ quat · q` (then canonicalized), gripper unchanged.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct FrameChange {
+    /// Linear part applied to positions (R).
     pub pos: pose::Mat3,
+    /// Offset added to absolute positions, metres (t; zero for deltas).
     pub offset: [f64; 3],
+    /// 4×4 matrix applied to `xyzw` quaternions: `q(R) ⊗ q`, or `q(R) ⊗ Δq ⊗ q(R)*` for deltas.
     pub quat: [[f64; 4]; 4],
 }
 

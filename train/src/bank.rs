@@ -1,24 +1,26 @@
-//! Reading a view bank: `index.json`, then every shard memory-mapped (no full reads) and checked
-//! against the schema of `viewbank::schema` (names, dtypes, shapes via `shard_tensors`). Tensor
-//! data is decoded per frame on demand from the mapped bytes.
+//! Reading a view bank through viewbank's one bank reader (`viewbank::bank::reader`):
+//! `index.json` and the format check, every shard's header checked against the schema, then
+//! memory-mapped (no full reads); tensor data is decoded per frame on demand from the mapped
+//! bytes with the reader's little-endian views.
 
 use crate::actions::ACTION_DIM;
 use crate::error::{Result, TrainError};
 use memmap2::Mmap;
 use std::path::{Path, PathBuf};
-use viewbank::bank::{BankIndex, ShardHeader, read_shard_header};
+use viewbank::bank::reader::{self, ShardData, ShardFile, read_f32s, read_f64s};
+use viewbank::bank::{BankIndex, SchemaViolation, ShardEntry};
 use viewbank::schema::{self, ShardDims, meta, tensor};
 
 /// One memory-mapped shard.
 struct Shard {
-    header: ShardHeader,
-    map: Mmap,
-    frames: usize,
+    data: ShardData<Mmap>,
 }
 
 /// An open bank.
 pub struct Bank {
+    /// The bank directory.
     pub root: PathBuf,
+    /// Its `index.json`.
     pub index: BankIndex,
     /// Chunk length T.
     pub horizon: usize,
@@ -32,149 +34,76 @@ pub struct Bank {
     instructions: Vec<Option<String>>,
 }
 
+/// What one shard adds to the bank's per-frame lists.
+struct ShardFrames {
+    ids: Vec<String>,
+    episodes: Vec<Option<String>>,
+    instructions: Vec<Option<String>>,
+}
+
 impl Bank {
     /// Opens `root` (the directory holding `index.json`).
     pub fn open(root: &Path) -> Result<Bank> {
-        let index = read_index(root)?;
-        let (views, height, width) = (
-            index.views as usize,
-            index.height as usize,
-            index.width as usize,
-        );
-        let mut shards = Vec::new();
-        let (mut horizon, mut state_dim) = (None, None::<Option<usize>>);
-        let (mut frame_ids, mut episodes, mut instructions, mut locs) =
-            (vec![], vec![], vec![], vec![]);
-        for (s, entry) in index.shards.iter().enumerate() {
+        let index = reader::read_index(root)?;
+        let mut bank = Bank {
+            root: root.to_path_buf(),
+            index,
+            horizon: 0,
+            state_dim: None,
+            shards: Vec::new(),
+            locs: Vec::new(),
+            frame_ids: Vec::new(),
+            episodes: Vec::new(),
+            instructions: Vec::new(),
+        };
+        let mut dims_seen: Option<(usize, Option<usize>)> = None;
+        for (s, entry) in bank.index.shards.clone().iter().enumerate() {
             let path = root.join(&entry.file);
-            let actual = std::fs::metadata(&path)
-                .map_err(|e| TrainError::io("opening shard", &path, e))?
-                .len();
-            if actual < entry.bytes {
-                return Err(TrainError::Truncated {
-                    expected_bytes: entry.bytes,
-                    actual_bytes: actual,
-                    path,
-                });
-            }
-            if actual != entry.bytes {
-                return Err(TrainError::Index {
-                    msg: format!(
-                        "{} has {actual} bytes, index.json says {}",
-                        entry.file, entry.bytes
-                    ),
-                    path: root.join(schema::INDEX_FILE),
-                });
-            }
-            let header = read_shard_header(&path).map_err(TrainError::Shard)?;
-            let fmt = header
-                .metadata
-                .get(meta::FORMAT)
-                .map(String::as_str)
-                .unwrap_or("");
-            if fmt != schema::FORMAT {
-                return Err(TrainError::FormatVersion {
-                    found: fmt.to_string(),
-                    expected: schema::FORMAT.to_string(),
-                    path,
-                });
-            }
-            let actions = header
-                .tensors
-                .get(tensor::ACTIONS)
-                .ok_or_else(|| TrainError::NoActions { path: path.clone() })?;
-            let (t, d) = match actions.shape[..] {
-                [_, t, d] if t > 0 => (t, d),
-                _ => (0, 0),
-            };
-            if d != ACTION_DIM {
-                return Err(TrainError::ShapeMismatch {
-                    tensor: tensor::ACTIONS.into(),
-                    expected: vec![entry.frames, t.max(1), ACTION_DIM],
-                    actual: actions.shape.clone(),
-                    path,
-                });
-            }
-            let state = header
-                .tensors
-                .get(tensor::STATE)
-                .and_then(|st| st.shape.get(1).copied());
+            check_size(root, entry, &path)?;
+            let file = ShardFile::open_header(&path)?;
+            file.check_format()?;
             // T and S must agree across shards: take them from the first, check the rest.
-            let t = *horizon.get_or_insert(t);
-            let state = *state_dim.get_or_insert(state);
+            let (t, state) = *dims_seen.get_or_insert(action_dims(&file, entry)?);
             let dims = ShardDims {
                 frames: entry.frames,
-                views,
-                height,
-                width,
-                actions: Some((t, d)),
+                views: bank.index.views as usize,
+                height: bank.index.height as usize,
+                width: bank.index.width as usize,
+                actions: Some((t, ACTION_DIM)),
                 state,
             };
-            check_tensors(&header, &dims, &path)?;
-            let ids: Vec<String> =
-                meta_json(&header, meta::FRAME_IDS, &path)?.ok_or_else(|| {
-                    TrainError::Metadata {
-                        key: meta::FRAME_IDS.into(),
-                        msg: "missing".into(),
-                        path: path.clone(),
-                    }
-                })?;
-            if ids.len() != entry.frames {
-                return Err(TrainError::Metadata {
-                    key: meta::FRAME_IDS.into(),
-                    msg: format!("{} ids for {} frames", ids.len(), entry.frames),
-                    path,
-                });
+            // Extra tensors are left to `viewbank verify`; every tensor read here must conform.
+            if let Some(violation) = file
+                .schema_violations(&dims)
+                .into_iter()
+                .find(|v| !matches!(v, SchemaViolation::Unexpected { .. }))
+            {
+                return Err(viewbank::Error::Schema { violation, path }.into());
             }
-            let eps: Vec<Option<String>> =
-                meta_json(&header, meta::EPISODES, &path)?.unwrap_or_else(|| vec![None; ids.len()]);
-            let ins: Vec<Option<String>> = meta_json(&header, meta::INSTRUCTIONS, &path)?
-                .unwrap_or_else(|| vec![None; ids.len()]);
-            if eps.len() != ids.len() || ins.len() != ids.len() {
-                return Err(TrainError::Metadata {
-                    key: meta::EPISODES.into(),
-                    msg: "episodes / instructions lists differ in length from frame_ids".into(),
-                    path,
-                });
-            }
-            let file = std::fs::File::open(&path)
-                .map_err(|e| TrainError::io("opening shard", &path, e))?;
-            let map =
-                map_file(&file).map_err(|e| TrainError::io("memory-mapping shard", &path, e))?;
-            if map.len() as u64 != header.file_bytes {
+            let frames = shard_frames(&file, entry.frames)?;
+            let map = map_shard(&path)?;
+            let data = ShardData::from_bytes(&path, map)?;
+            if data.bytes.len() as u64 != file.header.file_bytes {
                 return Err(TrainError::Truncated {
-                    expected_bytes: header.file_bytes,
-                    actual_bytes: map.len() as u64,
+                    expected_bytes: file.header.file_bytes,
+                    actual_bytes: data.bytes.len() as u64,
                     path,
                 });
             }
-            locs.extend((0..entry.frames).map(|f| (s, f)));
-            frame_ids.extend(ids);
-            episodes.extend(eps);
-            instructions.extend(ins);
-            shards.push(Shard {
-                header,
-                map,
-                frames: entry.frames,
-            });
+            bank.locs.extend((0..entry.frames).map(|f| (s, f)));
+            bank.frame_ids.extend(frames.ids);
+            bank.episodes.extend(frames.episodes);
+            bank.instructions.extend(frames.instructions);
+            bank.shards.push(Shard { data });
         }
-        if locs.is_empty() {
+        if bank.locs.is_empty() {
             return Err(TrainError::Index {
                 msg: "the bank has no frames".into(),
                 path: root.join(schema::INDEX_FILE),
             });
         }
-        Ok(Bank {
-            root: root.to_path_buf(),
-            horizon: horizon.unwrap_or(0),
-            state_dim: state_dim.flatten(),
-            index,
-            shards,
-            locs,
-            frame_ids,
-            episodes,
-            instructions,
-        })
+        (bank.horizon, bank.state_dim) = dims_seen.unwrap_or((0, None));
+        Ok(bank)
     }
 
     /// Number of frames.
@@ -212,16 +141,13 @@ impl Bank {
     /// The bytes of tensor `name` for frame `i`: the frame's slab of the `[f, ...]` tensor.
     fn slab(&self, i: usize, name: &str) -> &[u8] {
         let (s, f) = self.locs[i];
-        let sh = &self.shards[s];
         // Present and tiled as checked in `open`.
-        let all = sh.header.tensor_bytes(&sh.map, name).unwrap_or(&[]);
-        let per = all.len() / sh.frames.max(1);
-        all.get(f * per..(f + 1) * per).unwrap_or(&[])
+        self.shards[s].data.tensor(name).map_or(&[], |t| t.frame(f))
     }
 
     /// Robot-frame absolute targets `[T]` of frame `i`.
     pub fn actions(&self, i: usize) -> Vec<[f64; ACTION_DIM]> {
-        let v = f32s(self.slab(i, tensor::ACTIONS));
+        let v = read_f32s(self.slab(i, tensor::ACTIONS));
         v.chunks_exact(ACTION_DIM)
             .map(|c| std::array::from_fn(|j| f64::from(c[j])))
             .collect()
@@ -229,7 +155,8 @@ impl Bank {
 
     /// The state of frame `i` (`S` values), when the bank has one.
     pub fn state(&self, i: usize) -> Option<Vec<f32>> {
-        self.state_dim.map(|_| f32s(self.slab(i, tensor::STATE)))
+        self.state_dim
+            .map(|_| read_f32s(self.slab(i, tensor::STATE)))
     }
 
     /// `cam_from_robot` of frame `i` (row-major 4×4).
@@ -255,6 +182,91 @@ impl Bank {
     }
 }
 
+/// The shard's size against `index.json` (a shorter file is a truncated copy).
+fn check_size(root: &Path, entry: &ShardEntry, path: &Path) -> Result<()> {
+    let actual = std::fs::metadata(path)
+        .map_err(|e| TrainError::io("opening shard", path, e))?
+        .len();
+    if actual < entry.bytes {
+        return Err(TrainError::Truncated {
+            expected_bytes: entry.bytes,
+            actual_bytes: actual,
+            path: path.to_path_buf(),
+        });
+    }
+    if actual != entry.bytes {
+        return Err(TrainError::Index {
+            msg: format!(
+                "{} has {actual} bytes, index.json says {}",
+                entry.file, entry.bytes
+            ),
+            path: root.join(schema::INDEX_FILE),
+        });
+    }
+    Ok(())
+}
+
+/// `(T, S)` of a shard: its `actions` must be `[f, T, 8]`.
+fn action_dims(file: &ShardFile, entry: &ShardEntry) -> Result<(usize, Option<usize>)> {
+    let path = &file.path;
+    let actions = file
+        .header
+        .tensors
+        .get(tensor::ACTIONS)
+        .ok_or_else(|| TrainError::NoActions { path: path.clone() })?;
+    let (t, d) = match actions.shape[..] {
+        [_, t, d] if t > 0 => (t, d),
+        _ => (0, 0),
+    };
+    if d != ACTION_DIM {
+        return Err(TrainError::ShapeMismatch {
+            tensor: tensor::ACTIONS.into(),
+            expected: vec![entry.frames, t.max(1), ACTION_DIM],
+            actual: actions.shape.clone(),
+            path: path.clone(),
+        });
+    }
+    let state = file
+        .header
+        .tensors
+        .get(tensor::STATE)
+        .and_then(|st| st.shape.get(1).copied());
+    Ok((t, state))
+}
+
+/// Frame ids, episodes and instructions of a shard of `frames` frames.
+fn shard_frames(file: &ShardFile, frames: usize) -> Result<ShardFrames> {
+    let ids = file.frame_ids()?;
+    if ids.len() != frames {
+        return Err(TrainError::Metadata {
+            key: meta::FRAME_IDS.into(),
+            msg: format!("{} ids for {frames} frames", ids.len()),
+            path: file.path.clone(),
+        });
+    }
+    let episodes = file.episodes()?.unwrap_or_else(|| vec![None; ids.len()]);
+    let instructions = file
+        .instructions()?
+        .unwrap_or_else(|| vec![None; ids.len()]);
+    if episodes.len() != ids.len() || instructions.len() != ids.len() {
+        return Err(TrainError::Metadata {
+            key: meta::EPISODES.into(),
+            msg: "episodes / instructions lists differ in length from frame_ids".into(),
+            path: file.path.clone(),
+        });
+    }
+    Ok(ShardFrames {
+        ids,
+        episodes,
+        instructions,
+    })
+}
+
+fn map_shard(path: &Path) -> Result<Mmap> {
+    let file = std::fs::File::open(path).map_err(|e| TrainError::io("opening shard", path, e))?;
+    map_file(&file).map_err(|e| TrainError::io("memory-mapping shard", path, e))
+}
+
 #[allow(unsafe_code)]
 fn map_file(file: &std::fs::File) -> std::io::Result<Mmap> {
     // SAFETY: the map is read-only and private to this process. A bank must not be rewritten
@@ -264,87 +276,9 @@ fn map_file(file: &std::fs::File) -> std::io::Result<Mmap> {
     unsafe { Mmap::map(file) }
 }
 
-fn read_index(root: &Path) -> Result<BankIndex> {
-    let path = root.join(schema::INDEX_FILE);
-    let text = std::fs::read_to_string(&path)
-        .map_err(|e| TrainError::io("reading bank index", &path, e))?;
-    let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| TrainError::Index {
-        msg: format!("not JSON ({e})"),
-        path: path.clone(),
-    })?;
-    let found = value.get("format").and_then(|f| f.as_str()).unwrap_or("");
-    if found != schema::FORMAT {
-        return Err(TrainError::FormatVersion {
-            found: found.into(),
-            expected: schema::FORMAT.into(),
-            path,
-        });
-    }
-    serde_json::from_value(value).map_err(|e| TrainError::Index {
-        msg: format!("{e}"),
-        path,
-    })
-}
-
-/// Checks every tensor the schema implies: present, with its dtype and shape.
-fn check_tensors(header: &ShardHeader, dims: &ShardDims, path: &Path) -> Result<()> {
-    for spec in schema::shard_tensors(dims) {
-        let Some(info) = header.tensors.get(spec.name) else {
-            return Err(TrainError::MissingTensor {
-                tensor: spec.name.into(),
-                path: path.into(),
-            });
-        };
-        if info.dtype != spec.dtype {
-            return Err(TrainError::DTypeMismatch {
-                tensor: spec.name.into(),
-                expected: spec.dtype.name().into(),
-                actual: info.dtype.name().into(),
-                path: path.into(),
-            });
-        }
-        if info.shape != spec.shape {
-            return Err(TrainError::ShapeMismatch {
-                tensor: spec.name.into(),
-                expected: spec.shape,
-                actual: info.shape.clone(),
-                path: path.into(),
-            });
-        }
-    }
-    Ok(())
-}
-
-fn meta_json<T: serde::de::DeserializeOwned>(
-    header: &ShardHeader,
-    key: &str,
-    path: &Path,
-) -> Result<Option<T>> {
-    header
-        .metadata
-        .get(key)
-        .map(|s| serde_json::from_str(s))
-        .transpose()
-        .map_err(|e| TrainError::Metadata {
-            key: key.into(),
-            msg: format!("bad JSON ({e})"),
-            path: path.into(),
-        })
-}
-
-fn f32s(b: &[u8]) -> Vec<f32> {
-    b.chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect()
-}
-
 fn mat(b: &[u8], k: usize) -> [f64; 16] {
-    let b = b.get(k * 128..(k + 1) * 128).unwrap_or(&[]);
-    let mut m = [0.0; 16];
-    for (j, c) in b.chunks_exact(8).enumerate() {
-        m[j] = f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]);
-    }
-    m
+    let v = read_f64s(b.get(k * 128..(k + 1) * 128).unwrap_or(&[]));
+    std::array::from_fn(|j| v.get(j).copied().unwrap_or(0.0))
 }
 
 #[cfg(test)]

@@ -19,19 +19,26 @@ use viewbank::config::BankConfig;
 
 /// Format tag of `checkpoint.json`.
 pub const FORMAT: &str = "viewbank-train/1";
+/// File of the model weights in a checkpoint directory.
 pub const MODEL_FILE: &str = "model.safetensors";
+/// File of the AdamW moments in a checkpoint directory.
 pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+/// File of the [`CheckpointMeta`] in a checkpoint directory.
 pub const META_FILE: &str = "checkpoint.json";
+/// File in the run directory naming the newest checkpoint directory.
 pub const LATEST_FILE: &str = "latest";
 
 /// Which bank a run trained on.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BankInfo {
+    /// The bank's config.
     pub config: BankConfig,
+    /// Frames in the bank.
     pub frames: usize,
 }
 
 impl BankInfo {
+    /// The identity of `bank`.
     pub fn of(bank: &Bank) -> BankInfo {
         BankInfo {
             config: bank.index.config.clone(),
@@ -43,13 +50,19 @@ impl BankInfo {
 /// `checkpoint.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CheckpointMeta {
+    /// The format tag, [`FORMAT`].
     pub format: String,
     /// Optimizer steps done.
     pub step: u64,
+    /// The run's training settings.
     pub train: TrainConfig,
+    /// The policy's shapes.
     pub policy: PolicyConfig,
+    /// Normalization statistics fit on the training frames.
     pub normalizer: Normalizer,
+    /// Which frames trained and which are held out.
     pub split: Split,
+    /// The bank the run trained on.
     pub bank: BankInfo,
 }
 

@@ -31,6 +31,7 @@ pub enum Variant {
 }
 
 impl Variant {
+    /// The variants' names, as `--variant` takes them.
     pub const ALL: [&'static str; 5] = [
         "robot-frame",
         "oc-vla",
@@ -91,12 +92,15 @@ impl std::str::FromStr for Generator {
 /// run must have the same).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
+    /// The method variant (targets' frame and which losses).
     pub variant: Variant,
+    /// DDPM or flow matching.
     pub generator: Generator,
     /// DDPM ᾱ schedule (ignored by flow matching).
     pub beta_schedule: BetaSchedule,
     /// DDPM training timesteps.
     pub ddpm_steps: usize,
+    /// Absolute or delta action targets.
     pub actions: ActionRepr,
     /// Optimizer steps in total.
     pub steps: u64,
@@ -104,12 +108,17 @@ pub struct TrainConfig {
     pub batch: usize,
     /// Peak learning rate.
     pub lr: f64,
+    /// Seed of every random draw (weights, sampler, views, noise).
     pub seed: u64,
     /// Fraction of episodes held out for eval.
     pub holdout: f64,
+    /// Weight λ_syn of the synthesized view's generative loss.
     pub lambda_syn: f64,
+    /// Weight λ_eq of the equivariance loss.
     pub lambda_eq: f64,
+    /// Weights, widths and caps inside the equivariance loss.
     pub equivariance: EquivarianceConfig,
+    /// AdamW settings.
     pub adamw: AdamWConfig,
     /// The frame of the state's end-effector pose (position + quaternion; the gripper is
     /// unchanged): the observing camera's (`cam_from_robot` for the original view,

@@ -24,7 +24,9 @@ pub const IDENTITY: [f64; 16] = [
 /// How targets are made from a bank frame.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct TargetSpec {
+    /// The frame targets are expressed in (robot or observing camera).
     pub frame: TargetFrame,
+    /// Absolute or delta actions.
     pub repr: ActionRepr,
     /// The frame the end-effector part of the state (position + quaternion) is given in; the
     /// gripper value is unchanged.
@@ -120,9 +122,13 @@ pub const STD_FLOOR: f64 = 1e-3;
 /// it is given in the camera frame). Saved with checkpoints.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Normalizer {
+    /// Mean of each of the 8 target dimensions (metres for position).
     pub action_mean: [f64; ACTION_DIM],
+    /// Standard deviation of each target dimension, at least [`STD_FLOOR`].
     pub action_std: [f64; ACTION_DIM],
+    /// Mean of each state dimension (empty when the bank has no state).
     pub state_mean: Vec<f64>,
+    /// Standard deviation of each state dimension, at least [`STD_FLOOR`].
     pub state_std: Vec<f64>,
 }
 
@@ -223,7 +229,9 @@ impl Moments {
 /// Which frames train and which are held out for `eval`.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Split {
+    /// Bank indices of the training frames.
     pub train: Vec<usize>,
+    /// Bank indices of the held-out frames.
     pub heldout: Vec<usize>,
     /// The held-out episodes (frames without an episode count as their own, named by frame id).
     pub heldout_groups: Vec<String>,

@@ -97,3 +97,63 @@ impl TrainError {
         matches!(self, TrainError::Config(_))
     }
 }
+
+impl From<viewbank::Error> for TrainError {
+    /// The bank reader's typed errors, as the training crate reports them.
+    fn from(e: viewbank::Error) -> Self {
+        use viewbank::bank::SchemaViolation;
+        match e {
+            viewbank::Error::Io { op, path, source } => TrainError::Io { op, path, source },
+            viewbank::Error::FormatVersion {
+                found,
+                expected,
+                path,
+            } => TrainError::FormatVersion {
+                found,
+                expected: expected.to_string(),
+                path,
+            },
+            viewbank::Error::BankIndex { msg, path } => TrainError::Index { msg, path },
+            viewbank::Error::ShardMetadata { key, msg, path } => TrainError::Metadata {
+                key: key.to_string(),
+                msg,
+                path,
+            },
+            viewbank::Error::Schema { violation, path } => match violation {
+                SchemaViolation::Missing { tensor } => TrainError::MissingTensor {
+                    tensor: tensor.into(),
+                    path,
+                },
+                SchemaViolation::Mismatch {
+                    tensor,
+                    expected_dtype,
+                    actual_dtype,
+                    ..
+                } if expected_dtype != actual_dtype => TrainError::DTypeMismatch {
+                    tensor: tensor.into(),
+                    expected: expected_dtype.name().into(),
+                    actual: actual_dtype.name().into(),
+                    path,
+                },
+                SchemaViolation::Mismatch {
+                    tensor,
+                    expected_shape,
+                    actual_shape,
+                    ..
+                } => TrainError::ShapeMismatch {
+                    tensor: tensor.into(),
+                    expected: expected_shape,
+                    actual: actual_shape,
+                    path,
+                },
+                SchemaViolation::Unexpected { tensor } => {
+                    TrainError::Shard(viewbank::Error::Schema {
+                        violation: SchemaViolation::Unexpected { tensor },
+                        path,
+                    })
+                }
+            },
+            other => TrainError::Shard(other),
+        }
+    }
+}

@@ -11,9 +11,9 @@
 
 use crate::actions::{ACTION_DIM, ActionRepr, delta_to_absolute};
 use crate::bank::Bank;
-use crate::checkpoint::{self, BankInfo};
+use crate::checkpoint::{self, BankInfo, CheckpointMeta};
 use crate::config::Generator;
-use crate::data::{pose_state, valid_mask};
+use crate::data::{TargetSpec, pose_state, valid_mask};
 use crate::error::{Result, TrainError};
 use crate::loader::push_chw;
 use crate::model::{Params, PolicyConfig, forward};
@@ -143,28 +143,72 @@ pub fn evaluate(
     }
     let dir = checkpoint::resolve(ckpt)?;
     let (meta, params) = checkpoint::load_policy(&dir, device)?;
+    check_fits(bank, &meta.policy, &dir)?;
+    let frames = eval_frames(bank, &meta, split)?;
+    let spec = meta.train.target_spec();
+    spec.check_state(bank.state_dim)?;
+    let ddpm = Ddpm::new(meta.train.beta_schedule, meta.train.ddpm_steps);
+    let sampler = ChunkSampler {
+        params: &params,
+        policy: &meta.policy,
+        generator: meta.train.generator,
+        ddpm: &ddpm,
+        device,
+    };
+    let (mut orig, mut synth) = (Acc::default(), Acc::default());
+    for &i in &frames {
+        let ctx = FrameEval {
+            bank,
+            meta: &meta,
+            spec: &spec,
+            sampler: &sampler,
+            device,
+            success_radius_cm,
+        };
+        ctx.score(i, seed, &mut orig, &mut synth)?;
+    }
+    Ok(EvalReport {
+        checkpoint: dir.display().to_string(),
+        step: meta.step,
+        variant: meta.train.variant,
+        generator: meta.train.generator,
+        split,
+        frames: frames.len(),
+        success_radius_cm,
+        original: orig.finish(),
+        synthesized: synth.finish(),
+    })
+}
+
+/// Checks that the checkpoint's policy takes this bank's images, state and horizon.
+fn check_fits(bank: &Bank, policy: &PolicyConfig, dir: &Path) -> Result<()> {
     let (h, w) = bank.image_size();
     let want = PolicyConfig {
         height: h,
         width: w,
         state_dim: bank.state_dim.unwrap_or(0),
         horizon: bank.horizon,
-        ..meta.policy.clone()
+        ..policy.clone()
     };
-    if want != meta.policy {
+    if want != *policy {
         return Err(TrainError::Checkpoint {
             msg: format!(
                 "the model takes {}x{} images, state {}, T {}; the bank has {w}x{h}, state {}, T {}",
-                meta.policy.width,
-                meta.policy.height,
-                meta.policy.state_dim,
-                meta.policy.horizon,
+                policy.width,
+                policy.height,
+                policy.state_dim,
+                policy.horizon,
                 want.state_dim,
                 want.horizon
             ),
-            path: dir,
+            path: dir.to_path_buf(),
         });
     }
+    Ok(())
+}
+
+/// The bank frames of `split` (the checkpoint's split applies only to its own bank).
+fn eval_frames(bank: &Bank, meta: &CheckpointMeta, split: EvalSplit) -> Result<Vec<usize>> {
     let same_bank = meta.bank == BankInfo::of(bank);
     let frames: Vec<usize> = match split {
         EvalSplit::All => (0..bank.len()).collect(),
@@ -182,18 +226,32 @@ pub fn evaluate(
             "no frames to evaluate (trained with --holdout 0?); pass --split all or train".into(),
         ));
     }
-    let spec = meta.train.target_spec();
-    spec.check_state(bank.state_dim)?;
-    let ddpm = Ddpm::new(meta.train.beta_schedule, meta.train.ddpm_steps);
-    let sampler = ChunkSampler {
-        params: &params,
-        policy: &meta.policy,
-        generator: meta.train.generator,
-        ddpm: &ddpm,
-        device,
-    };
-    let (mut orig, mut synth) = (Acc::default(), Acc::default());
-    for &i in &frames {
+    Ok(frames)
+}
+
+/// What scoring one frame needs.
+struct FrameEval<'a> {
+    bank: &'a Bank,
+    meta: &'a CheckpointMeta,
+    spec: &'a TargetSpec,
+    sampler: &'a ChunkSampler<'a>,
+    device: &'a Device,
+    success_radius_cm: f64,
+}
+
+impl FrameEval<'_> {
+    /// Samples one chunk per view of frame `i` (original first) and adds their robot-frame
+    /// errors to `orig` and `synth`.
+    fn score(&self, i: usize, seed: u64, orig: &mut Acc, synth: &mut Acc) -> Result<()> {
+        let FrameEval {
+            bank,
+            meta,
+            spec,
+            sampler,
+            device,
+            success_radius_cm,
+        } = *self;
+        let (h, w) = bank.image_size();
         let mut mats = vec![bank.cam_from_robot(i)];
         mats.extend((0..bank.views()).map(|k| bank.cam_k_from_robot(i, k)));
         let n = mats.len();
@@ -231,7 +289,7 @@ pub fn evaluate(
             if spec.repr == ActionRepr::Delta {
                 pred = delta_to_absolute(&pred, &pose_state(bank, i)?);
             }
-            let acc = if v == 0 { &mut orig } else { &mut synth };
+            let acc = if v == 0 { &mut *orig } else { &mut *synth };
             for ((p, t), ok) in pred.iter().zip(&truth).zip(&valid) {
                 if *ok > 0.0 {
                     acc.add(p, t);
@@ -241,18 +299,8 @@ pub fn evaluate(
                 acc.add_final(&pred[last], &truth[last], success_radius_cm);
             }
         }
+        Ok(())
     }
-    Ok(EvalReport {
-        checkpoint: dir.display().to_string(),
-        step: meta.step,
-        variant: meta.train.variant,
-        generator: meta.train.generator,
-        split,
-        frames: frames.len(),
-        success_radius_cm,
-        original: orig.finish(),
-        synthesized: synth.finish(),
-    })
 }
 
 /// Draws normalized chunks from the policy.

@@ -16,9 +16,13 @@ use std::thread::JoinHandle;
 /// One decoded batch, host-side, row-major.
 #[derive(Clone, Debug, PartialEq)]
 pub struct HostBatch {
+    /// The batch's items, in order (B of them).
     pub items: Vec<Item>,
+    /// Image height H, pixels.
     pub height: usize,
+    /// Image width W, pixels.
     pub width: usize,
+    /// Chunk length T.
     pub horizon: usize,
     /// Original views c: `[B, 3, H, W]` RGB in [0, 1].
     pub image_c: Vec<f32>,
@@ -31,10 +35,12 @@ pub struct HostBatch {
     pub state_s: Vec<f32>,
     /// Normalized targets `[B, T, 8]` of each view.
     pub target_c: Vec<f32>,
+    /// Normalized targets `[B, T, 8]` of the synthesized views.
     pub target_s: Vec<f32>,
     /// The view matrices Ψ maps back with, `[B, 16]` row-major (`cam_from_robot` /
     /// `cam_k_from_robot` for camera-frame targets, the identity for robot-frame ones).
     pub psi_c: Vec<f64>,
+    /// View matrices `[B, 16]` of the synthesized views.
     pub psi_s: Vec<f64>,
     /// `[B, T]` of 0/1.
     pub valid: Vec<f32>,
@@ -42,9 +48,13 @@ pub struct HostBatch {
 
 /// Makes batches from a bank, a sampler, the target spec and the normalizer.
 pub struct BatchMaker {
+    /// The bank the batches come from.
     pub bank: Arc<Bank>,
+    /// Which (frame, view) items make up each batch.
     pub sampler: Sampler,
+    /// Target frame and action representation.
     pub spec: TargetSpec,
+    /// Normalization statistics of targets and state.
     pub norm: Normalizer,
 }
 
@@ -133,6 +143,7 @@ pub struct Loader {
 }
 
 impl Loader {
+    /// Starts `workers` threads making batches from `start` on, each at most `prefetch` ahead.
     pub fn new(maker: Arc<BatchMaker>, start: u64, workers: usize, prefetch: usize) -> Loader {
         let stop = Arc::new(AtomicBool::new(false));
         let nw = workers as u64;

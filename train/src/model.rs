@@ -21,6 +21,7 @@ use std::path::Path;
 pub struct PolicyConfig {
     /// Input image size (the bank's).
     pub height: usize,
+    /// Input image width, pixels (the bank's).
     pub width: usize,
     /// State size (0 when the bank has none).
     pub state_dim: usize,
@@ -110,6 +111,7 @@ impl PolicyConfig {
 
 /// The trainable parameters, by name.
 pub struct Params {
+    /// Each parameter's variable, keyed by its PyTorch-style name.
     pub vars: BTreeMap<String, Var>,
 }
 

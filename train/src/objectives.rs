@@ -15,13 +15,21 @@ pub const DOT_CLIP_EPS: f64 = 1e-7;
 /// the paper's: λ_p 1.0, λ_R 0.2, λ_g 0.1, β_p 0.01 m, β_R 0.05 rad, β_g 1.0, κ_p 0.5, κ_R 0.5.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EquivarianceConfig {
+    /// Weight λ_p of the translation term.
     pub lambda_p: f64,
+    /// Weight λ_R of the rotation term.
     pub lambda_r: f64,
+    /// Weight λ_g of the gripper term.
     pub lambda_g: f64,
+    /// Smooth-L1 width β_p of the translation term, metres.
     pub beta_p: f64,
+    /// Smooth-L1 width β_R of the rotation term, radians.
     pub beta_r: f64,
+    /// Smooth-L1 width β_g of the gripper term (gripper units).
     pub beta_g: f64,
+    /// Cap κ_p on the per-position translation term d_p.
     pub kappa_p: f64,
+    /// Cap κ_R on the per-position rotation term d_R.
     pub kappa_r: f64,
 }
 
@@ -44,9 +52,13 @@ impl Default for EquivarianceConfig {
 /// their sum, all scalars: `total = p + r + g`.
 #[derive(Clone, Debug)]
 pub struct EquivarianceTerms {
+    /// `p + r + g`.
     pub total: Tensor,
+    /// Translation term, λ_p-weighted.
     pub p: Tensor,
+    /// Rotation term, λ_R-weighted.
     pub r: Tensor,
+    /// Gripper term, λ_g-weighted.
     pub g: Tensor,
 }
 

@@ -13,9 +13,13 @@ use std::path::Path;
 /// AdamW settings; defaults are the paper's β₁ 0.9, β₂ 0.95, weight decay 0.05 (ε 1e-8).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct AdamWConfig {
+    /// Decay rate β₁ of the first-moment estimate (default 0.9).
     pub beta1: f64,
+    /// Decay rate β₂ of the second-moment estimate (default 0.95).
     pub beta2: f64,
+    /// ε added to the denominator √v̂ (default 1e-8).
     pub eps: f64,
+    /// Decoupled weight decay per unit learning rate (default 0.05).
     pub weight_decay: f64,
 }
 
@@ -34,6 +38,7 @@ impl Default for AdamWConfig {
 /// moments): `p ← p(1 − lr·wd)`, `m ← β₁m + (1−β₁)g`, `v ← β₂v + (1−β₂)g²`,
 /// `p ← p − lr · (m/(1−β₁ᵗ)) / (√(v/(1−β₂ᵗ)) + ε)`.
 pub struct AdamW {
+    /// The optimizer's settings.
     pub cfg: AdamWConfig,
     /// Updates taken so far (t of the bias correction).
     pub t: u64,

@@ -132,7 +132,9 @@ fn columns(f: impl Fn(&Quat) -> Quat) -> [[f64; 4]; 4] {
 /// A rigid transform `[R | t]` split out of a row-major 4×4 matrix.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Rigid {
+    /// Rotation R, row-major.
     pub r: Mat3,
+    /// Translation t (metres for poses).
     pub t: [f64; 3],
 }
 

@@ -7,9 +7,13 @@ use rand_chacha::ChaCha8Rng;
 
 /// Stream tags.
 pub const PERMUTATION: u64 = 1;
+/// Stream tag: the synthesized view of sampler item n (index n).
 pub const VIEW: u64 = 2;
+/// Stream tag: generative time and noise of a training step (index = step).
 pub const NOISE: u64 = 3;
+/// Stream tag: initial weights (index = the parameter's position in `PolicyConfig::param_shapes`).
 pub const INIT: u64 = 4;
+/// Stream tag: eval's sampling noise (index = bank frame index).
 pub const EVAL: u64 = 5;
 
 fn splitmix64(mut z: u64) -> u64 {

@@ -32,8 +32,11 @@ pub struct RunOptions {
 pub struct RunSummary {
     /// The step the run started from (0 unless resumed).
     pub started_at: u64,
+    /// Steps done at the end (the run's total, counting resumed ones).
     pub steps: u64,
+    /// Directory of the newest checkpoint.
     pub checkpoint: PathBuf,
+    /// The log of the last step this run took (`None` if it took none).
     pub last: Option<StepLog>,
 }
 

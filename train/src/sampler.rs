@@ -13,7 +13,9 @@ use rand::Rng;
 /// One training example: a frame and the synthesized view paired with its original view.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Item {
+    /// Bank frame index.
     pub frame: usize,
+    /// Index of the synthesized view c′ among the frame's K views.
     pub view: usize,
 }
 

@@ -30,6 +30,7 @@ impl std::str::FromStr for BetaSchedule {
 /// `σ_t = √(1 − ᾱ_t)`, `ᾱ_t = Π_{i≤t} (1 − β_i)`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Ddpm {
+    /// ᾱ_t for t = 0..T−1.
     pub alphas_cumprod: Vec<f64>,
 }
 
@@ -106,6 +107,7 @@ impl Ddpm {
 pub mod flow {
     /// Shape parameters of the τ distribution, Beta(1.5, 1.0).
     pub const BETA_A: f64 = 1.5;
+    /// Second shape parameter b of Beta(a, b); sampling by inversion assumes 1.
     pub const BETA_B: f64 = 1.0;
 
     /// τ ~ Beta(a, 1) by inversion from u ~ U[0, 1): the CDF is τ^a, so τ = u^(1/a).

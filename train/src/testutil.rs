@@ -13,7 +13,9 @@ pub fn make_bank(out: &Path) {
         resize: Some((64, 48)),
         threads: 1,
         ..viewbank::pipeline::GenerateOptions::new(fixtures(), out)
-    };
+    }
+    .checked()
+    .unwrap_or_else(|e| panic!("bad options: {e}"));
     viewbank::pipeline::generate(
         &opts,
         &viewbank::geometry::DepthFiles,

@@ -27,13 +27,21 @@ use std::sync::Arc;
 pub struct StepLog {
     /// 1-based step number.
     pub step: u64,
+    /// Learning rate the step used.
     pub lr: f64,
+    /// Total loss `gen_c + λ_syn·gen_s + λ_eq·eq`.
     pub loss: f64,
+    /// Generative loss of the original view.
     pub gen_c: f64,
+    /// Generative loss of the synthesized view (before λ_syn).
     pub gen_s: Option<f64>,
+    /// Equivariance loss (before λ_eq): `eq_p + eq_r + eq_g`.
     pub eq: Option<f64>,
+    /// Translation term of the equivariance loss, λ_p-weighted.
     pub eq_p: Option<f64>,
+    /// Rotation term of the equivariance loss, λ_R-weighted.
     pub eq_r: Option<f64>,
+    /// Gripper term of the equivariance loss, λ_g-weighted.
     pub eq_g: Option<f64>,
     /// Wall time of the step (loader wait excluded), milliseconds.
     pub step_ms: f64,
@@ -41,14 +49,23 @@ pub struct StepLog {
 
 /// Model, optimizer, data pipeline and step counter of a run.
 pub struct Trainer {
+    /// The run's training settings.
     pub cfg: TrainConfig,
+    /// The policy's shapes.
     pub policy: PolicyConfig,
+    /// The trainable parameters.
     pub params: Params,
+    /// The optimizer and its moments.
     pub opt: AdamW,
+    /// Normalization statistics fit on the training frames.
     pub norm: Normalizer,
+    /// Training and held-out frames.
     pub split: Split,
+    /// The DDPM schedule (unused by flow matching).
     pub ddpm: Ddpm,
+    /// Batch maker shared with the loader's workers.
     pub maker: Arc<BatchMaker>,
+    /// Device of the parameters and batches.
     pub device: Device,
     /// Steps done.
     pub step: u64,

@@ -60,7 +60,9 @@ fn bank(data: &Path, out: &Path, views: u32, min_coverage: f64) {
         min_coverage,
         threads: 1,
         ..viewbank::pipeline::GenerateOptions::new(data, out)
-    };
+    }
+    .checked()
+    .unwrap_or_else(|e| panic!("bad options: {e}"));
     viewbank::pipeline::generate(
         &opts,
         &viewbank::geometry::DepthFiles,

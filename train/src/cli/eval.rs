@@ -43,6 +43,7 @@ pub struct EvalArgs {
 }
 
 impl EvalArgs {
+    /// Evaluates the checkpoint on the bank and prints the report.
     pub fn run(self) -> anyhow::Result<()> {
         let device = super::device(&self.device)?;
         let bank = Bank::open(&self.bank)

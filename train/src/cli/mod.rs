@@ -20,6 +20,7 @@ enum Command {
 }
 
 impl Cli {
+    /// Runs the chosen subcommand.
     pub fn run(self) -> anyhow::Result<()> {
         match self.command {
             Command::Train(a) => a.run(),

@@ -160,6 +160,7 @@ impl TrainArgs {
         c
     }
 
+    /// Trains as the arguments say.
     pub fn run(self) -> anyhow::Result<()> {
         let cfg = self.config();
         cfg.validate()?;

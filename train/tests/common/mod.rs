@@ -15,7 +15,9 @@ pub fn bank() -> tempfile::TempDir {
         resize: Some((64, 48)),
         threads: 1,
         ..viewbank::pipeline::GenerateOptions::new(fixtures(), d.path())
-    };
+    }
+    .checked()
+    .unwrap_or_else(|e| panic!("bad options: {e}"));
     viewbank::pipeline::generate(
         &opts,
         &viewbank::geometry::DepthFiles,

@@ -1,0 +1,95 @@
+//! `generate`: the pipeline from a dataset to a bank, as named stages.
+//!
+//! ```text
+//! GenerateOptions ──checked()──▶ CheckedOptions ──Plan::new──▶ Plan (dataset, config,
+//!   ShardLayout, Budget, buffer pools)
+//!     └─▶ resume: out dir, config check, kept vs to-do shards      (resume.rs)
+//!     └─▶ check inputs of the to-do frames, before any work
+//!     └─▶ stages: geometry → render (OrderedWindow) → writer → syncer (stages.rs,
+//!           per-frame work in render.rs, shard files in writer.rs)
+//!     └─▶ index.json when the bank is complete; GenerateSummary    (summary.rs)
+//! ```
+//!
+//! Memory is bounded by the [`plan::Budget`], not by the dataset (docs/SCALING.md).
+//!
+//! **Determinism.** Output bytes depend only on the input and the [`BankConfig`], never on
+//! thread count, partitioning or scheduling: a frame's randomness is
+//! [`crate::perturb::frame_rng`]`(seed, frame id)`, view selection takes, in draw order, the
+//! first `views` candidates whose coverage reaches the minimum, and frames reach the writer in
+//! manifest order. docs/ARCHITECTURE.md describes the stages and who owns what.
+//!
+//! [`BankConfig`]: crate::config::BankConfig
+
+mod options;
+mod partition;
+/// The checked plan: shard layout and budget.
+pub mod plan;
+mod pool;
+mod render;
+mod resume;
+mod stages;
+mod summary;
+mod writer;
+
+pub use options::{
+    CheckedOptions, DEFAULT_FRAMES_PER_SHARD, DEFAULT_MAX_ATTEMPTS, DEFAULT_MAX_ROTATION_DEG,
+    DEFAULT_MAX_TRANSLATION_M, DEFAULT_MIN_COVERAGE, DEFAULT_SEED, DEFAULT_VIEWS, GenerateOptions,
+    MAX_RESIZE_SIDE,
+};
+pub use partition::Partition;
+pub use plan::{Budget, ShardLayout, available_cores, worker_threads};
+pub use render::{FailReason, REASON_COVERAGE, REASON_NO_GEOMETRY};
+pub use summary::GenerateSummary;
+
+use crate::error::{Error, Result};
+use crate::geometry::GeometrySource;
+use crate::progress::Progress;
+use crate::schema;
+use plan::Plan;
+use std::time::Instant;
+
+/// Runs `generate`. Frames that fail (coverage, no geometry) are recorded and skipped; bad
+/// input is an error that leaves no shard of the affected range under its final name.
+pub fn generate(
+    opts: &CheckedOptions,
+    geometry: &dyn GeometrySource,
+    progress: &dyn Progress,
+) -> Result<GenerateSummary> {
+    let started = Instant::now();
+    let plan = Plan::new(opts, geometry)?;
+    let resume = resume::resume(&plan)?;
+    check_inputs(&plan, &resume.todo, geometry)?;
+    for &s in &resume.kept {
+        progress.shard_done(&schema::shard_file_name(s), 0, true);
+    }
+    progress.start(resume.frames_to_do(&plan) as u64);
+    let stages = stages::run_stages(&plan, &resume.todo, geometry, progress)?;
+    progress.finish();
+    let index_written = summary::write_index_if_complete(&plan, &stages)?;
+    let elapsed_s = started.elapsed().as_secs_f64();
+    Ok(summary::summarize(
+        &plan,
+        resume,
+        &stages,
+        index_written,
+        elapsed_s,
+    ))
+}
+
+/// Checks, before any work, that every frame of the shards to do can get geometry and that
+/// its files exist.
+fn check_inputs(plan: &Plan<'_>, todo: &[usize], geometry: &dyn GeometrySource) -> Result<()> {
+    for frame in todo.iter().flat_map(|&s| plan.shard_frames(s)) {
+        geometry.check_frame(frame)?;
+        for p in std::iter::once(&frame.image).chain(frame.depth.as_ref()) {
+            if !p.is_file() {
+                return Err(Error::Frame {
+                    frame_id: frame.id.clone(),
+                    msg: format!("manifest line {}: file not found", frame.line),
+                    path: p.clone(),
+                });
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,158 @@
+//! The settings of a `generate` run, their defaults (one place: clap's `default_value_t` uses
+//! these constants too), and their one validation into [`CheckedOptions`].
+
+use super::partition::Partition;
+use crate::error::{Error, Result};
+use crate::perturb::PerturbationBounds;
+use std::path::PathBuf;
+
+/// Default views kept per frame (the paper's K = 10).
+pub const DEFAULT_VIEWS: u32 = 10;
+/// Default minimum coverage of a kept view (valid pixels / all pixels).
+pub const DEFAULT_MIN_COVERAGE: f64 = 0.6;
+/// Default candidate draws per frame before it fails with reason `coverage`.
+pub const DEFAULT_MAX_ATTEMPTS: u32 = 100;
+/// Default global seed.
+pub const DEFAULT_SEED: u64 = 0;
+/// Default frames per shard.
+pub const DEFAULT_FRAMES_PER_SHARD: u32 = 16;
+pub use crate::perturb::{DEFAULT_MAX_ROTATION_DEG, DEFAULT_MAX_TRANSLATION_M};
+/// Largest `--resize` side, pixels.
+pub const MAX_RESIZE_SIDE: u32 = 16384;
+
+/// Settings of a `generate` run, as given. [`GenerateOptions::checked`] validates them once.
+#[derive(Clone, Debug)]
+pub struct GenerateOptions {
+    /// Dataset directory (holding `cameras.json` and `frames.jsonl`).
+    pub dataset: PathBuf,
+    /// Bank directory to write (created if needed).
+    pub out: PathBuf,
+    /// Bounds of the sampled perturbations `cam_k_from_cam` (metres, degrees).
+    pub bounds: PerturbationBounds,
+    /// Views kept per frame (K).
+    pub views: u32,
+    /// Minimum coverage (fraction of pixels in [0, 1]) of a kept view.
+    pub min_coverage: f64,
+    /// Candidate draws per frame before the frame fails with reason `coverage`.
+    pub max_attempts: u32,
+    /// Global seed; a frame's randomness is seeded from (seed, frame id) only.
+    pub seed: u64,
+    /// Frames per shard F: shard s covers manifest frames `[s·F, (s+1)·F)`.
+    pub frames_per_shard: u32,
+    /// `(W, H)` in pixels to render at (K is scaled); `None` = the frames' own size.
+    pub resize: Option<(u32, u32)>,
+    /// Which shards this process makes.
+    pub partition: Partition,
+    /// Worker threads for rendering; 0 = chosen from the cores (see
+    /// [`super::plan::worker_threads`]).
+    pub threads: usize,
+    /// Replace a bank of another config in `out` instead of refusing it.
+    pub overwrite: bool,
+    /// Abort on the first failed frame instead of recording it.
+    pub fail_fast: bool,
+    /// Unknown keys in `cameras.json` / `frames.jsonl` are errors.
+    pub strict_manifest: bool,
+}
+
+impl GenerateOptions {
+    /// The defaults (the CLI's) for a dataset and output directory.
+    pub fn new(dataset: impl Into<PathBuf>, out: impl Into<PathBuf>) -> Self {
+        GenerateOptions {
+            dataset: dataset.into(),
+            out: out.into(),
+            bounds: PerturbationBounds::default(),
+            views: DEFAULT_VIEWS,
+            min_coverage: DEFAULT_MIN_COVERAGE,
+            max_attempts: DEFAULT_MAX_ATTEMPTS,
+            seed: DEFAULT_SEED,
+            frames_per_shard: DEFAULT_FRAMES_PER_SHARD,
+            resize: None,
+            partition: Partition::ALL,
+            threads: 0,
+            overwrite: false,
+            fail_fast: false,
+            strict_manifest: false,
+        }
+    }
+
+    /// Checks every setting (usage errors, [`Error::Config`]) and returns the checked options
+    /// that [`super::generate`] takes, so validation runs exactly once.
+    pub fn checked(self) -> Result<CheckedOptions> {
+        self.bounds.validate().map_err(Error::Config)?;
+        if self.views == 0 {
+            return Err(Error::Config("--views must be at least 1".into()));
+        }
+        if !(0.0..=1.0).contains(&self.min_coverage) {
+            return Err(Error::Config(format!(
+                "--min-coverage must be in [0, 1], got {}",
+                self.min_coverage
+            )));
+        }
+        if self.max_attempts < self.views {
+            return Err(Error::Config(format!(
+                "--max-attempts ({}) must be at least --views ({})",
+                self.max_attempts, self.views
+            )));
+        }
+        if self.frames_per_shard == 0 {
+            return Err(Error::Config(
+                "--frames-per-shard must be at least 1".into(),
+            ));
+        }
+        if let Some((w, h)) = self.resize
+            && (w == 0 || h == 0)
+        {
+            return Err(Error::Config(format!(
+                "--resize must be WxH with W, H ≥ 1, got {w}x{h}"
+            )));
+        }
+        Ok(CheckedOptions(self))
+    }
+}
+
+/// [`GenerateOptions`] that passed [`GenerateOptions::checked`]; read them through `Deref`.
+#[derive(Clone, Debug)]
+pub struct CheckedOptions(GenerateOptions);
+
+impl std::ops::Deref for CheckedOptions {
+    type Target = GenerateOptions;
+    fn deref(&self) -> &GenerateOptions {
+        &self.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_pass_and_each_bad_setting_is_a_usage_error() {
+        let base = GenerateOptions::new("d", "o");
+        assert!(base.clone().checked().is_ok());
+        let bad = [
+            GenerateOptions {
+                views: 0,
+                ..base.clone()
+            },
+            GenerateOptions {
+                min_coverage: 1.5,
+                ..base.clone()
+            },
+            GenerateOptions {
+                max_attempts: 3,
+                ..base.clone()
+            },
+            GenerateOptions {
+                frames_per_shard: 0,
+                ..base.clone()
+            },
+            GenerateOptions {
+                resize: Some((0, 4)),
+                ..base.clone()
+            },
+        ];
+        for o in bad {
+            assert!(o.checked().is_err_and(|e| e.is_usage()));
+        }
+    }
+}

@@ -1,0 +1,311 @@
+//! The checked plan of a run: the dataset, the bank config, the output size, which frames each
+//! shard holds ([`ShardLayout`], the one range formula) and how many threads, frames in flight
+//! and recycled buffers the run uses ([`Budget`]).
+
+use super::options::CheckedOptions;
+use super::pool::Buffers;
+use crate::config::BankConfig;
+use crate::dataset::{Dataset, Frame, LoadOptions};
+use crate::error::{Error, Result};
+use crate::geometry::GeometrySource;
+use crate::schema::{self, ShardDims};
+use std::ops::Range;
+use std::path::Path;
+
+/// Which manifest frames each shard holds: shard s covers `[s·F, (s+1)·F)`, cut at the
+/// manifest's end. Every part of the pipeline (and `index`, `verify`) uses this one formula.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ShardLayout {
+    /// Frames per shard F (≥ 1).
+    pub frames_per_shard: usize,
+    /// Frames in the manifest.
+    pub manifest_frames: usize,
+}
+
+impl ShardLayout {
+    /// The layout of a `manifest_frames`-frame manifest cut into shards of `frames_per_shard`.
+    pub fn new(frames_per_shard: usize, manifest_frames: usize) -> Self {
+        ShardLayout {
+            frames_per_shard: frames_per_shard.max(1),
+            manifest_frames,
+        }
+    }
+
+    /// Number of shards of the bank.
+    pub fn shards(&self) -> usize {
+        self.manifest_frames.div_ceil(self.frames_per_shard)
+    }
+
+    /// The manifest frame indices of shard `s` (empty past the last shard).
+    pub fn frames(&self, s: usize) -> Range<usize> {
+        let start = s
+            .saturating_mul(self.frames_per_shard)
+            .min(self.manifest_frames);
+        let end = start
+            .saturating_add(self.frames_per_shard)
+            .min(self.manifest_frames);
+        start..end
+    }
+}
+
+/// Threads, queue bounds and pool sizes of a run. Memory is bounded by these, not by the
+/// dataset (docs/SCALING.md has the resulting memory model).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Budget {
+    /// Render worker threads (see [`worker_threads`]).
+    pub workers: usize,
+    /// Frames decoded per call of the geometry source: its batch size, at least two per
+    /// worker so that depth-file reads keep every worker fed.
+    pub geometry_chunk: usize,
+    /// Decoded frames with their geometry queued for rendering (two chunks: one being
+    /// rendered while the next is prepared).
+    pub prepared_queue: usize,
+    /// Frames rendered at once: enough to keep every worker busy (a frame's candidate views
+    /// also run in parallel), at least 2, never more than two shards' worth.
+    pub render_window: usize,
+    /// Rendered frames queued for the writer (one: the writer keeps up or rendering waits).
+    pub writer_queue: usize,
+    /// View buffers kept for reuse: every frame that can be in flight at once (render
+    /// window + writer queue + the writer's own frame, plus [`FRAME_HEADROOM`]) times the
+    /// buffers one frame holds (its K views and up to two rejected candidates).
+    pub rgb_buffers: usize,
+    /// Mask buffers kept for reuse: as many as view buffers, plus a shard's masks, which wait
+    /// in the writer until the end of the shard.
+    pub mask_buffers: usize,
+    /// Point clouds kept for reuse (one per frame being rendered; a generous bound).
+    pub clouds: usize,
+}
+
+/// Frames beyond the render window, writer queue and writer whose buffers the pools keep:
+/// buffers on their way back from the writer and frames the geometry stage has decoded ahead.
+/// Measured (docs/PERFORMANCE.md): with it, a run allocates no view buffer after warm-up.
+pub const FRAME_HEADROOM: usize = 5;
+
+impl Budget {
+    /// The budget for `requested` worker threads (0 = from the cores), a geometry source
+    /// preferring batches of `geometry_batch`, K = `views`, F = `frames_per_shard`, and output
+    /// and largest source images of `out_pixels` and `source_pixels`.
+    pub fn new(
+        requested: usize,
+        geometry_batch: usize,
+        views: usize,
+        frames_per_shard: usize,
+        out_pixels: u64,
+        source_pixels: u64,
+    ) -> Budget {
+        let workers = worker_threads(requested, available_cores(), out_pixels, source_pixels);
+        let geometry_chunk = geometry_batch.max(2 * workers).max(1);
+        let render_window = (workers + 1).min(2 * frames_per_shard).max(2);
+        let writer_queue = 1;
+        let writer_frame = 1;
+        let frames_in_flight = workers + 1 + writer_queue + writer_frame + FRAME_HEADROOM;
+        let rgb_buffers = frames_in_flight * (views + 2);
+        Budget {
+            workers,
+            geometry_chunk,
+            prepared_queue: 2 * geometry_chunk,
+            render_window,
+            writer_queue,
+            rgb_buffers,
+            mask_buffers: rgb_buffers + frames_per_shard * views,
+            clouds: 64,
+        }
+    }
+}
+
+/// The worker threads of a run: `requested`, or for 0 one per core (of [`available_cores`]),
+/// less one when the bank keeps at least half the source's pixels. The writer thread hashes and
+/// writes everything the workers render: at full size that is about a core's work, and on
+/// 2 cores one worker plus the writer is ~10 % faster than two workers plus the writer; when
+/// `--resize` shrinks the output, rendering dominates and every core renders (two workers are
+/// 15–25 % faster there). On big machines one core more or less does not matter.
+pub fn worker_threads(
+    requested: usize,
+    cores: usize,
+    out_pixels: u64,
+    source_pixels: u64,
+) -> usize {
+    if requested > 0 {
+        return requested;
+    }
+    if 2 * out_pixels >= source_pixels {
+        cores.saturating_sub(1).max(1)
+    } else {
+        cores.max(1)
+    }
+}
+
+/// The cores this process may use: `SLURM_CPUS_PER_TASK` inside a Slurm job (which need not
+/// bind the task to its CPUs), else the cores it can see.
+pub fn available_cores() -> usize {
+    let slurm = std::env::var("SLURM_JOB_ID")
+        .ok()
+        .and_then(|_| std::env::var("SLURM_CPUS_PER_TASK").ok())
+        .and_then(|c| c.trim().parse::<usize>().ok())
+        .filter(|&c| c > 0);
+    slurm.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
+/// Everything a run needs to know before it starts, built once from the checked options.
+pub(crate) struct Plan<'a> {
+    /// The run's settings.
+    pub opts: &'a CheckedOptions,
+    /// The loaded dataset (manifest and cameras).
+    pub dataset: Dataset,
+    /// The bank config (stored in every shard).
+    pub config: BankConfig,
+    /// Output image width, pixels.
+    pub out_w: u32,
+    /// Output image height, pixels.
+    pub out_h: u32,
+    /// Which frames each shard holds.
+    pub layout: ShardLayout,
+    /// Threads, queues and pools.
+    pub budget: Budget,
+    /// Recycled buffers.
+    pub buffers: Buffers,
+}
+
+impl<'a> Plan<'a> {
+    /// Loads the dataset and settles the output size, the config, the layout and the budget.
+    pub fn new(opts: &'a CheckedOptions, geometry: &dyn GeometrySource) -> Result<Plan<'a>> {
+        let dataset = Dataset::load(
+            &opts.dataset,
+            LoadOptions {
+                strict: opts.strict_manifest,
+            },
+        )?;
+        let (out_w, out_h) = output_size(&dataset, opts.resize)?;
+        let config = BankConfig {
+            format: schema::FORMAT.to_string(),
+            dataset_sha256: dataset.digest.clone(),
+            views: opts.views,
+            min_coverage: opts.min_coverage,
+            max_attempts: opts.max_attempts,
+            bounds: opts.bounds,
+            seed: opts.seed,
+            frames_per_shard: opts.frames_per_shard,
+            resize: opts.resize.map(|(w, h)| [w, h]),
+            geometry: geometry.describe(),
+        };
+        let source_pixels = dataset
+            .frames
+            .iter()
+            .map(|f| u64::from(f.width) * u64::from(f.height))
+            .max()
+            .unwrap_or(0);
+        let frames_per_shard = opts.frames_per_shard as usize;
+        let budget = Budget::new(
+            opts.threads,
+            geometry.batch_size(),
+            opts.views as usize,
+            frames_per_shard,
+            u64::from(out_w) * u64::from(out_h),
+            source_pixels,
+        );
+        Ok(Plan {
+            opts,
+            layout: ShardLayout::new(frames_per_shard, dataset.frames.len()),
+            dataset,
+            config,
+            out_w,
+            out_h,
+            buffers: Buffers::new(out_w, out_h, &budget),
+            budget,
+        })
+    }
+
+    /// The bank directory.
+    pub fn out(&self) -> &Path {
+        &self.opts.out
+    }
+
+    /// The manifest frames of shard `s`.
+    pub fn shard_frames(&self, s: usize) -> &[Frame] {
+        &self.dataset.frames[self.layout.frames(s)]
+    }
+
+    /// Tensor shapes of a shard of `frames` frames.
+    pub fn shard_dims(&self, frames: usize) -> ShardDims {
+        ShardDims {
+            frames,
+            views: self.config.views as usize,
+            height: self.out_h as usize,
+            width: self.out_w as usize,
+            actions: self.dataset.actions_shape,
+            state: self.dataset.state_len,
+        }
+    }
+}
+
+/// The bank's image size: `--resize`, or the one size all frames share.
+fn output_size(dataset: &Dataset, resize: Option<(u32, u32)>) -> Result<(u32, u32)> {
+    if let Some(r) = resize {
+        return Ok(r);
+    }
+    let first = &dataset.frames[0];
+    if let Some(f) = dataset
+        .frames
+        .iter()
+        .find(|f| (f.width, f.height) != (first.width, first.height))
+    {
+        return Err(Error::Dataset {
+            msg: format!(
+                "frames have different sizes ({} is {}x{} from camera `{}`, {} is {}x{} from camera `{}`); pass --resize WxH",
+                first.id,
+                first.width,
+                first.height,
+                first.camera,
+                f.id,
+                f.width,
+                f.height,
+                f.camera
+            ),
+            path: dataset.root.join("frames.jsonl"),
+        });
+    }
+    Ok((first.width, first.height))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_threads_leave_a_core_to_the_writer_at_full_size() {
+        let full = 640 * 480;
+        assert_eq!(worker_threads(0, 2, full, full), 1);
+        assert_eq!(worker_threads(0, 1, full, full), 1);
+        assert_eq!(worker_threads(0, 16, full / 2, full), 15);
+        assert_eq!(worker_threads(0, 2, 320 * 240, full), 2);
+        assert_eq!(worker_threads(0, 16, 128 * 128, full), 16);
+        assert_eq!(worker_threads(3, 16, full, full), 3);
+    }
+
+    #[test]
+    fn shard_ranges_tile_the_manifest() {
+        for (fps, n) in [(1, 5), (4, 10), (16, 16), (3, 0), (7, 6)] {
+            let l = ShardLayout::new(fps, n);
+            let mut next = 0;
+            for s in 0..l.shards() {
+                let r = l.frames(s);
+                assert_eq!(r.start, next);
+                assert!(!r.is_empty() && r.len() <= fps);
+                next = r.end;
+            }
+            assert_eq!(next, n);
+            assert!(l.frames(l.shards()).is_empty());
+        }
+    }
+
+    #[test]
+    fn budget_matches_the_measured_sizes() {
+        // Two workers, K = 10, F = 16: (2 + 8) frames × 12 buffers, and a shard's masks more.
+        let b = Budget::new(2, 1, 10, 16, 100, 100);
+        assert_eq!(b.rgb_buffers, 10 * 12);
+        assert_eq!(b.mask_buffers, 10 * 12 + 16 * 10);
+        assert_eq!(b.render_window, 3);
+        assert_eq!(b.geometry_chunk, 4);
+        assert_eq!(Budget::new(8, 1, 10, 1, 100, 100).render_window, 2);
+    }
+}

@@ -1,0 +1,123 @@
+//! Buffers recycled across frames instead of allocated anew: view and mask images (handed back
+//! by the writer once on disk) and point clouds. After the first frames a run allocates no more
+//! of them, so its peak RSS does not depend on how long it runs, and recycled buffers need
+//! neither zeroing nor fresh pages (the splat writes every byte).
+
+use super::plan::Budget;
+use crate::splat::PointCloud;
+use std::sync::Mutex;
+
+/// A bounded free list.
+pub(crate) struct Pool<T> {
+    free: Mutex<Vec<T>>,
+    /// Items kept at most (more are dropped).
+    cap: usize,
+}
+
+impl<T> Pool<T> {
+    pub(crate) fn new(cap: usize) -> Self {
+        Pool {
+            free: Mutex::new(Vec::new()),
+            cap,
+        }
+    }
+
+    /// A recycled item, or `make()`.
+    pub(crate) fn take_or(&self, make: impl FnOnce() -> T) -> T {
+        let recycled = self.free.lock().ok().and_then(|mut f| f.pop());
+        recycled.unwrap_or_else(make)
+    }
+
+    /// Gives an item back (dropped when the pool is full).
+    pub(crate) fn put(&self, item: T) {
+        if let Ok(mut f) = self.free.lock()
+            && f.len() < self.cap
+        {
+            f.push(item);
+        }
+    }
+}
+
+/// A view's RGB (H·W·3 bytes) and mask (H·W bytes) buffers.
+pub(crate) struct ViewBuffers {
+    /// RGB8, row-major.
+    pub rgb: Vec<u8>,
+    /// 0/1 per pixel.
+    pub mask: Vec<u8>,
+}
+
+/// The run's pools, sized by its [`Budget`].
+pub(crate) struct Buffers {
+    /// Pixels of one output image (W·H).
+    n_pix: usize,
+    rgb: Pool<Vec<u8>>,
+    masks: Pool<Vec<u8>>,
+    clouds: Pool<PointCloud>,
+}
+
+impl Buffers {
+    pub(crate) fn new(out_w: u32, out_h: u32, budget: &Budget) -> Self {
+        Buffers {
+            n_pix: out_w as usize * out_h as usize,
+            rgb: Pool::new(budget.rgb_buffers),
+            masks: Pool::new(budget.mask_buffers),
+            clouds: Pool::new(budget.clouds),
+        }
+    }
+
+    /// An H·W·3 view buffer and an H·W mask buffer, with unspecified contents.
+    pub(crate) fn view_buffers(&self) -> ViewBuffers {
+        ViewBuffers {
+            rgb: self.rgb.take_or(|| vec![0u8; 3 * self.n_pix]),
+            mask: self.masks.take_or(|| vec![0u8; self.n_pix]),
+        }
+    }
+
+    /// Gives an image or mask buffer back to its pool (buffers of other sizes are freed).
+    pub(crate) fn recycle(&self, buf: Vec<u8>) {
+        if buf.len() == 3 * self.n_pix {
+            self.rgb.put(buf);
+        } else if buf.len() == self.n_pix {
+            self.masks.put(buf);
+        }
+    }
+
+    /// Gives both buffers of a view back.
+    pub(crate) fn recycle_view(&self, bufs: ViewBuffers) {
+        self.recycle(bufs.rgb);
+        self.recycle(bufs.mask);
+    }
+
+    /// A point cloud (possibly recycled), given back when dropped.
+    pub(crate) fn cloud(&self) -> PooledCloud<'_> {
+        PooledCloud {
+            cloud: self.clouds.take_or(PointCloud::default),
+            pool: &self.clouds,
+        }
+    }
+}
+
+/// A cloud taken from the pool, given back when dropped.
+pub(crate) struct PooledCloud<'a> {
+    cloud: PointCloud,
+    pool: &'a Pool<PointCloud>,
+}
+
+impl std::ops::Deref for PooledCloud<'_> {
+    type Target = PointCloud;
+    fn deref(&self) -> &PointCloud {
+        &self.cloud
+    }
+}
+
+impl std::ops::DerefMut for PooledCloud<'_> {
+    fn deref_mut(&mut self) -> &mut PointCloud {
+        &mut self.cloud
+    }
+}
+
+impl Drop for PooledCloud<'_> {
+    fn drop(&mut self) {
+        self.pool.put(std::mem::take(&mut self.cloud));
+    }
+}

@@ -1,0 +1,230 @@
+//! Per-frame work, pure apart from the recycled buffers: from a decoded frame and its metric
+//! depth to the frame's kept views ([`render_frame`]). No threads or channels here; the
+//! stages (`stages.rs`) call it on the worker pool.
+//!
+//! Determinism: the perturbations are drawn from [`frame_rng`]`(seed, frame id)` in batches of
+//! "views still missing"; candidates are rendered in parallel but judged in draw order, and
+//! the first `views` whose coverage reaches the minimum are kept.
+
+use super::plan::Plan;
+use super::pool::ViewBuffers;
+use crate::bank::FailedFrame;
+use crate::dataset::Frame;
+use crate::error::{Error, Result};
+use crate::imageio::{DepthMap, Rgb8, resize_rgb};
+use crate::perturb::frame_rng;
+use crate::schema::FrameRecord;
+use crate::splat::{SplatScratch, coverage, splat_view};
+use nalgebra::Matrix4;
+use rayon::prelude::*;
+
+/// Reason recorded for a frame that never reached enough covered views.
+pub const REASON_COVERAGE: &str = "coverage";
+/// Reason recorded for a frame without any valid geometry.
+pub const REASON_NO_GEOMETRY: &str = "no geometry";
+
+/// Why a frame was recorded as failed and skipped (not an error: the run goes on).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FailReason {
+    /// Fewer than `views` candidates reached the minimum coverage in `max_attempts` draws.
+    Coverage,
+    /// The geometry source gave no valid depth at all.
+    NoGeometry,
+}
+
+impl FailReason {
+    /// The reason as recorded in the bank (`failed` metadata, `index.json`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FailReason::Coverage => REASON_COVERAGE,
+            FailReason::NoGeometry => REASON_NO_GEOMETRY,
+        }
+    }
+}
+
+/// A decoded frame with its geometry (the geometry stage's output).
+pub(crate) struct Prepared {
+    /// The frame's RGB image at its source size.
+    pub image: Rgb8,
+    /// Metric depth at the source size, the output size or the model's own size.
+    pub depth: DepthMap,
+}
+
+/// What rendering a frame gave.
+pub(crate) enum FrameOutcome {
+    /// Enough views: the frame's data for its shard.
+    Written(Box<FrameRecord>),
+    /// Recorded as failed and skipped.
+    Failed(FailedFrame),
+}
+
+/// One rendered candidate view.
+struct Candidate {
+    /// The sampled perturbation ΔT.
+    cam_k_from_cam: Matrix4<f64>,
+    /// Its RGB and mask.
+    buffers: ViewBuffers,
+    /// Valid pixels / all pixels.
+    coverage: f32,
+}
+
+thread_local! {
+    /// Each render thread's z-buffer, kept across views and frames.
+    static SCRATCH: std::cell::RefCell<SplatScratch> = std::cell::RefCell::new(SplatScratch::default());
+}
+
+/// Samples perturbations and renders one frame's views from its image and metric depth.
+pub(crate) fn render_frame(
+    plan: &Plan<'_>,
+    frame: &Frame,
+    prepared: Prepared,
+) -> Result<FrameOutcome> {
+    let (ow, oh) = (plan.out_w, plan.out_h);
+    let k_out = frame.k.scaled(frame.width, frame.height, ow, oh);
+    let Prepared { image, depth } = prepared;
+    // At the output size the source image is moved, not copied, into the record.
+    let (source_full, source_out) = if (image.width, image.height) == (ow, oh) {
+        (None, image)
+    } else {
+        let resized = resize_rgb(&image, ow, oh);
+        (Some(image), resized)
+    };
+    let mut cloud = plan.buffers.cloud();
+    let full = source_full.as_ref().unwrap_or(&source_out);
+    fill_cloud(&mut cloud, frame, full, &source_out, &depth, (ow, oh))?;
+    drop((source_full, depth));
+    let failed = |reason: FailReason| {
+        Ok(FrameOutcome::Failed(FailedFrame {
+            id: frame.id.clone(),
+            frame_index: frame.index,
+            reason: reason.as_str().to_string(),
+        }))
+    };
+    if cloud.is_empty() {
+        return failed(FailReason::NoGeometry);
+    }
+    let Some(kept) = select_views(plan, frame, &cloud, &k_out) else {
+        return failed(FailReason::Coverage);
+    };
+    let views = kept.len();
+    let mut record = FrameRecord {
+        frame_index: frame.index,
+        source_image: source_out.data,
+        views: Vec::with_capacity(views),
+        masks: Vec::with_capacity(views),
+        coverage: Vec::with_capacity(views),
+        cam_k_from_cam: Vec::with_capacity(views),
+        cam_k_from_robot: Vec::with_capacity(views),
+        cam_from_robot: frame.cam_from_robot,
+        intrinsics: k_out,
+        actions: frame.actions.as_ref().map(|a| a.data.clone()),
+        state: frame.state.clone(),
+    };
+    for c in kept {
+        record.views.push(c.buffers.rgb);
+        record.masks.push(c.buffers.mask);
+        record.coverage.push(c.coverage);
+        record
+            .cam_k_from_robot
+            .push(c.cam_k_from_cam * frame.cam_from_robot);
+        record.cam_k_from_cam.push(c.cam_k_from_cam);
+    }
+    Ok(FrameOutcome::Written(Box::new(record)))
+}
+
+/// Unprojects the frame's depth into `cloud`: at the source size with the source K, at the
+/// output size with the output K, or at any other size (a model's own) with K scaled to it and
+/// the colours resampled to it.
+fn fill_cloud(
+    cloud: &mut crate::splat::PointCloud,
+    frame: &Frame,
+    image: &Rgb8,
+    source_out: &Rgb8,
+    depth: &DepthMap,
+    (ow, oh): (u32, u32),
+) -> Result<()> {
+    let (dw, dh) = (depth.width, depth.height);
+    if (dw, dh) == (frame.width, frame.height) {
+        cloud.fill_from_depth(&depth.depth_m, &image.data, dw, dh, &frame.k);
+    } else if (dw, dh) == (ow, oh) {
+        let k_out = frame.k.scaled(frame.width, frame.height, ow, oh);
+        cloud.fill_from_depth(&depth.depth_m, &source_out.data, dw, dh, &k_out);
+    } else if dw > 0 && dh > 0 {
+        let k_depth = frame.k.scaled(frame.width, frame.height, dw, dh);
+        let colours = resize_rgb(image, dw, dh);
+        cloud.fill_from_depth(&depth.depth_m, &colours.data, dw, dh, &k_depth);
+    } else {
+        return Err(Error::Geometry {
+            frame_id: frame.id.clone(),
+            msg: format!("depth is {dw}x{dh}, expected a non-empty map"),
+        });
+    }
+    Ok(())
+}
+
+/// Draws candidates until `views` reach the minimum coverage (in draw order) or the attempts
+/// run out (`None`; every buffer is then recycled).
+fn select_views(
+    plan: &Plan<'_>,
+    frame: &Frame,
+    cloud: &crate::splat::PointCloud,
+    k_out: &crate::camera::Intrinsics,
+) -> Option<Vec<Candidate>> {
+    let cfg = &plan.config;
+    let (ow, oh) = (plan.out_w, plan.out_h);
+    let views = cfg.views as usize;
+    let mut rng = frame_rng(cfg.seed, &frame.id);
+    let mut kept: Vec<Candidate> = Vec::with_capacity(views);
+    // Buffers of rejected candidates are reused by the next ones (the splat writes every byte).
+    let mut spare: Vec<ViewBuffers> = Vec::new();
+    let mut attempts = 0u32;
+    while kept.len() < views && attempts < cfg.max_attempts {
+        let batch = ((views - kept.len()) as u32).min(cfg.max_attempts - attempts);
+        let draws: Vec<(Matrix4<f64>, ViewBuffers)> = (0..batch)
+            .map(|_| {
+                let bufs = spare.pop().unwrap_or_else(|| plan.buffers.view_buffers());
+                (cfg.bounds.sample(&mut rng), bufs)
+            })
+            .collect();
+        attempts += batch;
+        let rendered: Vec<Candidate> = draws
+            .into_par_iter()
+            .map(|(cam_k_from_cam, mut buffers)| {
+                let valid = SCRATCH.with_borrow_mut(|scratch| {
+                    splat_view(
+                        cloud,
+                        &cam_k_from_cam,
+                        k_out,
+                        ow,
+                        oh,
+                        scratch,
+                        &mut buffers.rgb,
+                        &mut buffers.mask,
+                    )
+                });
+                Candidate {
+                    cam_k_from_cam,
+                    buffers,
+                    coverage: coverage(valid, ow, oh),
+                }
+            })
+            .collect();
+        for c in rendered {
+            if f64::from(c.coverage) >= cfg.min_coverage && kept.len() < views {
+                kept.push(c);
+            } else {
+                spare.push(c.buffers);
+            }
+        }
+    }
+    for b in spare {
+        plan.buffers.recycle_view(b);
+    }
+    if kept.len() < views {
+        for c in kept {
+            plan.buffers.recycle_view(c.buffers);
+        }
+        return None;
+    }
+    Some(kept)
+}

@@ -1,0 +1,131 @@
+//! Resume: prepares the output directory, refuses (or with `--overwrite` replaces) a bank of
+//! another config, removes this partition's temporary files left by killed runs, and splits
+//! this partition's shards into those kept from an earlier run and those still to do.
+
+use super::plan::Plan;
+use crate::bank::reader::{self, ShardFile};
+use crate::bank::{FailedFrame, index::shards_present};
+use crate::config::BankConfig;
+use crate::error::{Error, Result};
+use crate::schema;
+use std::path::{Path, PathBuf};
+
+/// This partition's shards, split by what an earlier run left.
+pub(crate) struct ResumeState {
+    /// Shards of this partition, in order.
+    pub mine: Vec<usize>,
+    /// Shards found complete with this config, kept as they are.
+    pub kept: Vec<usize>,
+    /// Shards to (re)write, in order.
+    pub todo: Vec<usize>,
+    /// Frames held by the kept shards.
+    pub kept_frames: usize,
+    /// Failed frames recorded by the kept shards.
+    pub kept_failures: Vec<FailedFrame>,
+}
+
+impl ResumeState {
+    /// Frames the run will process (those of the shards to do).
+    pub fn frames_to_do(&self, plan: &Plan<'_>) -> usize {
+        self.todo.iter().map(|&s| plan.layout.frames(s).len()).sum()
+    }
+}
+
+/// Prepares `plan.out()` and finds what is left to do for this partition.
+pub(crate) fn resume(plan: &Plan<'_>) -> Result<ResumeState> {
+    let mine: Vec<usize> = (0..plan.layout.shards())
+        .filter(|&s| plan.opts.partition.owns(s))
+        .collect();
+    prepare_out_dir(plan, &mine)?;
+    let (mut kept, mut todo) = (Vec::new(), Vec::new());
+    let (mut kept_frames, mut kept_failures) = (0usize, Vec::new());
+    for &s in &mine {
+        match complete_shard(plan.out(), s, &plan.config) {
+            Some(shard) => {
+                kept_frames += shard.frames();
+                kept_failures.extend(shard.failed()?);
+                kept.push(s);
+            }
+            None => todo.push(s),
+        }
+    }
+    Ok(ResumeState {
+        mine,
+        kept,
+        todo,
+        kept_frames,
+        kept_failures,
+    })
+}
+
+/// Creates the output directory, refuses a bank of another config (unless `--overwrite`, which
+/// removes it), and removes temporary files of this partition's shards left by killed runs.
+fn prepare_out_dir(plan: &Plan<'_>, mine: &[usize]) -> Result<()> {
+    let out = plan.out();
+    std::fs::create_dir_all(out).map_err(|e| Error::io("creating output directory", out, e))?;
+    if let Some((cfg, path)) = existing_config(out)?
+        && cfg != plan.config
+    {
+        if !plan.opts.overwrite {
+            return Err(Error::ConfigMismatch {
+                path,
+                diff: plan.config.diff(&cfg),
+            });
+        }
+        for s in shards_present(out)? {
+            remove(&out.join(schema::shard_file_name(s)))?;
+        }
+        let index = out.join(schema::INDEX_FILE);
+        if index.exists() {
+            remove(&index)?;
+        }
+    }
+    let rd = std::fs::read_dir(out).map_err(|e| Error::io("listing output directory", out, e))?;
+    for entry in rd.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if !schema::is_temp_file_name(&name) {
+            continue;
+        }
+        let target = name
+            .trim_start_matches('.')
+            .split(".tmp-")
+            .next()
+            .unwrap_or("");
+        let ours = match schema::parse_shard_file_name(target) {
+            Some(s) => mine.contains(&s),
+            None => target == schema::INDEX_FILE && plan.opts.partition.count == 1,
+        };
+        if ours {
+            remove(&entry.path())?;
+        }
+    }
+    Ok(())
+}
+
+fn remove(path: &Path) -> Result<()> {
+    std::fs::remove_file(path).map_err(|e| Error::io("removing", path, e))
+}
+
+/// The config of a bank already in `out` (from `index.json`, else from its first shard with a
+/// readable header), with the file it came from.
+fn existing_config(out: &Path) -> Result<Option<(BankConfig, PathBuf)>> {
+    let index = out.join(schema::INDEX_FILE);
+    if index.exists() {
+        return Ok(Some((reader::read_index_config(out)?, index)));
+    }
+    for s in shards_present(out)? {
+        let path = out.join(schema::shard_file_name(s));
+        if let Ok(shard) = ShardFile::open_header(&path)
+            && let Ok(c) = shard.config()
+        {
+            return Ok(Some((c, path)));
+        }
+    }
+    Ok(None)
+}
+
+/// A shard already present is kept when its header is intact and its config matches.
+fn complete_shard(out: &Path, s: usize, config: &BankConfig) -> Option<ShardFile> {
+    let shard = ShardFile::open_header(&out.join(schema::shard_file_name(s))).ok()?;
+    (shard.config().ok().as_ref() == Some(config)).then_some(shard)
+}
