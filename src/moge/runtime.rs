@@ -5,10 +5,17 @@
 //! source tree the binary was built from), then the `onnxruntime` package of `python3`. The
 //! library is loaded with `ort::init_from`, which returns an error instead of panicking; a
 //! missing or wrong library is an error that lists the places tried and the install command.
+//!
+//! ONNX Runtime's own log lines go through viewbank's logger ([`show_ort_log`]): off by default,
+//! because every failure it would log also comes back as an error that viewbank reports once
+//! (stderr stays one line per problem); with `--verbose` its warnings and errors are printed as
+//! `viewbank: onnxruntime warning: MESSAGE [SOURCE LOCATION]`, one line each.
 
 use crate::error::{Error, Result};
+use ort::logging::LogLevel;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// The one command that installs the runtime the CLI loads.
 pub const INSTALL_HINT: &str = "bash scripts/setup-venv.sh   (installs onnxruntime==1.31.1 into .venv; for CUDA: .venv/bin/pip install onnxruntime-gpu==1.31.1)";
@@ -43,6 +50,42 @@ pub struct OrtRuntime {
 }
 
 static RUNTIME: OnceLock<std::result::Result<OrtRuntime, String>> = OnceLock::new();
+
+/// Whether ONNX Runtime's log lines reach stderr (see [`show_ort_log`]).
+static SHOW_ORT_LOG: AtomicBool = AtomicBool::new(false);
+
+/// Shows (`true`) or hides (`false`, the default) ONNX Runtime's own warnings and errors on
+/// stderr. Process-wide, like the runtime; call it before loading a model, since a session
+/// takes its log level from the environment when it is created.
+pub fn show_ort_log(show: bool) {
+    SHOW_ORT_LOG.store(show, Ordering::Relaxed);
+    if let Some(Ok(rt)) = RUNTIME.get() {
+        rt.env.set_log_level(ort_log_level(show));
+    }
+}
+
+/// The environment's level: warnings and up when shown, else only what precedes a crash.
+fn ort_log_level(show: bool) -> LogLevel {
+    if show {
+        LogLevel::Warning
+    } else {
+        LogLevel::Fatal
+    }
+}
+
+/// The logger handed to ONNX Runtime: one line per message on stderr, only when shown.
+fn ort_log_line(level: LogLevel, _category: &str, _id: &str, location: &str, message: &str) {
+    if !SHOW_ORT_LOG.load(Ordering::Relaxed) || level < LogLevel::Warning {
+        return;
+    }
+    let name = match level {
+        LogLevel::Warning => "warning",
+        LogLevel::Error => "error",
+        _ => "fatal",
+    };
+    let message = message.split_whitespace().collect::<Vec<_>>().join(" ");
+    eprintln!("viewbank: onnxruntime {name}: {message} [{location}]");
+}
 
 impl OrtRuntime {
     /// Loads the runtime once per process (later calls return the same runtime, whatever
@@ -164,6 +207,7 @@ fn load(explicit: Option<&Path>) -> std::result::Result<OrtRuntime, String> {
                 let env = builder
                     .with_name("viewbank")
                     .with_telemetry(false)
+                    .with_logger(std::sync::Arc::new(ort_log_line))
                     .build()
                     .map_err(|e| {
                         format!(
@@ -171,6 +215,7 @@ fn load(explicit: Option<&Path>) -> std::result::Result<OrtRuntime, String> {
                             path.display()
                         )
                     })?;
+                env.set_log_level(ort_log_level(SHOW_ORT_LOG.load(Ordering::Relaxed)));
                 let providers = provider_availability();
                 let info = RuntimeInfo {
                     version: version_from_file_name(&path),
