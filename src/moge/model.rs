@@ -1,9 +1,11 @@
-//! A MoGe-2 ONNX session: contract check at load, batched inference.
+//! A MoGe-2 ONNX session: flavour detection at load ([`super::contract`]), batched inference
+//! with float16 converted at the boundary.
 
+use super::contract::{ExportFlavour, Precision, Slot};
 use super::runtime::OrtRuntime;
 use crate::error::{Error, Result};
 use crate::imageio::Rgb8;
-use ort::session::Session;
+use ort::session::{Session, SessionOutputs};
 use ort::value::{TensorElementType, ValueType};
 use std::path::{Path, PathBuf};
 
@@ -46,6 +48,7 @@ pub struct RawOutput {
 /// A loaded MoGe-2 model.
 pub struct MogeModel {
     session: Session,
+    flavour: ExportFlavour,
     pub path: PathBuf,
 }
 
@@ -56,16 +59,9 @@ fn model_err(path: &Path, msg: impl Into<String>) -> Error {
     }
 }
 
-fn describe(t: &ValueType) -> String {
-    match t {
-        ValueType::Tensor { ty, shape, .. } => format!("{ty:?}{:?}", &shape[..]),
-        other => format!("{other:?}"),
-    }
-}
-
 impl MogeModel {
-    /// Loads `path` on `device` with `intra_threads` ONNX Runtime threads (0 = its default) and
-    /// checks it against the MoGe-2 contract.
+    /// Loads `path` on `device` with `intra_threads` ONNX Runtime threads (0 = its default),
+    /// checks it against the MoGe-2 contract and detects its flavour.
     pub fn load(
         rt: &OrtRuntime,
         path: &Path,
@@ -115,150 +111,76 @@ impl MogeModel {
         let session = builder
             .commit_from_file(path)
             .map_err(|e| model_err(path, format!("cannot load model ({e})")))?;
-        let model = MogeModel {
+        let flavour = Self::detect_flavour(&session, path)?;
+        Ok(MogeModel {
             session,
+            flavour,
             path: path.to_path_buf(),
-        };
-        model.check_contract()?;
-        Ok(model)
+        })
     }
 
-    /// Inputs `image` (f32, rank 4) and `num_tokens` (i64 scalar); outputs `points`, `mask`,
-    /// `metric_scale` (f32), `normal` optional.
-    fn check_contract(&self) -> Result<()> {
-        let path = &self.path;
-        let inputs: Vec<(String, ValueType)> = self
-            .session
-            .inputs()
-            .iter()
-            .map(|o| (o.name().to_string(), o.dtype().clone()))
-            .collect();
-        let outputs: Vec<(String, ValueType)> = self
-            .session
-            .outputs()
-            .iter()
-            .map(|o| (o.name().to_string(), o.dtype().clone()))
-            .collect();
-        let names = |v: &[(String, ValueType)]| {
+    /// Reads the session's inputs and outputs and detects the export's flavour.
+    fn detect_flavour(session: &Session, path: &Path) -> Result<ExportFlavour> {
+        let slots = |v: &[ort::value::Outlet]| -> Vec<Slot> {
             v.iter()
-                .map(|(n, t)| format!("{n}: {}", describe(t)))
-                .collect::<Vec<_>>()
-                .join(", ")
+                .map(|o| (o.name().to_string(), o.dtype().clone()))
+                .collect()
         };
-        let has = |v: &[(String, ValueType)], n: &str| {
-            v.iter().find(|(m, _)| m == n).map(|(_, t)| t.clone())
-        };
-        let contract = "expected a MoGe-2 ONNX export: inputs image f32[B,3,H,W], num_tokens i64[] -> outputs points f32[B,H,W,3], mask f32[B,H,W], metric_scale f32[B] (normal optional)";
-        if has(&inputs, "image").is_none()
-            || (has(&outputs, "points").is_none() && has(&outputs, "mask").is_none())
-        {
-            return Err(model_err(
-                path,
-                format!(
-                    "not a MoGe model (inputs: {}; outputs: {}); {contract}",
-                    names(&inputs),
-                    names(&outputs)
-                ),
-            ));
-        }
-        if has(&outputs, "metric_scale").is_none() && has(&outputs, "points").is_some() {
-            return Err(model_err(
-                path,
-                format!(
-                    "model has no `metric_scale` output (outputs: {}): its geometry is affine-invariant, not metric (MoGe-1 or a relative-depth model), so views cannot be reprojected with calibrated extrinsics; use a MoGe-2 model such as moge-2-vitl-normal",
-                    names(&outputs)
-                ),
-            ));
-        }
-        for n in ["points", "mask", "metric_scale"] {
-            if has(&outputs, n).is_none() {
-                return Err(model_err(
-                    path,
-                    format!(
-                        "model lacks output `{n}` (outputs: {}); {contract}",
-                        names(&outputs)
-                    ),
-                ));
-            }
-        }
-        if has(&inputs, "num_tokens").is_none() {
-            return Err(model_err(
-                path,
-                format!(
-                    "model lacks input `num_tokens` (inputs: {}); {contract}",
-                    names(&inputs)
-                ),
-            ));
-        }
-        let check = |v: &[(String, ValueType)],
-                     n: &str,
-                     ty: TensorElementType,
-                     rank: Option<usize>|
-         -> Result<()> {
-            match has(v, n) {
-                Some(ValueType::Tensor { ty: t, shape, .. })
-                    if t == ty && rank.is_none_or(|r| shape.len() == r) =>
-                {
-                    Ok(())
-                }
-                Some(other) => Err(model_err(
-                    path,
-                    format!("`{n}` is {}, {contract}", describe(&other)),
-                )),
-                None => Ok(()),
-            }
-        };
-        check(&inputs, "image", TensorElementType::Float32, Some(4))?;
-        check(&inputs, "num_tokens", TensorElementType::Int64, Some(0))?;
-        check(&outputs, "points", TensorElementType::Float32, Some(4))?;
-        check(&outputs, "mask", TensorElementType::Float32, Some(3))?;
-        check(
-            &outputs,
-            "metric_scale",
-            TensorElementType::Float32,
-            Some(1),
-        )?;
-        Ok(())
+        ExportFlavour::detect(path, &slots(session.inputs()), &slots(session.outputs()))
     }
 
-    /// Runs one batch of same-size images (RGB u8 → f32 in [0, 1], NCHW).
+    /// The export's flavour (input size, batch axis, `num_tokens`, precision).
+    pub fn flavour(&self) -> &ExportFlavour {
+        &self.flavour
+    }
+
+    /// Runs one batch of same-size images (RGB u8 → [0, 1], NCHW, in the export's precision);
+    /// `num_tokens` is passed only when the export has that input. The batch must respect the
+    /// flavour: at most one image for a fixed batch axis, the export's size for a fixed shape.
     pub fn infer(&mut self, images: &[&Rgb8], num_tokens: i64) -> Result<Vec<RawOutput>> {
         let Some(first) = images.first() else {
             return Ok(Vec::new());
         };
         let (w, h) = (first.width as usize, first.height as usize);
         let b = images.len();
-        let mut input = ndarray::Array4::<f32>::zeros((b, 3, h, w));
-        for (bi, img) in images.iter().enumerate() {
-            if (img.width as usize, img.height as usize) != (w, h) {
-                return Err(model_err(&self.path, "internal: batch of mixed sizes"));
-            }
-            for c in 0..3 {
-                let mut plane = input.slice_mut(ndarray::s![bi, c, .., ..]);
-                for (i, v) in plane.iter_mut().enumerate() {
-                    *v = f32::from(img.data[3 * i + c]) / 255.0;
-                }
-            }
+        if images
+            .iter()
+            .any(|img| (img.width as usize, img.height as usize) != (w, h))
+        {
+            return Err(Error::Internal("MoGe batch of mixed sizes".into()));
+        }
+        let f = self.flavour;
+        if f.fixed_size
+            .is_some_and(|s| s != (first.width, first.height))
+            || (f.fixed_batch && b != 1)
+        {
+            return Err(Error::Internal(format!(
+                "MoGe batch of {b} images at {w}x{h} does not fit the export ({f:?})"
+            )));
         }
         let path = self.path.clone();
         let err = |e: ort::Error| model_err(&path, format!("inference failed ({e})"));
-        let image_t = ort::value::TensorRef::from_array_view(input.view()).map_err(err)?;
-        let tokens_t =
-            ort::value::Tensor::<i64>::from_array(((), vec![num_tokens])).map_err(err)?;
-        let outputs = self
-            .session
-            .run(ort::inputs!["image" => image_t, "num_tokens" => tokens_t])
-            .map_err(err)?;
-        let extract = |name: &str| -> Result<(Vec<usize>, Vec<f32>)> {
-            let (shape, data) = outputs[name].try_extract_tensor::<f32>().map_err(err)?;
-            Ok((
-                shape.iter().map(|&d| d.max(0) as usize).collect(),
-                data.to_vec(),
-            ))
+        let unit: [f32; 256] = std::array::from_fn(|v| v as f32 / 255.0);
+        let image_t: ort::session::SessionInputValue<'_> = match f.precision.image {
+            Precision::F32 => ort::value::Tensor::from_array(nchw(images, &unit))
+                .map_err(err)?
+                .into(),
+            Precision::F16 => {
+                ort::value::Tensor::from_array(nchw(images, &unit.map(half::f16::from_f32)))
+                    .map_err(err)?
+                    .into()
+            }
         };
-        let (ps, points) = extract("points")?;
-        let (ms, mask) = extract("mask")?;
-        let (ss, scale) = extract("metric_scale")?;
+        let mut inputs = ort::inputs!["image" => image_t];
+        if f.has_num_tokens {
+            let tokens_t =
+                ort::value::Tensor::<i64>::from_array(((), vec![num_tokens])).map_err(err)?;
+            inputs.push(("num_tokens".into(), tokens_t.into()));
+        }
+        let outputs = self.session.run(inputs).map_err(err)?;
+        let (ps, points) = extract_f32(&outputs, "points", &self.path)?;
+        let (ms, mask) = extract_f32(&outputs, "mask", &self.path)?;
+        let (ss, scale) = extract_f32(&outputs, "metric_scale", &self.path)?;
         if ps != [b, h, w, 3] || ms != [b, h, w] || ss != [b] {
             return Err(model_err(
                 &self.path,
@@ -278,4 +200,50 @@ impl MogeModel {
             })
             .collect())
     }
+}
+
+/// Same-size images as a `[B, 3, H, W]` array, each byte mapped through `lut`.
+fn nchw<T: Copy>(images: &[&Rgb8], lut: &[T; 256]) -> ndarray::Array4<T> {
+    let (w, h) = (images[0].width as usize, images[0].height as usize);
+    let mut input = ndarray::Array4::<T>::from_elem((images.len(), 3, h, w), lut[0]);
+    for (bi, img) in images.iter().enumerate() {
+        for c in 0..3 {
+            let mut plane = input.slice_mut(ndarray::s![bi, c, .., ..]);
+            for (v, px) in plane.iter_mut().zip(img.data.chunks_exact(3)) {
+                *v = lut[usize::from(px[c])];
+            }
+        }
+    }
+    input
+}
+
+/// An output as `(shape, f32 values)`, converting float16.
+fn extract_f32(
+    outputs: &SessionOutputs<'_>,
+    name: &str,
+    path: &Path,
+) -> Result<(Vec<usize>, Vec<f32>)> {
+    let err = |e: String| model_err(path, format!("reading output `{name}` failed ({e})"));
+    let value = outputs
+        .get(name)
+        .ok_or_else(|| err("the run returned no such output".into()))?;
+    let f16 = matches!(
+        value.dtype(),
+        ValueType::Tensor {
+            ty: TensorElementType::Float16,
+            ..
+        }
+    );
+    let (shape, data) = if f16 {
+        let (shape, data) = value
+            .try_extract_tensor::<half::f16>()
+            .map_err(|e| err(e.to_string()))?;
+        (shape, data.iter().map(|x| x.to_f32()).collect())
+    } else {
+        let (shape, data) = value
+            .try_extract_tensor::<f32>()
+            .map_err(|e| err(e.to_string()))?;
+        (shape, data.to_vec())
+    };
+    Ok((shape.iter().map(|&d| d.max(0) as usize).collect(), data))
 }
