@@ -12,7 +12,9 @@ use viewbank::imageio::{Rgb8, read_rgb, resize_rgb};
 
 /// Run the MoGe-2 model on every frame and write what it saw: metric depth (.npy, metres,
 /// 0 = invalid), the validity mask (PNG, 255 = valid) and a colour-mapped depth PNG (near =
-/// warm, invalid = black), plus geometry.jsonl with per-frame statistics.
+/// warm, invalid = black), plus geometry.jsonl with per-frame statistics. Everything is at the
+/// model's inference size, as in `generate`: the frame's size, or --model-max-side N on the
+/// long side, or a fixed-shape export's own size.
 ///
 /// Example: viewbank geometry fixtures/tabletop --model fixtures/models/baked_tabletop_ep0_000.onnx --out geo/
 #[derive(Args, Debug)]
@@ -22,7 +24,8 @@ pub struct GeometryArgs {
     /// Output directory (created if needed).
     #[arg(long)]
     pub out: PathBuf,
-    /// Run the model at WxH instead of each frame's own size; K is scaled.
+    /// Resize each frame to WxH first (K scaled) and treat that as its size; the inference size
+    /// rule then applies to it.
     #[arg(long, value_name = "WxH", value_parser = super::generate::parse_resize)]
     pub resize: Option<(u32, u32)>,
     #[command(flatten)]
@@ -108,7 +111,8 @@ impl GeometryArgs {
             for (f, img) in frames.iter().zip(images) {
                 items.push((f, img?));
             }
-            let depths = source.depth_for_images(&items)?;
+            let refs: Vec<(&Frame, &Rgb8)> = items.iter().map(|(f, img)| (*f, img)).collect();
+            let depths = source.depth_for_images(&refs)?;
             progress.geometry_done(frames.len() as u64);
             let written: Vec<anyhow::Result<FrameGeometry>> = pool.install(|| {
                 items

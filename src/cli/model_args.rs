@@ -27,13 +27,20 @@ pub struct ModelArgs {
     /// falls back to CPU silently).
     #[arg(long, default_value = "cpu", value_parser = Device::parse)]
     pub device: Device,
-    /// Tokens of MoGe's ViT (cost grows with it); overrides --resolution-level.
+    /// Tokens of MoGe's ViT (cost grows with it); overrides --resolution-level. Ignored by an
+    /// export without a `num_tokens` input (its token count is fixed; `doctor --model` says).
     #[arg(long, value_name = "N")]
     pub num_tokens: Option<i64>,
     /// MoGe resolution level 0..9: tokens = 1200 + level/9 · 2400.
     #[arg(long, default_value_t = 9, value_parser = clap::value_parser!(u32).range(0..=9))]
     pub resolution_level: u32,
-    /// Frames of one size per inference run.
+    /// Run the model with the long side at most N pixels (aspect kept, K scaled; never
+    /// enlarged) instead of at each frame's source size, to bound memory. Its cost is set by
+    /// the token count, not by the image size. Not with a fixed-shape export, which runs at its
+    /// own size.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..=16384))]
+    pub model_max_side: Option<u32>,
+    /// Frames of one inference size per run (a fixed-batch export runs one at a time).
     #[arg(long, default_value_t = 1)]
     pub batch: usize,
     /// ONNX Runtime intra-op threads (0 = its default: all cores).
@@ -43,6 +50,10 @@ pub struct ModelArgs {
     /// depth ratio exceeds 1 + R. Off by default.
     #[arg(long, value_name = "R")]
     pub edge_rtol: Option<f64>,
+    /// Also print ONNX Runtime's own warnings and errors on stderr, one line each (hidden by
+    /// default: a failure is reported once, as viewbank's error).
+    #[arg(long)]
+    pub verbose: bool,
 }
 
 impl ModelArgs {
@@ -57,6 +68,7 @@ impl ModelArgs {
                 .unwrap_or_else(|| tokens_for_level(self.resolution_level)),
             batch: self.batch,
             intra_threads: self.intra_threads,
+            max_side: self.model_max_side,
             edge_rtol: self.edge_rtol,
         }
     }
@@ -64,6 +76,7 @@ impl ModelArgs {
     /// Loads the model source.
     pub fn load(&self, model: PathBuf) -> anyhow::Result<MogeSource> {
         use anyhow::Context;
+        viewbank::moge::show_ort_log(self.verbose);
         MogeSource::load(self.options(model.clone()))
             .with_context(|| format!("loading the MoGe-2 model {}", model.display()))
     }

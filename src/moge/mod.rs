@@ -22,7 +22,7 @@ pub mod source;
 pub use contract::{ExportFlavour, Precision};
 pub use model::{Device, MogeModel};
 pub use runtime::{OrtRuntime, RuntimeInfo, show_ort_log};
-pub use source::{MogeOptions, MogeSource};
+pub use source::{InferenceSize, MogeOptions, MogeSource};
 
 /// `num_tokens` for MoGe's resolution level 0..=9: `1200 + level/9 · 2400` (integer part).
 pub fn tokens_for_level(level: u32) -> i64 {
