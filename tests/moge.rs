@@ -31,8 +31,13 @@ fn stderr(o: &Output) -> String {
 }
 
 /// A dataset for plane.onnx: cameras of two sizes with fx = fy = 0.9·W, centred principal point;
-/// RGB only (no depth).
+/// RGB only (no depth). Frames use cameras a a b a.
 fn plane_dataset(dir: &Path) {
+    plane_dataset_of(dir, &["a", "a", "b", "a"]);
+}
+
+/// [`plane_dataset`] with frame i on camera `frame_cams[i]` (`a`: 64×48, `b`: 40×30).
+fn plane_dataset_of(dir: &Path, frame_cams: &[&str]) {
     let sizes = [("a", 64u32, 48u32), ("b", 40, 30)];
     let mut cams = serde_json::Map::new();
     for (name, w, h) in sizes {
@@ -52,8 +57,8 @@ fn plane_dataset(dir: &Path) {
     )
     .unwrap();
     let mut lines = String::new();
-    // Sizes alternate a a b a so that a batch of 4 holds two sizes and must be split.
-    for (i, cam) in ["a", "a", "b", "a"].iter().enumerate() {
+    // With a a b a, a batch of 4 holds two sizes and must be split.
+    for (i, cam) in frame_cams.iter().enumerate() {
         let (_, w, h) = sizes.iter().find(|s| s.0 == *cam).unwrap();
         let img = image::RgbImage::from_fn(*w, *h, |x, y| {
             image::Rgb([(x * 3) as u8, (y * 5) as u8, (i * 40) as u8])
@@ -421,4 +426,320 @@ fn plane_model_bank_with_resize_verifies() {
     assert!(o.status.success(), "{}", stderr(&o));
     let o = viewbank(&["verify", out.path().to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
+}
+
+// ---- issue #15: the model sees the full-resolution frame; fixed-shape and FP16 exports load ----
+
+/// Runs `geometry` on `ds` with `model` and `extra` flags; returns geometry.jsonl's records.
+fn run_geometry(ds: &Path, out: &Path, model_name: &str, extra: &[&str]) -> Vec<serde_json::Value> {
+    let m = model(model_name);
+    let mut args = vec![
+        "geometry",
+        ds.to_str().unwrap(),
+        "--model",
+        &m,
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ];
+    args.extend_from_slice(extra);
+    let o = viewbank(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    std::fs::read_to_string(out.join("geometry.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// Checks every frame's depth against the plane at the size the record states, to `rtol`.
+fn assert_plane_depth(out: &Path, stats: &[serde_json::Value], rtol: f64) {
+    for s in stats {
+        let (w, h) = (
+            s["width"].as_u64().unwrap() as usize,
+            s["height"].as_u64().unwrap() as usize,
+        );
+        let bytes = std::fs::read(out.join(s["depth"].as_str().unwrap())).unwrap();
+        let depth = viewbank::npy::read_f32_2d(&bytes).unwrap();
+        assert_eq!((depth.cols, depth.rows), (w, h));
+        for (d, t) in depth.data.iter().zip(plane_truth(w, h)) {
+            if t == 0.0 {
+                assert_eq!(*d, 0.0, "border of {}", s["id"]);
+            } else {
+                assert!(
+                    (f64::from(*d) - t).abs() / t <= rtol,
+                    "{d} vs {t} in {}",
+                    s["id"]
+                );
+            }
+        }
+    }
+}
+
+fn sizes(stats: &[serde_json::Value]) -> Vec<(u64, u64)> {
+    stats
+        .iter()
+        .map(|s| (s["width"].as_u64().unwrap(), s["height"].as_u64().unwrap()))
+        .collect()
+}
+
+/// `generate DATASET --out OUT FLAGS -q`, asserting success and that the bank verifies.
+fn generate_ok(ds: &Path, out: &Path, flags: &[&str]) {
+    let mut args = vec![
+        "generate",
+        ds.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "-q",
+    ];
+    args.extend_from_slice(flags);
+    let o = viewbank(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = viewbank(&["verify", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
+/// The bank config's geometry record.
+fn geometry_config(bank: &Path) -> serde_json::Value {
+    let index: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(bank.join("index.json")).unwrap()).unwrap();
+    index["config"]["geometry"].clone()
+}
+
+/// Fractions of mask pixels and of view pixels (all three channels) that agree between the
+/// first shards of two banks with the same views.
+fn agreement(a: &Path, b: &Path) -> (f64, f64) {
+    let read = |p: &Path| std::fs::read(p.join("shard-00000.safetensors")).unwrap();
+    let (a, b) = (read(a), read(b));
+    let (ta, tb) = (
+        safetensors::SafeTensors::deserialize(&a).unwrap(),
+        safetensors::SafeTensors::deserialize(&b).unwrap(),
+    );
+    let (ma, mb) = (ta.tensor("masks").unwrap(), tb.tensor("masks").unwrap());
+    let (va, vb) = (ta.tensor("views").unwrap(), tb.tensor("views").unwrap());
+    assert_eq!(ma.shape(), mb.shape());
+    assert_eq!(va.shape(), vb.shape());
+    let masks = ma
+        .data()
+        .iter()
+        .zip(mb.data())
+        .filter(|(p, q)| p == q)
+        .count() as f64
+        / ma.data().len() as f64;
+    let pixels = va.data().len() / 3;
+    let colours = va
+        .data()
+        .chunks_exact(3)
+        .zip(vb.data().chunks_exact(3))
+        .filter(|(p, q)| p == q)
+        .count() as f64
+        / pixels as f64;
+    (masks, colours)
+}
+
+/// The baked model's geometry exists only at the source size (96×72; any other input fails in
+/// ONNX Runtime), so a `--resize` bank can only be made if the model sees the source frame; it
+/// must then match the bank made from the true depth.
+#[test]
+fn issue15_resize_bank_is_made_from_source_resolution_geometry() {
+    let ds = tempfile::tempdir().unwrap();
+    one_frame_dataset(ds.path());
+    // float16 points are off by up to ~2.5e-4 relative (0.25 mm at 1 m): a few hundredths of a
+    // pixel in the views, enough to change which point lands nearest at some pixel borders
+    // (measured: masks 1.0, colours 0.974), so its colour bound is looser.
+    for (name, min_colours) in [
+        ("baked_tabletop_ep0_000.onnx", 0.995),
+        ("baked_tabletop_ep0_000_fp16.onnx", 0.95),
+    ] {
+        let (bm, bd) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let m = model(name);
+        generate_ok(
+            ds.path(),
+            bm.path(),
+            &["--model", &m, "--resize", "48x36", "--min-coverage", "0"],
+        );
+        generate_ok(
+            ds.path(),
+            bd.path(),
+            &["--resize", "48x36", "--min-coverage", "0"],
+        );
+        let (masks, colours) = agreement(bm.path(), bd.path());
+        assert!(
+            masks >= 0.995 && colours >= min_colours,
+            "{name}: mask agreement {masks}, colour agreement {colours}"
+        );
+        assert_eq!(geometry_config(bm.path())["inference_size"], "source");
+        assert!(geometry_config(bd.path()).get("inference_size").is_none());
+    }
+    // And the model runs at the source size in `geometry` too, whatever the bank's size.
+    let out = tempfile::tempdir().unwrap();
+    let stats = run_geometry(ds.path(), out.path(), "baked_tabletop_ep0_000.onnx", &[]);
+    assert_eq!(sizes(&stats), [(96, 72)]);
+}
+
+#[test]
+fn issue15_model_max_side_bounds_the_inference_size_with_k_scaled() {
+    let ds = tempfile::tempdir().unwrap();
+    plane_dataset(ds.path());
+    let out = tempfile::tempdir().unwrap();
+    let stats = run_geometry(
+        ds.path(),
+        out.path(),
+        "plane.onnx",
+        &["--model-max-side", "32", "--batch", "4"],
+    );
+    // 64×48 → 32×24; 40×30 → 32×24 as well (one batch of four).
+    assert_eq!(sizes(&stats), [(32, 24); 4]);
+    assert_plane_depth(out.path(), &stats, 1e-4);
+    // A max side above the frame never enlarges it.
+    let out = tempfile::tempdir().unwrap();
+    let stats = run_geometry(
+        ds.path(),
+        out.path(),
+        "plane.onnx",
+        &["--model-max-side", "50"],
+    );
+    assert_eq!(sizes(&stats), [(50, 38), (50, 38), (40, 30), (50, 38)]);
+}
+
+#[test]
+fn issue15_fixed_shape_export_without_num_tokens_runs_at_its_size() {
+    let ds = tempfile::tempdir().unwrap();
+    plane_dataset(ds.path());
+    let out = tempfile::tempdir().unwrap();
+    // --batch 4 on a batch-1 export: frames run one at a time.
+    let stats = run_geometry(
+        ds.path(),
+        out.path(),
+        "plane_fixed_48x36.onnx",
+        &["--batch", "4"],
+    );
+    assert_eq!(sizes(&stats), [(48, 36); 4], "64×48 and 40×30 frames alike");
+    assert_plane_depth(out.path(), &stats, 1e-4);
+
+    // generate: the same bank as the dynamic export run at the same size (64×48 frames with
+    // --model-max-side 48), except for the config.
+    let ds = tempfile::tempdir().unwrap();
+    plane_dataset_of(ds.path(), &["a", "a", "a"]);
+    let (bf, bp) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let (mf, mp) = (model("plane_fixed_48x36.onnx"), model("plane.onnx"));
+    // 48×36 points cannot cover 64×48 views to the default 0.6: keep every view.
+    let keep = ["--min-coverage", "0"];
+    generate_ok(
+        ds.path(),
+        bf.path(),
+        &[&["--model", &mf, "--batch", "2"][..], &keep].concat(),
+    );
+    generate_ok(
+        ds.path(),
+        bp.path(),
+        &[&["--model", &mp, "--model-max-side", "48"][..], &keep].concat(),
+    );
+    assert_eq!(agreement(bf.path(), bp.path()), (1.0, 1.0));
+    let (gf, gp) = (geometry_config(bf.path()), geometry_config(bp.path()));
+    assert_eq!(gf["inference_size"], "48x36");
+    assert_eq!(gf["num_tokens"], serde_json::Value::Null);
+    assert_eq!(gp["inference_size"], "max_side=48");
+    assert_eq!(gp["num_tokens"], 3600);
+
+    // A max side cannot apply to a fixed export: a usage error before any work.
+    let o = generate_with_model("plane_fixed_48x36.onnx", &["--model-max-side", "32"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("fixed at 48x36"), "{}", stderr(&o));
+}
+
+#[test]
+fn issue15_fp16_export_is_converted_at_the_boundary() {
+    let ds = tempfile::tempdir().unwrap();
+    plane_dataset(ds.path());
+    let out = tempfile::tempdir().unwrap();
+    let stats = run_geometry(ds.path(), out.path(), "plane_fp16.onnx", &["--batch", "4"]);
+    assert_eq!(sizes(&stats), [(64, 48), (64, 48), (40, 30), (64, 48)]);
+    // float16 points (about 5e-4 relative) through the shift solve: 2e-3 on depth.
+    assert_plane_depth(out.path(), &stats, 2e-3);
+    let bank = tempfile::tempdir().unwrap();
+    let m = model("plane_fp16.onnx");
+    generate_ok(
+        ds.path(),
+        bank.path(),
+        &["--model", &m, "--resize", "32x24", "--batch", "3"],
+    );
+}
+
+#[test]
+fn issue15_doctor_says_how_each_export_is_run() {
+    let report = |name: &str| {
+        let o = viewbank(&["doctor", "--model", &model(name), "--json"]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(v["version"], "1.31.1", "the runtime report is still there");
+        v["model"].clone()
+    };
+    let m = report("plane.onnx");
+    assert_eq!(m["precision"], "fp32");
+    assert_eq!(m["input_size"], "dynamic");
+    assert_eq!(m["batch"], "dynamic");
+    assert_eq!(m["num_tokens"], "input");
+    let m = report("plane_fixed_48x36.onnx");
+    assert_eq!(m["input_size"], "48x36 (fixed by the export)");
+    assert_eq!(m["batch"], "1 (fixed by the export)");
+    assert_eq!(m["num_tokens"], "fixed by the export");
+    assert_eq!(report("plane_fp16.onnx")["precision"], "fp16");
+    let o = viewbank(&["doctor", "--model", &model("plane_fixed_48x36.onnx")]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        text.contains("num_tokens         fixed by the export")
+            && text.contains("48x36 (fixed by the export): frames are resized to it"),
+        "{text}"
+    );
+    let o = viewbank(&["doctor", "--model", &model("not_moge.onnx")]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("not a MoGe model"), "{}", stderr(&o));
+}
+
+/// ONNX Runtime logs a failing run itself (`[E:onnxruntime:...]`, coloured); that line must not
+/// reach stderr unless asked for, so that stderr holds one line per problem.
+#[test]
+fn issue15_failing_model_run_prints_one_line_without_onnxruntime_log() {
+    let ds = tempfile::tempdir().unwrap();
+    one_frame_dataset(ds.path());
+    let run = |extra: &[&str]| {
+        let out = tempfile::tempdir().unwrap();
+        let m = model("baked_tabletop_ep0_000.onnx");
+        // 48×36 frames: the model baked at 96×72 fails inside ONNX Runtime.
+        let mut args = vec![
+            "geometry",
+            ds.path().to_str().unwrap(),
+            "--model",
+            &m,
+            "--out",
+            out.path().to_str().unwrap(),
+            "--resize",
+            "48x36",
+            "--quiet",
+        ];
+        args.extend_from_slice(extra);
+        let o = viewbank(&args);
+        assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+        stderr(&o)
+    };
+    let e = run(&[]);
+    assert!(
+        !e.contains("[E:onnxruntime") && !e.contains("onnxruntime error"),
+        "{e}"
+    );
+    assert_eq!(e.trim().lines().count(), 1, "{e}");
+    assert!(
+        e.starts_with("viewbank: error:")
+            && e.contains("frame ep0/000")
+            && e.contains("inference failed"),
+        "{e}"
+    );
+    let e = run(&["--verbose"]);
+    assert!(!e.contains("[E:onnxruntime"), "{e}");
+    assert!(
+        e.lines()
+            .any(|l| l.starts_with("viewbank: onnxruntime error: ")),
+        "--verbose shows the runtime's own line: {e}"
+    );
 }

@@ -54,6 +54,20 @@ no_metric_scale.onnx -- MoGe-1-like: outputs only points, mask (plane values).
 missing_mask.onnx     -- outputs points, normal, metric_scale (no mask).
 not_moge.onnx         -- input ``input`` [B,3,H,W] -> output ``logits`` [B,10].
 
+Export flavours (the same graphs, other metadata; see ``fixed_shape_export`` and
+``fp16_boundary_export``)::
+
+plane_fixed_48x36.onnx -- plane.onnx as a TensorRT-style fixed-shape export:
+  image float32 [1, 3, 36, 48], outputs [1, 36, 48, 3] / [1, 36, 48] / [1], and
+  NO num_tokens input (it is a constant initializer, TOKENS_FIXED = 1200, so the
+  token count is fixed by the export). Values = plane.onnx at 48 x 36. Any other
+  input shape is refused by onnxruntime's shape check.
+plane_fp16.onnx -- plane.onnx with a float16 boundary: image float16
+  [B, 3, H, W] (Cast to float32 inside), every output Cast to float16. Values =
+  plane.onnx rounded to float16 (about 5e-4 relative), any H x W, any B.
+baked_tabletop_ep0_000_fp16.onnx -- baked_tabletop_ep0_000.onnx with the same
+  float16 boundary (still only its baked 96 x 72 runs).
+
 baked_*.onnx (``--bake-depth``) -- ignores the image and outputs a point map
   baked from a depth map ((H,W) .npy in metres, or 16-bit PNG x --depth-scale)
   and the TRUE pinhole K::
@@ -88,6 +102,7 @@ Usage
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import os
@@ -118,6 +133,9 @@ MASK_IN = 0.75
 MASK_BORDER = 0.25
 MATMUL_N = 512
 MATMUL_CHAIN = 32
+# plane_fixed_48x36.onnx: the fixed input size (W, H) and the baked-in token count
+FIXED_W, FIXED_H = 48, 36
+TOKENS_FIXED = 1200
 
 # (output name, depth file under fixtures/tabletop, depth_scale for PNG, shift0, scale0)
 TABLETOP_BAKES = [
@@ -125,7 +143,11 @@ TABLETOP_BAKES = [
     ("baked_tabletop_ep1_000.onnx", "depth/ep1_000.npy", None, -0.2, 0.7),  # side camera, negative shift
 ]
 
+# the bake that also gets a float16-boundary twin (*_fp16.onnx, same sidecar)
+FP16_BAKE = "baked_tabletop_ep0_000.onnx"
+
 F = TensorProto.FLOAT
+F16 = TensorProto.FLOAT16
 I64 = TensorProto.INT64
 
 
@@ -286,6 +308,60 @@ def build_not_moge() -> onnx.ModelProto:
     g.op("MatMul", pooled, g.const(w), out="logits")
     g.outputs.append(helper.make_tensor_value_info("logits", F, ["N", 10]))
     return g.model("Not a MoGe model: a 10-way classifier head (for error tests).", dict(kind="not_moge"))
+
+
+# ------------------------------------------------------------ export flavours
+
+def _finish(m: onnx.ModelProto, name: str, flavour: str) -> onnx.ModelProto:
+    m.graph.name = name
+    m.doc_string += f"\n\nflavour: {flavour}"
+    helper.set_model_props(m, {**{p.key: p.value for p in m.metadata_props}, "flavour": flavour})
+    onnx.checker.check_model(m, full_check=True)
+    return m
+
+
+def fixed_shape_export(m: onnx.ModelProto, name: str, h: int, w: int) -> onnx.ModelProto:
+    """`m` as a TensorRT-style export: batch 1 and H x W fixed on the image and every output,
+    and no num_tokens input (it becomes a constant initializer TOKENS_FIXED)."""
+    m = copy.deepcopy(m)
+    g = m.graph
+    dims = {"batch_size": 1, "height": h, "width": w}
+    for vi in list(g.input) + list(g.output):
+        for d in vi.type.tensor_type.shape.dim:
+            if d.dim_param in dims:
+                d.dim_value = dims[d.dim_param]  # dim_value and dim_param are a oneof
+    tokens = next(i for i in g.input if i.name == "num_tokens")
+    g.input.remove(tokens)
+    g.initializer.append(numpy_helper.from_array(np.array(TOKENS_FIXED, np.int64), "num_tokens"))
+    return _finish(m, name, f"fixed shape [1,3,{h},{w}], no num_tokens input")
+
+
+def fp16_boundary_export(m: onnx.ModelProto, name: str) -> onnx.ModelProto:
+    """`m` with a float16 boundary: `image` float16 (Cast to float32 first), every output
+    Cast to float16 last. The values are `m`'s rounded to float16."""
+    m = copy.deepcopy(m)
+    g = m.graph
+    outs = [o.name for o in g.output]
+    for node in g.node:
+        for i, x in enumerate(node.input):
+            if x == "image":
+                node.input[i] = "image_f32"
+            elif x in outs:
+                node.input[i] = x + "_f32"
+        for i, x in enumerate(node.output):
+            if x in outs:
+                node.output[i] = x + "_f32"
+    nodes = [helper.make_node("Cast", ["image"], ["image_f32"], to=F, name="cast_image_to_f32")]
+    nodes += list(g.node)
+    nodes += [helper.make_node("Cast", [o + "_f32"], [o], to=F16, name=f"cast_{o}_to_f16") for o in outs]
+    del g.node[:]
+    g.node.extend(nodes)
+    for vi in g.input:
+        if vi.name == "image":
+            vi.type.tensor_type.elem_type = F16
+    for vi in g.output:
+        vi.type.tensor_type.elem_type = F16
+    return _finish(m, name, "float16 image and outputs")
 
 
 # --------------------------------------------------------------------- baking
@@ -490,6 +566,68 @@ def check_baked(path: Path, depth=None, K=None, shift0=None, scale0=None):
     print(f"ok  {path.name}: {w}x{h}, batch 2, wrong size rejected")
 
 
+def check_fixed(path: Path, h=FIXED_H, w=FIXED_W):
+    """Only image [1,3,h,w] (no num_tokens); plane values at h x w; other shapes refused."""
+    sess = session(path, quiet=True)
+    (inp,) = sess.get_inputs()
+    assert inp.name == "image" and inp.shape == [1, 3, h, w] and inp.type == "tensor(float)", inp
+    assert [o.shape for o in sess.get_outputs()] == [[1, h, w, 3], [1, h, w, 3], [1, h, w], [1]]
+    img = np.random.default_rng(0).random((1, 3, h, w), dtype=np.float32)
+    o = dict(zip([x.name for x in sess.get_outputs()], sess.run(None, {"image": img})))
+    r = plane_reference(h, w)
+    np.testing.assert_allclose(o["points"][0], r["points"], rtol=2e-6, atol=1e-6)
+    np.testing.assert_array_equal(o["mask"][0], r["mask"].astype(np.float32))
+    np.testing.assert_allclose(o["metric_scale"], SCALE0, rtol=0)
+    for shape in ((1, 3, h + 1, w), (2, 3, h, w)):
+        try:
+            sess.run(None, {"image": np.zeros(shape, np.float32)})
+            raise AssertionError(f"fixed export accepted {shape}")
+        except Exception as e:  # onnxruntime's input shape check
+            if isinstance(e, AssertionError):
+                raise
+    print(f"ok  {path.name}: image [1,3,{h},{w}] only, no num_tokens, plane values, other shapes rejected")
+
+
+def check_fp16_plane(path: Path, sizes=((48, 64), (30, 40))):
+    """float16 boundary; values = plane.onnx rounded to float16; the MoGe solve still recovers Z."""
+    sess = session(path)
+    assert [(i.name, i.type) for i in sess.get_inputs()] == [("image", "tensor(float16)"), ("num_tokens", "tensor(int64)")]
+    assert all(o.type == "tensor(float16)" for o in sess.get_outputs())
+    for h, w in sizes:
+        img = np.random.default_rng(0).random((2, 3, h, w)).astype(np.float16)
+        o = dict(zip([x.name for x in sess.get_outputs()],
+                     sess.run(None, {"image": img, "num_tokens": np.array(1200, np.int64)})))
+        r = plane_reference(h, w)
+        assert o["points"].dtype == np.float16 and o["points"].shape == (2, h, w, 3)
+        np.testing.assert_array_equal(o["points"][1], r["points"].astype(np.float32).astype(np.float16))
+        np.testing.assert_array_equal(o["mask"][0], r["mask"].astype(np.float16))
+        post = ref.postprocess(o["points"][0].astype(np.float32), o["mask"][0].astype(np.float32),
+                               float(o["metric_scale"][0]), fx=r["fx"])
+        v = post["mask"]
+        np.testing.assert_allclose(post["depth"][v], r["Z"][v], rtol=2e-3)
+    print(f"ok  {path.name}: float16 in/out at {sizes}, batch 2, depth within 2e-3")
+
+
+def check_fp16_baked(path: Path, twin: Path):
+    """Outputs = the float32 twin's rounded to float16; other sizes still fail."""
+    side = json.loads(twin.with_suffix(".json").read_text())
+    h, w = side["height"], side["width"]
+    a, b = session(path, quiet=True), session(twin, quiet=True)
+    tokens = np.array(1200, np.int64)
+    o16 = a.run(None, {"image": np.zeros((1, 3, h, w), np.float16), "num_tokens": tokens})
+    o32 = b.run(None, {"image": np.zeros((1, 3, h, w), np.float32), "num_tokens": tokens})
+    for x, y in zip(o16, o32):
+        assert x.dtype == np.float16
+        np.testing.assert_array_equal(x, y.astype(np.float16))
+    try:
+        a.run(None, {"image": np.zeros((1, 3, h + 1, w), np.float16), "num_tokens": tokens})
+        raise AssertionError("baked fp16 model accepted a wrong image size")
+    except Exception as e:
+        if isinstance(e, AssertionError):
+            raise
+    print(f"ok  {path.name}: = {twin.name} in float16, wrong size rejected")
+
+
 def check_not_moge(path: Path):
     sess = session(path)
     img = np.ones((2, 3, 20, 30), np.float32)
@@ -509,6 +647,8 @@ def build_all(outdir: Path, n: int, chain: int):
         "not_moge.onnx": build_not_moge(),
         "slow_plane.onnx": build_slow_plane(n, chain),
     }
+    models["plane_fixed_48x36.onnx"] = fixed_shape_export(models["plane.onnx"], "plane_fixed_48x36", FIXED_H, FIXED_W)
+    models["plane_fp16.onnx"] = fp16_boundary_export(models["plane.onnx"], "plane_fp16")
     for name, m in models.items():
         onnx.save(m, str(outdir / name))
         print(f"wrote {outdir / name} ({(outdir / name).stat().st_size} bytes)")
@@ -524,8 +664,12 @@ def build_all(outdir: Path, n: int, chain: int):
                      if l.strip() and json.loads(l)["depth"] == rel)
         Km = np.array(frame.get("K") or cams[frame["camera"]]["K"], np.float64)
         K = (Km[0, 0], Km[1, 1], Km[0, 2], Km[1, 2])
-        write_baked(load_depth(src, dscale), K, shift0, scale0, outdir / name,
-                    depth_src=os.path.relpath(src, outdir), depth_scale=dscale)
+        m = write_baked(load_depth(src, dscale), K, shift0, scale0, outdir / name,
+                        depth_src=os.path.relpath(src, outdir), depth_scale=dscale)
+        if name == FP16_BAKE:
+            out = outdir / FP16_BAKE.replace(".onnx", "_fp16.onnx")
+            onnx.save(fp16_boundary_export(m, out.stem), str(out))
+            print(f"wrote {out} ({out.stat().st_size} bytes)")
     depth, K = synthetic_tabletop()
     np.save(outdir / "baked_tabletop_synth_depth.npy", depth.astype(np.float32))
     write_baked(depth.astype(np.float32).astype(np.float64), K, 0.3, 0.9, outdir / "baked_tabletop_synth.onnx",
@@ -542,8 +686,13 @@ def check_all(outdir: Path, time_slow: bool):
     side = json.loads((outdir / "baked_tabletop_synth.json").read_text())
     K = [side["K"][k] for k in ("fx", "fy", "cx", "cy")]
     check_baked(outdir / "baked_tabletop_synth.onnx", depth, K, side["shift0"], side["scale0"])
+    check_fixed(outdir / "plane_fixed_48x36.onnx")
+    check_fp16_plane(outdir / "plane_fp16.onnx")
+    fp16_bake = outdir / FP16_BAKE.replace(".onnx", "_fp16.onnx")
+    if fp16_bake.exists():
+        check_fp16_baked(fp16_bake, outdir / FP16_BAKE)
     for p in sorted(outdir.glob("baked_*.onnx")):
-        if p.name == "baked_tabletop_synth.onnx":
+        if p.name == "baked_tabletop_synth.onnx" or p.stem.endswith("_fp16"):
             continue
         side = json.loads(p.with_suffix(".json").read_text())
         src = (p.parent / side["depth"]) if side.get("depth") else None
