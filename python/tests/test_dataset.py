@@ -162,8 +162,9 @@ def test_iterable_splits_by_shard(bank_dir):
             i = bank.frame_ids.index(fid)
             assert want[i] == view
             seen[i] += 1
+        # readers 2·rank and 2·rank + 1 of 4: shards s with s mod 4 among them
         shards_of = {bank.locate(bank.frame_ids.index(f))[0] for f, *_ in items}
-        assert shards_of == {s for s in range(3) if s % 2 == rank}
+        assert shards_of == {s for s in range(3) if s % 4 in (2 * rank, 2 * rank + 1)}
     assert seen == Counter({i: 1 for i in range(6)})
     # single process: every frame once, in the epoch's Rust order
     it = ViewBankIterable(bank, seed=9)
@@ -194,7 +195,8 @@ def test_readme_snippet_runs(bank_dir, tmp_path):
     out = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True,
                          text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    assert "observation.images.cam" in out.stdout
+    assert "torch.Size([4, 3, 72, 96]) torch.Size([4, 3, 72, 96]) torch.Size([4, 8, 8])" \
+        in out.stdout, out.stdout
 
 
 def test_train_example_runs(bank_dir):

@@ -126,7 +126,7 @@ def test_recoveries_invert_the_forward_processes(dtype):
     t = torch.tensor([0, 10, 50, 90, 99, 42])
     alpha, sigma = L.ddpm_alpha_sigma(t)
     x = L.noise_ddpm(a, noise, alpha, sigma)
-    tol = 1e-9 if dtype == torch.float64 else 5e-3  # α_99 ≈ 0.006 amplifies f32 rounding
+    tol = 1e-9 if dtype == torch.float64 else 5e-3  # 1/α_99 ≈ 2000 amplifies f32 rounding
     torch.testing.assert_close(L.recover_clean_ddpm(x, noise, t), a, rtol=0, atol=tol)
     tau = torch.tensor([0.0, 0.1, 0.5, 0.9, 1.0, 0.3])
     x = L.noise_flow(a, noise, tau)

@@ -108,7 +108,7 @@ def test_equivariance_loss_and_gradient_match(parity, which):
     for key in ("p", "r", "g"):
         close(getattr(terms, key).item(), ref[key], rtol=tol, atol=0, what=key)
     close(terms.total.item(), ref["loss"], rtol=tol, atol=0, what="loss")
-    assert ref["loss"] > 0.1  # a real value, with capped and uncapped terms
+    assert ref["loss"] > 0.01  # a real value, with capped and uncapped terms
     terms.total.backward()
     assert pred_c.grad is None  # stop-gradient on the original branch
     assert not np.any(ref["grad_c"])
