@@ -104,9 +104,20 @@ def test_equivariance_loss_and_gradient_match(parity, which):
     tol = 1e-6 if dtype == torch.float32 else 1e-12
     close(robot_c.detach().numpy(), ref["robot_c"], rtol=tol, atol=tol, what="psi orig")
     close(robot_s.detach().numpy(), ref["robot_s"], rtol=tol, atol=tol, what="psi synth")
+    # The loss on Rust's Ψ outputs: value and every term.
+    rc_rust = torch.tensor(ref["robot_c"], dtype=dtype)
+    rs_rust = torch.tensor(ref["robot_s"], dtype=dtype)
+    iso = equivariance_terms(rc_rust, rs_rust, valid)
+    for key, value in (("loss", iso.total), ("p", iso.p), ("r", iso.r), ("g", iso.g)):
+        close(value.item(), ref[key], rtol=tol, atol=0, what=key)
+    # End to end through Python's Ψ. In float32 θ = 2·acos(dot) is ill-conditioned for small
+    # angles (dθ ≈ 2·δ/θ for a one-ulp change δ of the dot product), so the rotation term alone
+    # moves by a few 1e-6 relative when Ψ's matmuls round differently from candle's; the total
+    # stays within 1e-6 (5.6e-7 here), the other terms within 1e-6.
     terms = equivariance_terms(robot_c, robot_s, valid)
-    for key in ("p", "r", "g"):
+    for key in ("p", "g"):
         close(getattr(terms, key).item(), ref[key], rtol=tol, atol=0, what=key)
+    close(terms.r.item(), ref["r"], rtol=10 * tol, atol=0, what="r")
     close(terms.total.item(), ref["loss"], rtol=tol, atol=0, what="loss")
     assert ref["loss"] > 0.01  # a real value, with capped and uncapped terms
     terms.total.backward()

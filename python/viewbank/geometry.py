@@ -157,6 +157,8 @@ def apply_frame_change(actions, change):
     if a.shape[-1] != ACTION_DIM or a.ndim < 2:
         raise ValueError(f"chunks must be [..., T, {ACTION_DIM}], got {a.shape}")
     pos, off, quat = change
+    lead = np.broadcast_shapes(a.shape[:-2], pos.shape[:-2])
+    a = np.broadcast_to(a, lead + a.shape[-2:])
     # Row vectors times transposed maps, as the Rust tensor path does.
     p = a[..., 0:3] @ np.swapaxes(pos, -1, -2) + off[..., None, :]
     q = quat_canonical(a[..., 3:7] @ np.swapaxes(quat, -1, -2))

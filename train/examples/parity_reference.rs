@@ -45,7 +45,11 @@ fn main() -> anyhow::Result<()> {
     };
 
     let specs = [
-        (TargetFrame::Camera, ActionRepr::Absolute, TargetFrame::Camera),
+        (
+            TargetFrame::Camera,
+            ActionRepr::Absolute,
+            TargetFrame::Camera,
+        ),
         (TargetFrame::Camera, ActionRepr::Delta, TargetFrame::Robot),
         (TargetFrame::Robot, ActionRepr::Absolute, TargetFrame::Robot),
     ];
@@ -65,9 +69,13 @@ fn main() -> anyhow::Result<()> {
                 items.push(item_json(&bank, &spec, &norm, it)?);
             }
         }
+        let kind = match repr {
+            ActionRepr::Absolute => "absolute",
+            ActionRepr::Delta => "delta",
+        };
         spec_json.push(json!({
             "action_frame": frame_name(frame),
-            "kind": match repr { ActionRepr::Absolute => "absolute", ActionRepr::Delta => "delta" },
+            "kind": kind,
             "state_frame": frame_name(state_frame),
             "normalizer": serde_json::to_value(&norm)?,
             "items": items,
@@ -226,8 +234,10 @@ fn equivariance_json(bank: &Bank, split: &Split, dt: DType) -> anyhow::Result<Va
     let b = items.len();
     let dev = Device::Cpu;
     // The inputs are rounded to the dtype first and written as such.
-    let var_c = Var::from_tensor(&Tensor::from_vec(pred_c, (b, t, ACTION_DIM), &dev)?.to_dtype(dt)?)?;
-    let var_s = Var::from_tensor(&Tensor::from_vec(pred_s, (b, t, ACTION_DIM), &dev)?.to_dtype(dt)?)?;
+    let var_c =
+        Var::from_tensor(&Tensor::from_vec(pred_c, (b, t, ACTION_DIM), &dev)?.to_dtype(dt)?)?;
+    let var_s =
+        Var::from_tensor(&Tensor::from_vec(pred_s, (b, t, ACTION_DIM), &dev)?.to_dtype(dt)?)?;
     let valid_t = Tensor::from_vec(valid.clone(), (b, t), &dev)?.to_dtype(dt)?;
     let robot_c = psi(var_c.as_tensor(), &norm, &mats_c)?;
     let robot_s = psi(var_s.as_tensor(), &norm, &mats_s)?;

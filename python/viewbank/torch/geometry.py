@@ -68,6 +68,8 @@ def apply_frame_change(actions: torch.Tensor, change) -> torch.Tensor:
     if actions.shape[-1] != ACTION_DIM or actions.dim() < 2:
         raise ValueError(f"chunks must be [..., T, {ACTION_DIM}], got {tuple(actions.shape)}")
     pos_t, off, quat_t = change
+    lead = torch.broadcast_shapes(actions.shape[:-2], pos_t.shape[:-2])
+    actions = actions.expand(lead + actions.shape[-2:])
     p = actions[..., 0:3] @ pos_t + off.unsqueeze(-2)
     q = canonicalize_quat(actions[..., 3:7] @ quat_t)
     return torch.cat([p, q, actions[..., 7:8]], dim=-1)
