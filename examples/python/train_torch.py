@@ -90,6 +90,17 @@ def sample(policy, gen, image, state, horizon, g):
     return x
 
 
+def open_loop_error_cm(policy, args, bank, normalizer, frames):
+    ev = ViewBankDataset(bank, frames=frames, pairs=False, normalizer=normalizer, camera=CAM)
+    batch = next(iter(DataLoader(ev, batch_size=len(ev))))
+    pred = sample(policy, args.generator, batch[f"observation.images.{CAM}"],
+                  batch.get("observation.state", torch.zeros(len(ev), 0)), bank.horizon,
+                  torch.Generator().manual_seed(args.seed))
+    robot = L.psi(pred, batch["observation.cam_from_robot"], normalizer)
+    truth = torch.stack([torch.from_numpy(bank.actions(f)) for f in frames]).to(robot.dtype)
+    return float(100 * (robot[..., :3] - truth[..., :3]).norm(dim=-1).mean())
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--bank", default="bank")
@@ -163,17 +174,11 @@ def main():
         epoch += 1
     print(f"{step} steps in {time.time() - started:.1f} s")
 
-    # Open-loop error on the held-out frames' original views, in the robot frame.
-    frames = heldout or train
-    ev = ViewBankDataset(bank, frames=frames, pairs=False, normalizer=ds.normalizer, camera=CAM)
-    batch = next(iter(DataLoader(ev, batch_size=len(ev))))
-    pred = sample(policy, args.generator, batch[f"observation.images.{CAM}"],
-                  batch.get("observation.state", torch.zeros(len(ev), 0)), bank.horizon,
-                  torch.Generator().manual_seed(args.seed))
-    robot = L.psi(pred, batch["observation.cam_from_robot"], ds.normalizer)
-    truth = torch.stack([torch.from_numpy(bank.actions(f)) for f in frames]).to(robot.dtype)
-    err_cm = 100 * (robot[..., :3] - truth[..., :3]).norm(dim=-1).mean()
-    print(f"held-out open-loop translation error: {err_cm:.1f} cm over {len(ev)} chunks")
+    # Open-loop error of sampled chunks on the original views, in the robot frame.
+    for name, frames in (("training", train), ("held-out", heldout)):
+        if frames:
+            err_cm = open_loop_error_cm(policy, args, bank, ds.normalizer, frames)
+            print(f"{name} open-loop translation error: {err_cm:.1f} cm over {len(frames)} chunks")
     if not torch.isfinite(loss):
         raise SystemExit("loss is not finite")
 

@@ -210,3 +210,4 @@ def test_train_example_runs(bank_dir):
     )
     assert out.returncode == 0, out.stdout + out.stderr
     assert "step   30" in out.stdout and "held-out open-loop translation error" in out.stdout
+    assert "training open-loop translation error" in out.stdout
