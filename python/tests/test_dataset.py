@@ -211,3 +211,20 @@ def test_train_example_runs(bank_dir):
     assert out.returncode == 0, out.stdout + out.stderr
     assert "step   30" in out.stdout and "held-out open-loop translation error" in out.stdout
     assert "training open-loop translation error" in out.stdout
+
+
+def test_iterable_reads_rank_and_world_from_torch_distributed(bank_dir, tmp_path, monkeypatch):
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'rendezvous'}", rank=0,
+                            world_size=1)
+    try:
+        it = ViewBankIterable(str(bank_dir), seed=1, shuffle=False)
+        assert [int(x["index"]) for x in it] == list(range(6))
+        # As rank 1 of 2 (one process stands in for it): shard 1 only, frames 2 and 3.
+        monkeypatch.setattr(dist, "get_rank", lambda *a, **kw: 1)
+        monkeypatch.setattr(dist, "get_world_size", lambda *a, **kw: 2)
+        assert [int(x["index"]) for x in it] == [2, 3]
+    finally:
+        monkeypatch.undo()
+        dist.destroy_process_group()
