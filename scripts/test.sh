@@ -8,10 +8,15 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-venv.sh
 cargo test --workspace --all-targets --locked "$@"
+# The Python package's tests run the binaries cargo test just built (`--all-targets` builds
+# the examples, among them the parity reference); python/tests/conftest.py builds them with
+# cargo itself when these variables are unset.
 target=${CARGO_TARGET_DIR:-target}
 case "$target" in /*) ;; *) target="$PWD/$target" ;; esac
-# `--all-targets` built the examples too; this is a no-op unless "$@" changed the profile.
-cargo build --locked -q -p viewbank --bin viewbank -p viewbank-train --example parity_reference
-VIEWBANK_BIN="$target/debug/viewbank" \
-VIEWBANK_PARITY_BIN="$target/debug/examples/parity_reference" \
-  .venv/bin/python -m pytest -q -p no:cacheprovider python/tests
+profile=debug
+for arg in "$@"; do [ "$arg" = --release ] && profile=release; done
+if [ -x "$target/$profile/viewbank" ] && [ -x "$target/$profile/examples/parity_reference" ]; then
+  export VIEWBANK_BIN="$target/$profile/viewbank"
+  export VIEWBANK_PARITY_BIN="$target/$profile/examples/parity_reference"
+fi
+.venv/bin/python -m pytest -q -p no:cacheprovider python/tests
