@@ -1,8 +1,22 @@
 #!/usr/bin/env bash
 # The whole test suite, from a fresh clone: installs what the tests need (the Python
-# environment in .venv with numpy, safetensors, onnx and the onnxruntime wheel whose
-# libonnxruntime.so the CLI loads), then runs every test of the workspace.
+# environment in .venv with numpy, safetensors, onnx, the onnxruntime wheel whose
+# libonnxruntime.so the CLI loads, torch, pytest and the python/ package), then runs every
+# test of the workspace, then the Python package's tests (python/tests) against the debug
+# binaries that cargo test built.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-venv.sh
 cargo test --workspace --all-targets --locked "$@"
+# The Python package's tests run the binaries cargo test just built (`--all-targets` builds
+# the examples, among them the parity reference); python/tests/conftest.py builds them with
+# cargo itself when these variables are unset.
+target=${CARGO_TARGET_DIR:-target}
+case "$target" in /*) ;; *) target="$PWD/$target" ;; esac
+profile=debug
+for arg in "$@"; do [ "$arg" = --release ] && profile=release; done
+if [ -x "$target/$profile/viewbank" ] && [ -x "$target/$profile/examples/parity_reference" ]; then
+  export VIEWBANK_BIN="$target/$profile/viewbank"
+  export VIEWBANK_PARITY_BIN="$target/$profile/examples/parity_reference"
+fi
+.venv/bin/python -m pytest -q -p no:cacheprovider python/tests
