@@ -26,15 +26,19 @@ use std::path::Path;
 
 /// Tolerance on rigidity and composition (absolute, on matrix entries).
 pub const MATRIX_TOL: f64 = 1e-9;
-/// Slack on the translation bound (metres) and rotation bound (degrees).
+/// Slack on the translation bound, metres.
 pub const BOUND_TOL_M: f64 = 1e-9;
+/// Slack on the rotation bound, degrees.
 pub const BOUND_TOL_DEG: f64 = 1e-6;
 
 /// Outcome of `verify`.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct VerifyReport {
+    /// Shards checked.
     pub shards: usize,
+    /// Frames in the checked shards.
     pub frames: usize,
+    /// Views in the checked shards.
     pub views: usize,
     /// Every violation found (empty = the bank is valid).
     pub problems: Vec<String>,

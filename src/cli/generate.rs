@@ -96,6 +96,7 @@ pub struct GenerateArgs {
     pub json: bool,
 }
 
+/// Parses `--resize WxH` (pixels, each side 1..=MAX_RESIZE_SIDE).
 pub fn parse_resize(s: &str) -> Result<(u32, u32), String> {
     let (w, h) = s
         .split_once(['x', 'X'])

@@ -53,9 +53,13 @@ impl Precision {
 /// Precision of each tensor viewbank exchanges with the model.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 pub struct Precisions {
+    /// Of the `image` input.
     pub image: Precision,
+    /// Of the `points` output.
     pub points: Precision,
+    /// Of the `mask` output.
     pub mask: Precision,
+    /// Of the `metric_scale` output.
     pub metric_scale: Precision,
 }
 
@@ -86,6 +90,7 @@ pub struct ExportFlavour {
     pub fixed_batch: bool,
     /// The export has a `num_tokens` input (else the token count is fixed by the export).
     pub has_num_tokens: bool,
+    /// Precision of each exchanged tensor (float16 is converted at the boundary).
     pub precision: Precisions,
 }
 

@@ -36,12 +36,15 @@ impl Device {
 /// Raw outputs of one image.
 #[derive(Clone, Debug)]
 pub struct RawOutput {
+    /// Output width, pixels (the inference size).
     pub width: u32,
+    /// Output height, pixels.
     pub height: u32,
     /// `[H, W, 3]` row-major.
     pub points: Vec<f32>,
     /// `[H, W]` probabilities.
     pub mask: Vec<f32>,
+    /// Metric scale: metres per unit of `points` (after the shift).
     pub metric_scale: f32,
 }
 
@@ -49,6 +52,7 @@ pub struct RawOutput {
 pub struct MogeModel {
     session: Session,
     flavour: ExportFlavour,
+    /// The model file.
     pub path: PathBuf,
 }
 

@@ -32,11 +32,13 @@ pub const PROVIDERS: [&str; 5] = [
 /// What was found and loaded.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct RuntimeInfo {
+    /// Path of the loaded `libonnxruntime.so`.
     pub library: PathBuf,
     /// Where it was found (`--ort-lib`, `ORT_DYLIB_PATH`, `.venv`, `python3`).
     pub found_via: String,
     /// Version from the library's file name (`libonnxruntime.so.1.31.1` → `1.31.1`).
     pub version: Option<String>,
+    /// ONNX Runtime's own build string.
     pub build_info: String,
     /// Each known provider and whether this build has it.
     pub providers: Vec<(String, bool)>,
@@ -45,7 +47,9 @@ pub struct RuntimeInfo {
 /// A loaded runtime with its one process-wide environment.
 #[derive(Clone)]
 pub struct OrtRuntime {
+    /// The process-wide ONNX Runtime environment.
     pub env: ort::environment::Environment,
+    /// What was loaded, for `doctor` and errors.
     pub info: RuntimeInfo,
 }
 

@@ -74,8 +74,11 @@ impl InferenceSize {
 /// Settings of MoGe inference.
 #[derive(Clone, Debug)]
 pub struct MogeOptions {
+    /// The ONNX model file.
     pub model: PathBuf,
+    /// `--ort-lib`: the libonnxruntime to load (else searched).
     pub ort_lib: Option<PathBuf>,
+    /// Execution device (CPU or CUDA).
     pub device: Device,
     /// `num_tokens` fed to the model.
     pub num_tokens: i64,
@@ -96,6 +99,7 @@ pub struct MogeSource {
     size: InferenceSize,
     opts: MogeOptions,
     model_sha256: String,
+    /// The loaded runtime.
     pub runtime: OrtRuntime,
 }
 

@@ -126,14 +126,17 @@ impl Bank {
         (self.index.height as usize, self.index.width as usize)
     }
 
+    /// The id of frame `i`.
     pub fn frame_id(&self, i: usize) -> &str {
         &self.frame_ids[i]
     }
 
+    /// The episode of frame `i`, when the bank has episodes.
     pub fn episode(&self, i: usize) -> Option<&str> {
         self.episodes[i].as_deref()
     }
 
+    /// The instruction of frame `i`, when the bank has instructions.
     pub fn instruction(&self, i: usize) -> Option<&str> {
         self.instructions[i].as_deref()
     }

@@ -49,8 +49,11 @@ impl std::str::FromStr for EvalSplit {
 /// Mean errors over valid positions, and the final position's errors and success rate.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct ErrorStats {
+    /// Mean translation error ‖p̂ − p‖ in the robot frame, cm.
     pub translation_cm: f64,
+    /// Mean rotation error 2·acos(|⟨q̂, q⟩|), degrees.
     pub rotation_deg: f64,
+    /// Mean gripper error |ĝ − g|.
     pub gripper: f64,
     /// Chunk positions averaged over.
     pub positions: usize,
@@ -68,15 +71,23 @@ pub struct ErrorStats {
 /// The evaluation of one checkpoint.
 #[derive(Clone, Debug, Serialize)]
 pub struct EvalReport {
+    /// The checkpoint directory evaluated.
     pub checkpoint: String,
+    /// Its training step.
     pub step: u64,
+    /// The variant it was trained as.
     pub variant: crate::config::Variant,
+    /// Its generator (DDPM or flow).
     pub generator: Generator,
+    /// Which frames were evaluated.
     pub split: EvalSplit,
+    /// Frames evaluated.
     pub frames: usize,
     /// The success radius, cm.
     pub success_radius_cm: f64,
+    /// Errors on the original views.
     pub original: ErrorStats,
+    /// Errors on the synthesized views.
     pub synthesized: ErrorStats,
 }
 
@@ -305,10 +316,15 @@ impl FrameEval<'_> {
 
 /// Draws normalized chunks from the policy.
 pub struct ChunkSampler<'a> {
+    /// The policy's weights.
     pub params: &'a Params,
+    /// The policy's shape.
     pub policy: &'a PolicyConfig,
+    /// DDPM or flow sampling.
     pub generator: Generator,
+    /// The DDPM schedule (used by DDPM sampling).
     pub ddpm: &'a Ddpm,
+    /// Where the tensors live.
     pub device: &'a Device,
 }
 
