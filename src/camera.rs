@@ -19,6 +19,10 @@ pub struct Intrinsics {
     pub skew: f64,
 }
 
+/// Focal lengths at or beyond this many pixels are refused (no real camera; it would make
+/// projections overflow).
+pub const MAX_FOCAL_PX: f64 = 1e7;
+
 impl Intrinsics {
     /// Parses and validates a 3×3 row-major K: finite, `K[1][0] = K[2][0] = K[2][1] = 0`,
     /// `K[2][2] = 1`, `fx > 0`, `fy > 0`.
@@ -40,6 +44,12 @@ impl Intrinsics {
         if k.fx <= 0.0 || k.fy <= 0.0 {
             return Err(format!(
                 "K focal lengths must be positive, found fx = {}, fy = {}",
+                k.fx, k.fy
+            ));
+        }
+        if k.fx >= MAX_FOCAL_PX || k.fy >= MAX_FOCAL_PX {
+            return Err(format!(
+                "K focal lengths must be below {MAX_FOCAL_PX:e} pixels, found fx = {}, fy = {}",
                 k.fx, k.fy
             ));
         }

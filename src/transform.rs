@@ -55,6 +55,21 @@ pub fn orthonormality_error(r: &Matrix3<f64>) -> (f64, f64) {
 /// `{"translation": [x, y, z], "quaternion_xyzw": [x, y, z, w]}` (metres, unit quaternion).
 /// Errors are short messages; the caller adds file, line and key.
 pub fn parse_pose(value: &serde_json::Value) -> Result<Matrix4<f64>, String> {
+    let m = parse_pose_unbounded(value)?;
+    let t = translation_of(&m).norm();
+    if t > MAX_CALIBRATION_TRANSLATION_M {
+        return Err(format!(
+            "translation |t| = {t:e} m is beyond {MAX_CALIBRATION_TRANSLATION_M:e} m (not a camera calibration)"
+        ));
+    }
+    Ok(m)
+}
+
+/// Largest camera translation accepted in a calibration, metres (a bound far beyond any real
+/// rig that keeps every composed transform finite).
+pub const MAX_CALIBRATION_TRANSLATION_M: f64 = 1e4;
+
+fn parse_pose_unbounded(value: &serde_json::Value) -> Result<Matrix4<f64>, String> {
     match value {
         serde_json::Value::Array(_) => {
             let rows = parse_matrix(value, 4, 4)?;

@@ -172,6 +172,9 @@ fn index_shard(
         .get(tensor::SOURCE_IMAGE)
         .filter(|t| t.shape.len() == 4)
         .map(|t| (t.shape[2] as u32, t.shape[1] as u32));
+    let config = shard.config()?;
+    let first_frame_index = shard.first_frame_index()?;
+    check_frame_range(&shard, s, &config, first_frame_index)?;
     let bytes = shard.header.file_bytes;
     let sha256 = match known.get(&name) {
         Some((b, sha)) if *b == bytes => sha.clone(),
@@ -181,16 +184,48 @@ fn index_shard(
         entry: ShardEntry {
             file: name,
             frames: shard.frames(),
-            first_frame_index: shard.first_frame_index()?,
+            first_frame_index,
             bytes,
             sha256,
         },
-        config: shard.config()?,
+        config,
         manifest_frames: shard.manifest_frames()?,
         failed: shard.failed()?,
         coverage: read_f32s(&read_tensor(&shard, tensor::COVERAGE)?),
         size,
     })
+}
+
+/// A shard holds the frames its file name implies: shard s starts at manifest frame
+/// s · frames_per_shard (so a shard copied or renamed over another is refused), and its
+/// `frame_index` values increase strictly inside that range.
+fn check_frame_range(
+    shard: &ShardFile,
+    s: usize,
+    config: &BankConfig,
+    first_frame_index: usize,
+) -> Result<()> {
+    let fps = config.frames_per_shard as usize;
+    let start = s.saturating_mul(fps);
+    let bad = |msg: String| Err(Error::bank_layout(&shard.path, msg));
+    if first_frame_index != start {
+        return bad(format!(
+            "holds frames from {first_frame_index} on, but by its name it is shard {s} and must start at frame {start} (copied or renamed from another shard?)"
+        ));
+    }
+    let frame_index = crate::bank::reader::read_i64s(&read_tensor(shard, tensor::FRAME_INDEX)?);
+    let mut prev: Option<i64> = None;
+    for (i, &fi) in frame_index.iter().enumerate() {
+        let inside = usize::try_from(fi).is_ok_and(|f| (start..start + fps).contains(&f));
+        if !inside || prev.is_some_and(|p| fi <= p) {
+            return bad(format!(
+                "frame_index[{i}] = {fi} is not increasing within [{start}, {})",
+                start + fps
+            ));
+        }
+        prev = Some(fi);
+    }
+    Ok(())
 }
 
 /// [`build_index`], taking the sha256 of shards this process has just written (file name →

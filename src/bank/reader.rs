@@ -45,10 +45,33 @@ pub fn read_index(root: &Path) -> Result<BankIndex> {
     let (value, path) = read_index_value(root)?;
     let found = value.get("format").and_then(|f| f.as_str()).unwrap_or("");
     check_format(found, &path)?;
-    serde_json::from_value(value).map_err(|e| Error::BankIndex {
+    let index: BankIndex = serde_json::from_value(value).map_err(|e| Error::BankIndex {
         msg: format!("bad index.json ({e})"),
-        path,
-    })
+        path: path.clone(),
+    })?;
+    check_shard_names(&index, &path)?;
+    Ok(index)
+}
+
+/// Every shard `index.json` names is a plain shard file name of the bank
+/// (`shard-NNNNN.safetensors`), in increasing order: nothing outside the bank directory is
+/// ever opened. (A partial index, `index --allow-partial`, may skip numbers.)
+fn check_shard_names(index: &BankIndex, path: &Path) -> Result<()> {
+    let mut prev: Option<usize> = None;
+    for (i, entry) in index.shards.iter().enumerate() {
+        let s = schema::parse_shard_file_name(&entry.file);
+        if s.is_none() || s <= prev {
+            return Err(Error::BankIndex {
+                msg: format!(
+                    "shards[{i}].file is `{}`, expected a shard file name of the bank (shard-NNNNN.safetensors, in increasing order)",
+                    entry.file
+                ),
+                path: path.to_path_buf(),
+            });
+        }
+        prev = s;
+    }
+    Ok(())
 }
 
 /// Just the config of `ROOT/index.json` (what resume compares), whatever else it holds.

@@ -1,0 +1,92 @@
+//! Part of issue #12 (the bank's trust boundary): the cases of its list that this round
+//! handles, each failing on the main before it.
+//! - 3: a shard copied over another is refused by `index` (a shard's frame range comes from its
+//!   file name and the config, not from its own metadata);
+//! - 4: non-finite or absurd calibration is refused when the dataset loads;
+//! - 8: `index.json` names only the bank's own shard files.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use common::*;
+use serde_json::json;
+use std::ffi::OsStr;
+
+#[test]
+fn issue12_a_shard_copied_over_another_never_indexes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bank = tmp.path().join("bank");
+    generate_ok(&fixtures(), &bank, &["--frames-per-shard", "2", "--quiet"]);
+    std::fs::copy(
+        bank.join("shard-00000.safetensors"),
+        bank.join("shard-00001.safetensors"),
+    )
+    .unwrap();
+    let run = viewbank([OsStr::new("index"), bank.as_os_str()]);
+    run.expect_code(1);
+    assert!(
+        run.stderr.contains("shard-00001.safetensors")
+            && run.stderr.contains("must start at frame 2"),
+        "{}",
+        run.stderr
+    );
+    // The old index.json still describes the real shard 1, and verify says it changed.
+    let run = viewbank([OsStr::new("verify"), bank.as_os_str()]);
+    assert_ne!(run.code, 0, "{}", run.stdout);
+}
+
+#[test]
+fn issue12_index_json_names_only_the_banks_own_shards() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bank = tmp.path().join("bank");
+    generate_ok(&fixtures(), &bank, &["--quiet"]);
+    let path = bank.join("index.json");
+    let mut index = read_index(&bank);
+    index["shards"][0]["file"] = json!("/etc/hostname");
+    std::fs::write(&path, serde_json::to_string_pretty(&index).unwrap()).unwrap();
+    for cmd in ["verify", "inspect"] {
+        let run = viewbank([OsStr::new(cmd), bank.as_os_str()]);
+        run.expect_code(1);
+        assert!(
+            run.stderr.contains("/etc/hostname") && run.stderr.contains("index.json"),
+            "{cmd}: {}",
+            run.stderr
+        );
+    }
+}
+
+#[test]
+fn issue12_absurd_calibration_is_refused_at_load() {
+    for (what, edit) in [
+        (
+            "translation",
+            Box::new(|c: &mut serde_json::Map<String, serde_json::Value>| {
+                c["robot_from_cam"]["translation"][0] = json!(1.7e308);
+            }) as Box<dyn Fn(&mut serde_json::Map<String, serde_json::Value>)>,
+        ),
+        (
+            "focal",
+            Box::new(|c: &mut serde_json::Map<String, serde_json::Value>| {
+                c["K"][0][0] = json!(1e8);
+            }),
+        ),
+    ] {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = copy_fixtures(tmp.path());
+        let cams = read_cameras(&ds);
+        let name = cams.keys().next().unwrap().clone();
+        edit_camera(&ds, &name, |c| edit(c));
+        let bank = tmp.path().join("bank");
+        let run = generate(&ds, &bank, &["--quiet"]);
+        run.expect_code(1);
+        let lines: Vec<&str> = run.stderr.lines().collect();
+        assert_eq!(lines.len(), 1, "{what}: {lines:?}");
+        assert!(
+            lines[0].contains(&name) && lines[0].contains("cameras.json"),
+            "{what}: {}",
+            lines[0]
+        );
+        assert!(!bank.join("shard-00000.safetensors").exists(), "{what}");
+    }
+}
