@@ -90,3 +90,44 @@ fn issue12_absurd_calibration_is_refused_at_load() {
         assert!(!bank.join("shard-00000.safetensors").exists(), "{what}");
     }
 }
+
+/// A dataset of `n` frames reusing the fixture's images (distinct ids, so distinct views).
+fn many_frames(dir: &std::path::Path, n: usize) -> std::path::PathBuf {
+    let ds = copy_fixtures(dir);
+    let frames = read_manifest(&ds);
+    let many: Vec<_> = (0..n)
+        .map(|i| {
+            let mut f = frames[i % frames.len()].clone();
+            f.insert("id".into(), json!(format!("copy{i:04}")));
+            f
+        })
+        .collect();
+    write_manifest(&ds, &many);
+    ds
+}
+
+#[test]
+fn issue12_shards_waiting_to_sync_are_bounded_not_open_files() {
+    // One shard per frame under a small descriptor limit: with an unbounded queue of shards
+    // waiting for fsync, each holding its file open, a fast writer runs out of descriptors.
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = many_frames(tmp.path(), 300);
+    let bank = tmp.path().join("bank");
+    let script = format!(
+        "ulimit -n 16 && exec '{}' generate '{}' --out '{}' --frames-per-shard 1 --views 2 --resize 32x24 --quiet",
+        BIN,
+        ds.display(),
+        bank.display()
+    );
+    let out = std::process::Command::new("sh")
+        .args(["-c", &script])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(shard_names(&bank).len(), 300);
+    assert_verifies(&bank);
+}

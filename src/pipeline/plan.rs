@@ -65,6 +65,10 @@ pub struct Budget {
     pub render_window: usize,
     /// Rendered frames queued for the writer (one: the writer keeps up or rendering waits).
     pub writer_queue: usize,
+    /// Finished shards waiting for the syncer (each holds an open file until it is synced and
+    /// renamed): a small fixed number, so a slow disk makes the writer wait instead of the run
+    /// running out of file descriptors.
+    pub sync_queue: usize,
     /// View buffers kept for reuse: every frame that can be in flight at once (render
     /// window + writer queue + the writer's own frame, plus [`FRAME_HEADROOM`]) times the
     /// buffers one frame holds (its K views and up to two rejected candidates).
@@ -75,6 +79,9 @@ pub struct Budget {
     /// Point clouds kept for reuse (one per frame being rendered; a generous bound).
     pub clouds: usize,
 }
+
+/// Finished shards that may wait for the syncer at once (see [`Budget::sync_queue`]).
+pub const SHARDS_AWAITING_SYNC: usize = 2;
 
 /// Frames beyond the render window, writer queue and writer whose buffers the pools keep:
 /// buffers on their way back from the writer and frames the geometry stage has decoded ahead.
@@ -106,6 +113,7 @@ impl Budget {
             prepared_queue: 2 * geometry_chunk,
             render_window,
             writer_queue,
+            sync_queue: SHARDS_AWAITING_SYNC,
             rgb_buffers,
             mask_buffers: rgb_buffers + frames_per_shard * views,
             clouds: 64,

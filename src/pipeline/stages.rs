@@ -8,7 +8,7 @@
 //!                                                   ▼ (bounded: writer_queue)
 //!                              writer thread (ShardWriter per shard)
 //!                                                   │ PendingShard + ShardWritten
-//!                                                   ▼ (unbounded: one entry per shard)
+//!                                                   ▼ (bounded: sync_queue shards)
 //!                              syncer thread (fsync + rename, progress.shard_done)
 //! ```
 //!
@@ -32,7 +32,7 @@ use crate::imageio::{Rgb8, read_rgb};
 use crate::progress::Progress;
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, Sender, SyncSender, channel, sync_channel};
+use std::sync::mpsc::{Receiver, SyncSender, channel, sync_channel};
 use std::time::Instant;
 
 /// What the stages did.
@@ -62,7 +62,7 @@ pub(crate) fn run_stages(
     let frames: Vec<&Frame> = todo.iter().flat_map(|&s| plan.shard_frames(s)).collect();
     let geometry_ns = AtomicU64::new(0);
     let (frame_tx, frame_rx) = sync_channel::<FrameOutcome>(plan.budget.writer_queue);
-    let (shard_tx, shard_rx) = channel::<(PendingShard, ShardWritten)>();
+    let (shard_tx, shard_rx) = sync_channel::<(PendingShard, ShardWritten)>(plan.budget.sync_queue);
     let (prep_tx, prep_rx) = sync_channel::<Result<Prepared>>(plan.budget.prepared_queue);
     let written = std::thread::scope(|scope| -> Result<Vec<ShardWritten>> {
         let writer = scope.spawn(|| write_stage(plan, todo, frame_rx, shard_tx));
@@ -248,7 +248,7 @@ fn write_stage(
     plan: &Plan<'_>,
     todo: &[usize],
     frames: Receiver<FrameOutcome>,
-    syncer: Sender<(PendingShard, ShardWritten)>,
+    syncer: SyncSender<(PendingShard, ShardWritten)>,
 ) -> Result<()> {
     for &s in todo {
         let mut shard = ShardWriter::begin(plan, s)?;
