@@ -157,6 +157,7 @@ impl Dataset {
             path: frames_path.clone(),
         })?;
 
+        let frames_text = frames_text.strip_prefix('\u{feff}').unwrap_or(frames_text);
         let mut frames = Vec::new();
         let mut ids = HashSet::new();
         for (line_no, line) in frames_text.lines().enumerate() {
@@ -248,6 +249,8 @@ fn consistent(
 }
 
 fn parse_cameras(bytes: &[u8], path: &Path, opts: LoadOptions) -> Result<BTreeMap<String, Camera>> {
+    // A UTF-8 byte-order mark (as some editors write) is not part of the JSON.
+    let bytes = bytes.strip_prefix(b"\xef\xbb\xbf").unwrap_or(bytes);
     let value: Value = serde_json::from_slice(bytes).map_err(|e| Error::Dataset {
         msg: format!(
             "invalid JSON in cameras table (line {}, column {}: {e})",
@@ -292,7 +295,7 @@ fn parse_cameras(bytes: &[u8], path: &Path, opts: LoadOptions) -> Result<BTreeMa
                 .and_then(Value::as_u64)
                 .filter(|&x| x > 0 && x <= 65_535)
                 .map(|x| x as u32)
-                .ok_or_else(|| format!("`{key}` must be a positive integer (pixels)"))
+                .ok_or_else(|| format!("`{key}` must be an integer in 1..=65535 (pixels)"))
         };
         let width = dim("width").map_err(err)?;
         let height = dim("height").map_err(err)?;

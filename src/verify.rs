@@ -136,6 +136,12 @@ fn verify_shard(
 /// The index's own totals against the shards.
 fn index_problems(index: &BankIndex, coverage_all: &[f32]) -> Vec<String> {
     let mut p = Vec::new();
+    if index.views != index.config.views {
+        p.push(format!(
+            "index.json: views is {}, its config says {}",
+            index.views, index.config.views
+        ));
+    }
     let total: usize = index.shards.iter().map(|s| s.frames).sum();
     if total != index.frames_written {
         p.push(format!(

@@ -131,3 +131,44 @@ fn issue12_shards_waiting_to_sync_are_bounded_not_open_files() {
     assert_eq!(shard_names(&bank).len(), 300);
     assert_verifies(&bank);
 }
+
+#[test]
+fn issue12_small_cases_of_item_10() {
+    // A UTF-8 byte-order mark before cameras.json and frames.jsonl is not an error, and the
+    // bank is the one made from the same files without it (bar the dataset digest).
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = copy_fixtures(tmp.path());
+    for f in ["cameras.json", "frames.jsonl"] {
+        let bytes = std::fs::read(ds.join(f)).unwrap();
+        std::fs::write(ds.join(f), [b"\xef\xbb\xbf".as_slice(), &bytes].concat()).unwrap();
+    }
+    let bank = tmp.path().join("bom");
+    generate_ok(&ds, &bank, &["--quiet"]);
+    assert_verifies(&bank);
+
+    // A camera wider than the cap says what the cap is.
+    let ds = copy_fixtures(&tmp.path().join("wide"));
+    edit_camera(&ds, "front", |c| {
+        c["width"] = json!(100_000);
+    });
+    let run = generate(&ds, &tmp.path().join("wide-bank"), &["--quiet"]);
+    run.expect_code(1);
+    assert!(run.stderr.contains("1..=65535"), "{}", run.stderr);
+
+    // A wrong `views` in index.json does not verify.
+    let mut index = read_index(&bank);
+    index["views"] = json!(9);
+    std::fs::write(
+        bank.join("index.json"),
+        serde_json::to_string_pretty(&index).unwrap(),
+    )
+    .unwrap();
+    let run = viewbank([OsStr::new("verify"), bank.as_os_str()]);
+    assert_ne!(run.code, 0);
+    assert!(
+        format!("{}{}", run.stdout, run.stderr).contains("views is 9"),
+        "{}{}",
+        run.stdout,
+        run.stderr
+    );
+}
