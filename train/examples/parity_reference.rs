@@ -11,10 +11,10 @@ use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::{Value, json};
 use std::path::PathBuf;
-use viewbank_train::actions::{ACTION_DIM, ActionRepr, FrameChange, apply_changes};
+use viewbank_train::actions::{ACTION_DIM, ActionRepr};
 use viewbank_train::bank::Bank;
 use viewbank_train::data::{Normalizer, Split, TargetFrame, TargetSpec, valid_mask};
-use viewbank_train::objectives::{EquivarianceConfig, equivariance_terms, scalar, unit_quat};
+use viewbank_train::objectives::{EquivarianceConfig, equivariance_terms, scalar};
 use viewbank_train::sampler::{EpochCache, Item, Sampler};
 
 const SEED: u64 = 7;
@@ -165,23 +165,16 @@ fn item_json(bank: &Bank, spec: &TargetSpec, norm: &Normalizer, it: Item) -> any
     }))
 }
 
-/// Ψ as the trainer applies it: un-normalize, unit quaternion, camera → robot.
-fn psi(chunk: &Tensor, norm: &Normalizer, mats: &[[f64; 16]]) -> candle_core::Result<Tensor> {
-    let (dev, dt) = (chunk.device(), chunk.dtype());
-    let std = Tensor::new(&norm.action_std, dev)?
-        .to_dtype(dt)?
-        .reshape((1, 1, ACTION_DIM))?;
-    let mean = Tensor::new(&norm.action_mean, dev)?
-        .to_dtype(dt)?
-        .reshape((1, 1, ACTION_DIM))?;
-    let un = chunk.broadcast_mul(&std)?.broadcast_add(&mean)?;
-    let q = unit_quat(&un.narrow(2, 3, 4)?)?;
-    let un = Tensor::cat(&[&un.narrow(2, 0, 3)?, &q, &un.narrow(2, 7, 1)?], 2)?;
-    let changes: Vec<FrameChange> = mats
-        .iter()
-        .map(|m| FrameChange::camera_to_robot(m, ActionRepr::Absolute))
-        .collect();
-    apply_changes(&un, &changes)
+/// Ψ exactly as the trainer applies it (`viewbank_train::trainer::psi`): un-normalize, unit
+/// quaternion, camera → robot.
+fn psi(chunk: &Tensor, norm: &Normalizer, mats: &[[f64; 16]]) -> anyhow::Result<Tensor> {
+    let flat: Vec<f64> = mats.iter().flatten().copied().collect();
+    Ok(viewbank_train::trainer::psi(
+        chunk,
+        norm,
+        &flat,
+        ActionRepr::Absolute,
+    )?)
 }
 
 /// L_eq of batch 0 (camera-frame absolute targets) with perturbed "predictions", and its
