@@ -120,6 +120,8 @@ fn benches(c: &mut Criterion) {
         width: 128,
         actions: Some((8, 8)),
         state: Some(8),
+        action_valid: true,
+        lerobot: false,
     };
     let specs = shard_tensors(&dims);
     let blobs: Vec<Vec<u8>> = specs.iter().map(|s| vec![0u8; s.bytes()]).collect();

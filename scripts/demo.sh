@@ -9,6 +9,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 DATASET=${1:-fixtures/tabletop}
 OUT=${2:-bank}
+bash scripts/setup-system.sh
 bash scripts/setup-venv.sh
 cargo build --release --locked -p viewbank -p viewbank-train
 VB=target/release/viewbank
@@ -29,6 +30,14 @@ if [ "$DATASET" = fixtures/tabletop ]; then
   head -n 1 fixtures/tabletop/frames.jsonl | sed 's/, "depth": "[^"]*"//' > "$tmp/frames.jsonl"
   "$VB" generate "$tmp" --out "$OUT-moge" --model fixtures/models/baked_tabletop_ep0_000.onnx --overwrite
   "$VB" verify "$OUT-moge"
+  echo "== generate from a LeRobot v3.0 dataset (fixtures/lerobot/v30, written by lerobot 0.4.4; video"
+  echo "   decoded by ffmpeg; calibration from a camera table; geometry from the constant-depth test model)"
+  "$VB" generate fixtures/lerobot/v30 --out "$OUT-lerobot" --calibration fixtures/lerobot/cameras.json \
+    --model fixtures/models/plane.onnx --overwrite
+  "$VB" verify "$OUT-lerobot"
+  "$VB" preview "$OUT-lerobot" --frames 2 --masks --out "$OUT-lerobot-preview.png"
+  rm -rf runs/demo-lerobot
+  "$VT" train --bank "$OUT-lerobot" --variant oc-vla++ --generator flow --steps 20 --batch 8 --out runs/demo-lerobot
 fi
 
 echo "== train the reference OC-VLA++ policy on $OUT (a short run) and evaluate it"

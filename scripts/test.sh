@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
-# The whole test suite, from a fresh clone: installs what the tests need (the Python
+# The whole test suite, from a fresh clone: installs what the tests need (Debian's ffmpeg for
+# LeRobot videos, scripts/setup-system.sh; the Python
 # environment in .venv with numpy, safetensors, onnx, the onnxruntime wheel whose
 # libonnxruntime.so the CLI loads, torch, pytest and the python/ package), then runs every
 # test of the workspace, then the Python package's tests (python/tests) against the debug
 # binaries that cargo test built.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+bash scripts/setup-system.sh
 bash scripts/setup-venv.sh
 cargo test --workspace --all-targets --locked "$@"
 # The Python package's tests run the binaries cargo test just built (`--all-targets` builds

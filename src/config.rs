@@ -30,6 +30,11 @@ pub struct BankConfig {
     pub resize: Option<[u32; 2]>,
     /// The geometry source and its settings (e.g. `{"source": "depth"}`).
     pub geometry: serde_json::Value,
+    /// The input's own settings when it is not viewbank's directory format (a LeRobot
+    /// dataset: cameras, frame selection, chunk, calibration route, task strings); absent
+    /// otherwise, so directory banks keep their bytes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<serde_json::Value>,
 }
 
 impl BankConfig {

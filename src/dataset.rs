@@ -66,8 +66,10 @@ pub struct Frame {
     pub id: String,
     /// Name of the frame's camera (a key of `cameras.json`).
     pub camera: String,
-    /// Resolved image path.
+    /// The file the image is in: an image file, a video, or a LeRobot data parquet.
     pub image: PathBuf,
+    /// Where in `image` the frame's pixels are.
+    pub image_at: ImageAt,
     /// Resolved depth path, if any.
     pub depth: Option<PathBuf>,
     /// Image width, pixels (the camera's).
@@ -86,8 +88,44 @@ pub struct Frame {
     pub instruction: Option<String>,
     /// Actions `T×D`, robot frame.
     pub actions: Option<Actions>,
+    /// Per chunk position, whether the action is real (`false`: padding past the episode's
+    /// end, a repeat of its last action); `None` = all real.
+    pub action_valid: Option<Vec<bool>>,
     /// State vector (S numbers), passed through to the bank.
     pub state: Option<Vec<f32>>,
+    /// The LeRobot row the frame came from (LeRobot datasets only).
+    pub lerobot: Option<LeRobotRow>,
+}
+
+/// Where a frame's pixels are inside its `image` file.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ImageAt {
+    /// The whole file is the image (PNG or JPEG).
+    File,
+    /// The video frame at this presentation time, seconds on the file's own clock.
+    VideoTime(f64),
+    /// The image bytes in column `column` of the data parquet row whose `index` is `index`.
+    ParquetRow {
+        /// The image feature's column.
+        column: String,
+        /// The row's global `index`.
+        index: u64,
+    },
+}
+
+/// The LeRobot row a frame came from: joins a bank frame back to its dataset row.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LeRobotRow {
+    /// The row's global `index`.
+    pub index: i64,
+    /// `episode_index`.
+    pub episode_index: i64,
+    /// `frame_index`: the row's position within its episode.
+    pub frame_index: i64,
+    /// `timestamp`: seconds since the episode's start.
+    pub timestamp: f32,
+    /// `task_index`.
+    pub task_index: i64,
 }
 
 /// A frame's action chunk: `steps × dims` numbers, row-major, robot frame.
@@ -125,14 +163,28 @@ pub struct Dataset {
     pub root: PathBuf,
     /// The cameras of `cameras.json`, by name.
     pub cameras: BTreeMap<String, Camera>,
-    /// The frames, in manifest order.
+    /// The frames of the loaded window, in manifest order: `frames[i]` has frame index
+    /// `first_frame + i`.
     pub frames: Vec<Frame>,
+    /// Frame index of `frames[0]` (0 when the whole manifest is loaded).
+    pub first_frame: usize,
+    /// Frames in the whole manifest (all partitions).
+    pub total_frames: usize,
     /// `(T, D)` of the actions when the manifest has them.
     pub actions_shape: Option<(usize, usize)>,
     /// `S` of the state when the manifest has it.
     pub state_len: Option<usize>,
-    /// sha256 of `cameras.json` followed by `frames.jsonl`, hex.
+    /// sha256 of `cameras.json` followed by `frames.jsonl` (a LeRobot dataset: its info,
+    /// episode and task metadata and the calibration table), hex.
     pub digest: String,
+    /// Whether the bank gets per-frame episode names.
+    pub has_episodes: bool,
+    /// Whether the bank gets per-frame instructions.
+    pub has_instructions: bool,
+    /// The file named by dataset-wide errors (`frames.jsonl`, or a LeRobot `meta/info.json`).
+    pub manifest_path: PathBuf,
+    /// The input's own settings for the bank config (`None` for the directory format).
+    pub source: Option<serde_json::Value>,
 }
 
 /// Options of [`Dataset::load`].
@@ -205,10 +257,16 @@ impl Dataset {
         Ok(Dataset {
             root: root.to_path_buf(),
             cameras,
+            first_frame: 0,
+            total_frames: frames.len(),
+            has_episodes: frames.iter().any(|f| f.episode.is_some()),
+            has_instructions: frames.iter().any(|f| f.instruction.is_some()),
             frames,
             actions_shape,
             state_len,
             digest: hex(&h.finalize()),
+            manifest_path: frames_path,
+            source: None,
         })
     }
 }
@@ -248,7 +306,11 @@ fn consistent(
     Ok(first)
 }
 
-fn parse_cameras(bytes: &[u8], path: &Path, opts: LoadOptions) -> Result<BTreeMap<String, Camera>> {
+pub(crate) fn parse_cameras(
+    bytes: &[u8],
+    path: &Path,
+    opts: LoadOptions,
+) -> Result<BTreeMap<String, Camera>> {
     // A UTF-8 byte-order mark (as some editors write) is not part of the JSON.
     let bytes = bytes.strip_prefix(b"\xef\xbb\xbf").unwrap_or(bytes);
     let value: Value = serde_json::from_slice(bytes).map_err(|e| Error::Dataset {
@@ -537,6 +599,7 @@ fn parse_frame(
         id: id.clone(),
         camera: camera_name.clone(),
         image,
+        image_at: ImageAt::File,
         depth,
         width: camera.width,
         height: camera.height,
@@ -546,7 +609,9 @@ fn parse_frame(
         episode,
         instruction,
         actions,
+        action_valid: None,
         state,
+        lerobot: None,
     })
 }
 

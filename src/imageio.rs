@@ -42,6 +42,21 @@ pub fn read_rgb(path: &Path) -> Result<Rgb8, String> {
     })
 }
 
+/// Decodes PNG or JPEG bytes (e.g. an image feature inside a LeRobot parquet) into RGB8.
+pub fn decode_rgb(bytes: &[u8]) -> Result<Rgb8, String> {
+    let img = ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| format!("cannot read image ({e})"))?
+        .decode()
+        .map_err(|e| format!("cannot decode image ({e})"))?;
+    let rgb = img.to_rgb8();
+    Ok(Rgb8 {
+        width: rgb.width(),
+        height: rgb.height(),
+        data: rgb.into_raw(),
+    })
+}
+
 /// Reads a depth map: `.npy` (float32/float64 metres) or a 16-bit grayscale PNG scaled by
 /// `depth_scale` metres per unit. Invalid values become 0.
 pub fn read_depth(path: &Path, depth_scale: f64) -> Result<DepthMap, String> {

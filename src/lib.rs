@@ -22,15 +22,18 @@ pub mod error;
 pub mod geometry;
 pub mod imageio;
 pub mod inspect;
+pub mod lerobot;
 pub mod moge;
 pub mod npy;
 pub mod perturb;
 pub mod pipeline;
+pub mod preview;
 pub mod progress;
 pub mod schema;
 pub mod splat;
 pub mod transform;
 pub mod verify;
+pub mod video;
 
 pub use error::{Error, Result};
 

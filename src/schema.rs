@@ -36,6 +36,19 @@ pub mod tensor {
     pub const ACTIONS: &str = "actions";
     /// F32 `[f, S]`: robot state (when the manifest has it).
     pub const STATE: &str = "state";
+    /// BOOL `[f, T]`: 1 where the action chunk's position is a real action, 0 where it is
+    /// padding past the episode's end (a repeat of its last action); with `actions`.
+    pub const ACTION_VALID: &str = "action_valid";
+    /// I64 `[f]`: the LeRobot row's global `index` (LeRobot inputs only).
+    pub const LEROBOT_INDEX: &str = "lerobot_index";
+    /// I64 `[f]`: the LeRobot `episode_index`.
+    pub const LEROBOT_EPISODE_INDEX: &str = "lerobot_episode_index";
+    /// I64 `[f]`: the LeRobot `frame_index` (the row's position within its episode).
+    pub const LEROBOT_FRAME_INDEX: &str = "lerobot_frame_index";
+    /// I64 `[f]`: the LeRobot `task_index` (its string is in the config's `source.tasks`).
+    pub const LEROBOT_TASK_INDEX: &str = "lerobot_task_index";
+    /// F32 `[f]`: the LeRobot `timestamp`, seconds since the episode's start.
+    pub const LEROBOT_TIMESTAMP: &str = "lerobot_timestamp";
 }
 
 /// `__metadata__` keys (all values are strings; JSON where noted).
@@ -137,6 +150,11 @@ pub struct ShardDims {
     pub actions: Option<(usize, usize)>,
     /// `S` of the state when the manifest has it.
     pub state: Option<usize>,
+    /// Whether the shard has `action_valid` (every bank written with actions has it; banks
+    /// written before it existed have none, and read as all valid).
+    pub action_valid: bool,
+    /// Whether the shard has the `lerobot_*` tensors (LeRobot inputs).
+    pub lerobot: bool,
 }
 
 /// One frame's contribution to a shard: the value of every per-frame tensor. The writer turns a
@@ -165,6 +183,10 @@ pub struct FrameRecord {
     pub actions: Option<Vec<f32>>,
     /// `S` state values, when the dataset has a state.
     pub state: Option<Vec<f32>>,
+    /// `T` validity flags of the action chunk (all true when the input has none).
+    pub action_valid: Option<Vec<bool>>,
+    /// The LeRobot row of the frame (LeRobot inputs).
+    pub lerobot: Option<crate::dataset::LeRobotRow>,
 }
 
 /// Byte chunks of a tensor's data, concatenated in order.
@@ -198,6 +220,12 @@ fn f32_chunk(out: &mut Chunks, values: impl IntoIterator<Item = f32>) {
     ));
 }
 
+fn i64_chunk(out: &mut Chunks, values: impl IntoIterator<Item = i64>) {
+    out.push(Cow::Owned(
+        values.into_iter().flat_map(i64::to_le_bytes).collect(),
+    ));
+}
+
 /// Row-major entries of 4×4 matrices.
 fn row_major4(ms: &[Matrix4<f64>]) -> impl Iterator<Item = f64> + '_ {
     ms.iter()
@@ -205,7 +233,7 @@ fn row_major4(ms: &[Matrix4<f64>]) -> impl Iterator<Item = f64> + '_ {
 }
 
 /// Every tensor of the schema, in file order within each group (images, then the rest).
-pub static TENSORS: [TensorDef; 11] = [
+pub static TENSORS: [TensorDef; 17] = [
     TensorDef {
         name: tensor::VIEWS,
         dtype: DType::U8,
@@ -266,6 +294,34 @@ pub static TENSORS: [TensorDef; 11] = [
         encode: |r, out| out.push(Cow::Owned((r.frame_index as i64).to_le_bytes().to_vec())),
     },
     TensorDef {
+        name: tensor::LEROBOT_INDEX,
+        dtype: DType::I64,
+        shape: |d| d.lerobot.then(|| vec![d.frames]),
+        image: false,
+        encode: |r, out| i64_chunk(out, r.lerobot.map(|l| l.index)),
+    },
+    TensorDef {
+        name: tensor::LEROBOT_EPISODE_INDEX,
+        dtype: DType::I64,
+        shape: |d| d.lerobot.then(|| vec![d.frames]),
+        image: false,
+        encode: |r, out| i64_chunk(out, r.lerobot.map(|l| l.episode_index)),
+    },
+    TensorDef {
+        name: tensor::LEROBOT_FRAME_INDEX,
+        dtype: DType::I64,
+        shape: |d| d.lerobot.then(|| vec![d.frames]),
+        image: false,
+        encode: |r, out| i64_chunk(out, r.lerobot.map(|l| l.frame_index)),
+    },
+    TensorDef {
+        name: tensor::LEROBOT_TASK_INDEX,
+        dtype: DType::I64,
+        shape: |d| d.lerobot.then(|| vec![d.frames]),
+        image: false,
+        encode: |r, out| i64_chunk(out, r.lerobot.map(|l| l.task_index)),
+    },
+    TensorDef {
         name: tensor::ACTIONS,
         dtype: DType::F32,
         shape: |d| d.actions.map(|(t, dd)| vec![d.frames, t, dd]),
@@ -285,6 +341,31 @@ pub static TENSORS: [TensorDef; 11] = [
         shape: |d| d.state.map(|s| vec![d.frames, s]),
         image: false,
         encode: |r, out| f32_chunk(out, r.state.clone().unwrap_or_default()),
+    },
+    TensorDef {
+        name: tensor::LEROBOT_TIMESTAMP,
+        dtype: DType::F32,
+        shape: |d| d.lerobot.then(|| vec![d.frames]),
+        image: false,
+        encode: |r, out| f32_chunk(out, r.lerobot.map(|l| l.timestamp)),
+    },
+    TensorDef {
+        name: tensor::ACTION_VALID,
+        dtype: DType::Bool,
+        shape: |d| match (d.actions, d.action_valid) {
+            (Some((t, _)), true) => Some(vec![d.frames, t]),
+            _ => None,
+        },
+        image: false,
+        encode: |r, out| {
+            let valid = r
+                .action_valid
+                .iter()
+                .flatten()
+                .map(|&b| u8::from(b))
+                .collect();
+            out.push(Cow::Owned(valid));
+        },
     },
 ];
 
@@ -383,6 +464,8 @@ mod tests {
                 width,
                 actions,
                 state,
+                action_valid: actions.is_some(),
+                lerobot: frames % 2 == 1,
             };
             let order = shard_tensors(&d);
             assert_eq!(order[0].name == tensor::VIEWS, views_first(&d));

@@ -54,13 +54,10 @@ fn two_partitions_plus_index_equal_one_run() {
     );
     let s = run.json();
     assert_eq!(s["partition"], "0/2");
-    assert_eq!(s["shards_in_partition"], 2);
+    assert_eq!(s["shards_in_partition"], 1);
     assert_eq!(s["index_written"], false);
-    // Partition 0 of 2 makes shards 0 and 2 only, and no index yet.
-    assert_eq!(
-        file_names(&merged),
-        vec!["shard-00000.safetensors", "shard-00002.safetensors"]
-    );
+    // Of 3 shards, partition 0 of 2 makes the contiguous range [0, 1), and no index yet.
+    assert_eq!(file_names(&merged), vec!["shard-00000.safetensors"]);
     // Without --quiet the summary says what to do next.
     let hint = tmp.path().join("hint");
     let run = generate_ok(
@@ -69,7 +66,10 @@ fn two_partitions_plus_index_equal_one_run() {
         &["--partition", "1/2", "--frames-per-shard", "2"],
     );
     assert!(run.stderr.contains("viewbank index"), "{}", run.stderr);
-    assert_eq!(file_names(&hint), vec!["shard-00001.safetensors"]);
+    assert_eq!(
+        file_names(&hint),
+        vec!["shard-00001.safetensors", "shard-00002.safetensors"]
+    );
 
     generate_ok(&fixtures(), &merged, &args(&["--partition", "1/2"]));
     index(&merged);
@@ -110,7 +110,7 @@ fn a_partition_of_another_config_is_refused() {
     );
     run.expect_code(1);
     assert!(run.stderr.contains("--overwrite"), "{}", run.stderr);
-    assert_eq!(shard_names(&bank).len(), 2);
+    assert_eq!(shard_names(&bank), vec!["shard-00000.safetensors"]);
 }
 
 #[test]

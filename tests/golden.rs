@@ -100,9 +100,9 @@ fn golden_shard_header() {
     assert!(n - json.len() < 8, "more padding than needed");
     assert!(json.starts_with("{\"__metadata__\":"), "{json}");
     // Whatever is blessed, the tensors must be issue 2's, with f = 6 frames, K = 10 views,
-    // H×W = 72×96, actions T×D = 8×8, state S = 8.
+    // H×W = 72×96, actions T×D = 8×8, state S = 8, and issue 14's action_valid [f, T].
     let v: serde_json::Value = serde_json::from_str(json).unwrap();
-    let expected: [(&str, &str, &[usize]); 11] = [
+    let expected: [(&str, &str, &[usize]); 12] = [
         ("source_image", "U8", &[6, 72, 96, 3]),
         ("views", "U8", &[6, 10, 72, 96, 3]),
         ("masks", "BOOL", &[6, 10, 72, 96]),
@@ -114,6 +114,7 @@ fn golden_shard_header() {
         ("frame_index", "I64", &[6]),
         ("actions", "F32", &[6, 8, 8]),
         ("state", "F32", &[6, 8]),
+        ("action_valid", "BOOL", &[6, 8]),
     ];
     let obj = v.as_object().unwrap();
     assert_eq!(obj.len(), expected.len() + 1, "tensors: {:?}", obj.keys());
@@ -140,7 +141,9 @@ fn golden_inspect_text() {
     assert!(run.stdout.contains(&version), "{}", run.stdout);
     check_golden(
         "inspect.txt",
-        &run.stdout.replace(&version, "viewbank <version>)"),
+        &run.stdout
+            .replace(&version, "viewbank <version>)")
+            .replace(bank.to_str().unwrap(), "BANK"),
     );
 }
 
@@ -169,6 +172,8 @@ fn a_streamed_shard_equals_the_same_tensors_written_at_once() {
             width: views[3],
             actions: Some((8, 8)),
             state: Some(8),
+            action_valid: true,
+            lerobot: false,
         };
         assert_eq!(views_first(&dims), images_first);
         assert_eq!(shard.header.order[0] == "views", images_first);

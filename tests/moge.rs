@@ -195,7 +195,11 @@ fn bank_from_baked_model_matches_bank_from_true_depth() {
     );
     let mut names = ta.names();
     names.sort();
-    assert_eq!(names.len(), 11);
+    assert_eq!(
+        names.len(),
+        12,
+        "the 11 tensors of issue 2 and action_valid"
+    );
     for name in names {
         let (x, y) = (ta.tensor(name).unwrap(), tb.tensor(name).unwrap());
         assert_eq!(x.shape(), y.shape(), "{name}");
@@ -341,6 +345,18 @@ fn doctor_reports_library_version_and_providers() {
             .iter()
             .any(|p| p[0] == "CPUExecutionProvider" && p[1] == true)
     );
+    // .ci/run installs Debian's ffmpeg: doctor finds it, and says so when it is missing.
+    assert!(
+        v["ffmpeg"].as_str().unwrap().starts_with("ffmpeg version"),
+        "{v}"
+    );
+    let o = Command::new(env!("CARGO_BIN_EXE_viewbank"))
+        .args(["doctor", "--json"])
+        .env("VIEWBANK_FFMPEG", "/nonexistent/ffmpeg")
+        .output()
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(v["ffmpeg"].is_null(), "{v}");
     let o = viewbank(&["doctor"]);
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(

@@ -58,6 +58,7 @@ fn python_safetensors_reads_a_shard() {
     assert_eq!(
         summary["tensors"],
         json!({
+            "action_valid": ["bool", [f, 8]],
             "actions": ["float32", [f, 8, 8]],
             "cam_from_robot": ["float64", [f, 4, 4]],
             "cam_k_from_cam": ["float64", [f, k, 4, 4]],

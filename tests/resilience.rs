@@ -122,7 +122,8 @@ fn a_partition_killed_mid_run_resumes_to_the_uninterrupted_bank() {
 
     // Partition 0 of 2 (shards 0, 2, 4, 6), killed once its first shard exists.
     let bank = tmp.path().join("bank");
-    let own: Vec<String> = (0..SHARDS).step_by(2).map(shard_file).collect();
+    // Partition 0 of 2 owns the contiguous range [0, SHARDS/2).
+    let own: Vec<String> = (0..SHARDS / 2).map(shard_file).collect();
     let finished = kill_after_first_shard(&ds, &bank);
     assert!(!finished.is_empty());
     assert!(
@@ -155,7 +156,7 @@ fn a_partition_killed_mid_run_resumes_to_the_uninterrupted_bank() {
     // Stale temporary files as a kill during a write leaves them: one of a shard of partition 0
     // (its rerun removes it) and one of partition 1 (not the rerun's to touch: it may be live).
     let ours = format!(".{}.tmp-999999999", own[own.len() - 1]);
-    let theirs = format!(".{}.tmp-999999999", shard_file(1));
+    let theirs = format!(".{}.tmp-999999999", shard_file(SHARDS - 1));
     for name in [&ours, &theirs] {
         std::fs::write(bank.join(name), b"half a shard").unwrap();
     }

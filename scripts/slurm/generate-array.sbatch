@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# One task of a viewbank job array: task I of an array of N tasks makes the shards s with
-# s mod N = I (`viewbank generate --partition I/N`). All tasks write into the same BANK on a
+# One task of a viewbank job array: task I of an array of N tasks makes the I-th of N contiguous
+# shard ranges, [floor(I*S/N), floor((I+1)*S/N)) (`viewbank generate --partition I/N`). All tasks write into the same BANK on a
 # shared filesystem; `index-verify.sbatch`, submitted with --dependency=afterok on the array,
 # merges them (`viewbank index`) and checks the result (`viewbank verify`).
 #

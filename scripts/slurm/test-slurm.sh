@@ -291,7 +291,8 @@ kept=()
 for f in "$work"/bank2/shard-*.safetensors; do
   s=$(basename "$f" .safetensors)
   s=$((10#${s#shard-}))
-  [ $((s % 3)) = 1 ] && kept+=("$f")
+  # Task 1 of 3 owns the contiguous shard range [S/3, 2S/3) (viewbank's --partition rule).
+  [ "$s" -ge $((kill_frames / 3)) ] && [ "$s" -lt $((2 * kill_frames / 3)) ] && kept+=("$f")
 done
 [ ${#kept[@]} -ge 1 ] || fail "the killed task left no finished shard"
 [ ${#kept[@]} -lt $(((kill_frames + 1) / 3)) ] || fail "the killed task had finished all its shards"

@@ -208,6 +208,11 @@ impl ShardFile {
         }
     }
 
+    /// Whether the header has tensor `name`.
+    pub fn has_tensor(&self, name: &str) -> bool {
+        self.header.tensors.contains_key(name)
+    }
+
     /// `(T, D)` of `actions` and `S` of `state` as the header has them.
     fn action_state_dims(&self) -> (Option<(usize, usize)>, Option<usize>) {
         let t = &self.header.tensors;
@@ -231,6 +236,8 @@ impl ShardFile {
             width,
             actions,
             state,
+            action_valid: self.header.tensors.contains_key(tensor::ACTION_VALID),
+            lerobot: self.header.tensors.contains_key(tensor::LEROBOT_INDEX),
         }
     }
 

@@ -10,7 +10,8 @@ use viewbank::moge::{Device, ExportFlavour, MogeModel, OrtRuntime, RuntimeInfo};
 /// Report the ONNX Runtime this machine would use: the library found (and where), its
 /// version, and the execution providers it has; with --model, also how that MoGe-2 export is
 /// run (its precision, whether its input size and batch axis are fixed, whether it takes
-/// num_tokens). Exit code 1 when no runtime is found, with the places tried and the command
+/// num_tokens); and whether the ffmpeg tool that LeRobot video features need is installed (it
+/// is reported, not required). Exit code 1 when no runtime is found, with the places tried and the command
 /// that installs it, or when the model does not load.
 ///
 /// Example: viewbank doctor --model fixtures/models/plane_fp16.onnx --json
@@ -100,6 +101,8 @@ struct Report<'a> {
     runtime: &'a RuntimeInfo,
     #[serde(skip_serializing_if = "Option::is_none")]
     model: Option<ModelReport>,
+    /// `ffmpeg -version`'s first line, or `null` when it cannot be run (LeRobot videos need it).
+    ffmpeg: Option<String>,
 }
 
 impl DoctorArgs {
@@ -116,10 +119,12 @@ impl DoctorArgs {
             None => None,
         };
         let info = &rt.info;
+        let ffmpeg = viewbank::video::ffmpeg_version();
         if self.json {
             print_json(&Report {
                 runtime: info,
                 model,
+                ffmpeg: ffmpeg.as_ref().ok().cloned(),
             })?;
         } else {
             let mut s = format!(
@@ -137,6 +142,13 @@ impl DoctorArgs {
                     if *ok { "available" } else { "not available" }
                 ));
             }
+            s.push_str(&format!(
+                "ffmpeg (LeRobot video) {}\n",
+                match &ffmpeg {
+                    Ok(v) => v.clone(),
+                    Err(e) => format!("not found: {e}"),
+                }
+            ));
             if let Some(m) = &model {
                 s.push_str(&m.text());
             }

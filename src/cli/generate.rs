@@ -25,10 +25,16 @@ use viewbank::pipeline::{self, GenerateOptions, Partition, generate};
 ///
 /// Example: viewbank generate fixtures/tabletop --out bank --views 10 --resize 64x48
 ///
+/// A LeRobot dataset (v2.1 or v3.0) is read directly: parquet in Rust, video through the
+/// ffmpeg tool; give its calibration (--calibration, or --intrinsics-column with
+/// --pose-column) and --model. Example: viewbank generate fixtures/lerobot/v30 --out bank
+/// --calibration fixtures/lerobot/cameras.json --model fixtures/models/plane.onnx
+///
 /// Exit codes: 0 success, 1 error, 2 usage error, 3 finished but some frames failed.
 #[derive(Args, Debug)]
 pub struct GenerateArgs {
-    /// Dataset directory holding cameras.json and frames.jsonl.
+    /// Dataset directory: viewbank's format (cameras.json and frames.jsonl) or a LeRobot
+    /// dataset (meta/info.json, v2.1 or v3.0; see the LeRobot flags below).
     pub dataset: PathBuf,
     /// Output bank directory (created if needed).
     #[arg(long)]
@@ -63,7 +69,7 @@ pub struct GenerateArgs {
     /// Render views (and store the source image) at WxH pixels, e.g. 128x128; K is scaled.
     #[arg(long, value_name = "WxH", value_parser = parse_resize)]
     pub resize: Option<(u32, u32)>,
-    /// Make only the shards s with s mod N = I ("I/N"); "slurm" reads I from
+    /// Make only the I-th of N contiguous shard ranges ("I/N"); "slurm" reads I from
     /// SLURM_ARRAY_TASK_ID (minus SLURM_ARRAY_TASK_MIN) and N from SLURM_ARRAY_TASK_COUNT;
     /// "slurm/N" takes I = SLURM_ARRAY_TASK_ID as is (safe when one task is resubmitted alone).
     #[arg(long, value_name = "I/N|slurm|slurm/N", allow_hyphen_values = true)]
@@ -88,6 +94,8 @@ pub struct GenerateArgs {
     pub geometry: Option<GeometryKind>,
     #[command(flatten)]
     pub model: ModelArgs,
+    #[command(flatten)]
+    pub lerobot: super::lerobot_args::LeRobotArgs,
     /// No progress output and no summary line.
     #[arg(long, short)]
     pub quiet: bool,
@@ -135,6 +143,7 @@ impl GenerateArgs {
             overwrite: self.overwrite,
             fail_fast: self.fail_fast,
             strict_manifest: self.strict_manifest,
+            lerobot: self.lerobot.options(),
             ..GenerateOptions::new(&self.dataset, &self.out)
         }
         .checked()?;
@@ -152,6 +161,13 @@ impl GenerateArgs {
                 .into());
             }
             (_, Some(_)) => GeometryKind::Moge,
+            (_, None) if viewbank::lerobot::is_lerobot(&self.dataset) => {
+                return Err(viewbank::Error::Config(format!(
+                    "{} is a LeRobot dataset, which has no depth files: give a geometry model with --model MODEL.onnx (MoGe-2; docs/GEOMETRY.md)",
+                    self.dataset.display()
+                ))
+                .into());
+            }
             (_, None) => GeometryKind::Depth,
         };
         let moge;

@@ -25,7 +25,11 @@ impl InspectArgs {
         if self.json {
             print_json(&report)?;
         } else {
-            print_text(&report.to_text())?;
+            let sheet = format!(
+                "preview       viewbank preview {} --frames 3 --out preview.png\n",
+                self.bank.display()
+            );
+            print_text(&(report.to_text() + &sheet))?;
         }
         Ok(EXIT_OK)
     }

@@ -8,7 +8,9 @@ mod generate;
 mod geometry;
 mod index;
 mod inspect;
+mod lerobot_args;
 mod model_args;
+mod preview;
 mod progress;
 mod verify;
 
@@ -36,12 +38,13 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    Generate(generate::GenerateArgs),
+    Generate(Box<generate::GenerateArgs>),
     Inspect(inspect::InspectArgs),
     Verify(verify::VerifyArgs),
     Index(index::IndexArgs),
     Geometry(geometry::GeometryArgs),
     Doctor(doctor::DoctorArgs),
+    Preview(preview::PreviewArgs),
 }
 
 /// Parses the command line, runs the subcommand and maps the outcome to an exit code.
@@ -61,6 +64,7 @@ pub fn main() -> ExitCode {
         Command::Index(a) => a.run(),
         Command::Geometry(a) => a.run(),
         Command::Doctor(a) => a.run(),
+        Command::Preview(a) => a.run(),
     };
     match result {
         Ok(code) => ExitCode::from(code),

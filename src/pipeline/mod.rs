@@ -85,7 +85,10 @@ fn check_inputs(plan: &Plan<'_>, todo: &[usize], geometry: &dyn GeometrySource) 
             if !p.is_file() {
                 return Err(Error::Frame {
                     frame_id: frame.id.clone(),
-                    msg: format!("manifest line {}: file not found", frame.line),
+                    msg: match frame.line {
+                        0 => "file not found".to_string(),
+                        line => format!("manifest line {line}: file not found"),
+                    },
                     path: p.clone(),
                 });
             }

@@ -3,6 +3,7 @@
 
 use super::partition::Partition;
 use crate::error::{Error, Result};
+use crate::lerobot::{LeRobotOptions, is_lerobot};
 use crate::perturb::PerturbationBounds;
 use std::path::PathBuf;
 
@@ -23,7 +24,8 @@ pub const MAX_RESIZE_SIDE: u32 = 16384;
 /// Settings of a `generate` run, as given. [`GenerateOptions::checked`] validates them once.
 #[derive(Clone, Debug)]
 pub struct GenerateOptions {
-    /// Dataset directory (holding `cameras.json` and `frames.jsonl`).
+    /// Dataset directory: viewbank's format (`cameras.json` and `frames.jsonl`) or a LeRobot
+    /// dataset (`meta/info.json`).
     pub dataset: PathBuf,
     /// Bank directory to write (created if needed).
     pub out: PathBuf,
@@ -52,6 +54,8 @@ pub struct GenerateOptions {
     pub fail_fast: bool,
     /// Unknown keys in `cameras.json` / `frames.jsonl` are errors.
     pub strict_manifest: bool,
+    /// How to read a LeRobot dataset (cameras, calibration, frames, chunk).
+    pub lerobot: LeRobotOptions,
 }
 
 impl GenerateOptions {
@@ -72,6 +76,7 @@ impl GenerateOptions {
             overwrite: false,
             fail_fast: false,
             strict_manifest: false,
+            lerobot: LeRobotOptions::default(),
         }
     }
 
@@ -104,6 +109,14 @@ impl GenerateOptions {
         {
             return Err(Error::Config(format!(
                 "--resize must be WxH with W, H ≥ 1, got {w}x{h}"
+            )));
+        }
+        let flags = self.lerobot.given_flags();
+        if !flags.is_empty() && !is_lerobot(&self.dataset) {
+            return Err(Error::Config(format!(
+                "{} only apply to LeRobot datasets (a directory with meta/info.json); {} is not one",
+                flags.join(", "),
+                self.dataset.display()
             )));
         }
         Ok(CheckedOptions(self))

@@ -4,7 +4,8 @@
 use serde::Serialize;
 use std::str::FromStr;
 
-/// Which shards this process makes: those with `s mod count == index`.
+/// Which shards this process makes: a contiguous range, the `index`-th of `count` near-equal
+/// ranges ([`Partition::shards`]), so that a task reads only its own stretch of the input.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 pub struct Partition {
     /// This process's index I, in `0..count`.
@@ -113,9 +114,11 @@ impl Partition {
         Ok(Partition { index, count })
     }
 
-    /// Whether shard `s` belongs to this partition.
-    pub fn owns(&self, s: usize) -> bool {
-        s % self.count == self.index
+    /// The shards of this partition among `total` shards: `[I·S/N, (I+1)·S/N)` (empty when
+    /// there are fewer shards than partitions and this one gets none).
+    pub fn shards(&self, total: usize) -> std::ops::Range<usize> {
+        let at = |i: usize| ((i as u128 * total as u128) / self.count as u128) as usize;
+        at(self.index)..at(self.index + 1)
     }
 }
 
@@ -143,6 +146,20 @@ mod tests {
                 .iter()
                 .find(|(a, _)| *a == k)
                 .map(|(_, v)| v.to_string())
+        }
+    }
+
+    #[test]
+    fn partitions_tile_the_shards_in_contiguous_ranges() {
+        for (total, count) in [(10, 3), (3, 5), (1, 1), (0, 2), (16, 4), (7, 7)] {
+            let mut next = 0;
+            for index in 0..count {
+                let r = Partition { index, count }.shards(total);
+                assert_eq!(r.start, next, "{total} shards, {index}/{count}");
+                assert!(r.len() <= total.div_ceil(count) && r.len() + 1 >= total / count);
+                next = r.end;
+            }
+            assert_eq!(next, total);
         }
     }
 

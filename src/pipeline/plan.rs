@@ -177,12 +177,7 @@ pub(crate) struct Plan<'a> {
 impl<'a> Plan<'a> {
     /// Loads the dataset and settles the output size, the config, the layout and the budget.
     pub fn new(opts: &'a CheckedOptions, geometry: &dyn GeometrySource) -> Result<Plan<'a>> {
-        let dataset = Dataset::load(
-            &opts.dataset,
-            LoadOptions {
-                strict: opts.strict_manifest,
-            },
-        )?;
+        let dataset = load_window(opts)?;
         let (out_w, out_h) = output_size(&dataset, opts.resize)?;
         let config = BankConfig {
             format: schema::FORMAT.to_string(),
@@ -195,6 +190,7 @@ impl<'a> Plan<'a> {
             frames_per_shard: opts.frames_per_shard,
             resize: opts.resize.map(|(w, h)| [w, h]),
             geometry: geometry.describe(),
+            source: dataset.source.clone(),
         };
         let source_pixels = dataset
             .frames
@@ -213,7 +209,7 @@ impl<'a> Plan<'a> {
         );
         Ok(Plan {
             opts,
-            layout: ShardLayout::new(frames_per_shard, dataset.frames.len()),
+            layout: ShardLayout::new(frames_per_shard, dataset.total_frames),
             dataset,
             config,
             out_w,
@@ -230,7 +226,14 @@ impl<'a> Plan<'a> {
 
     /// The manifest frames of shard `s`.
     pub fn shard_frames(&self, s: usize) -> &[Frame] {
-        &self.dataset.frames[self.layout.frames(s)]
+        let r = self.layout.frames(s);
+        let first = self.dataset.first_frame;
+        &self.dataset.frames[r.start - first..r.end - first]
+    }
+
+    /// The frame with manifest index `index` (in the loaded window).
+    pub fn frame(&self, index: usize) -> &Frame {
+        &self.dataset.frames[index - self.dataset.first_frame]
     }
 
     /// Tensor shapes of a shard of `frames` frames.
@@ -242,8 +245,32 @@ impl<'a> Plan<'a> {
             width: self.out_w as usize,
             actions: self.dataset.actions_shape,
             state: self.dataset.state_len,
+            action_valid: self.dataset.actions_shape.is_some(),
+            lerobot: self.dataset.frames.iter().any(|f| f.lerobot.is_some()),
         }
     }
+}
+
+/// Loads the frames this partition's shards hold: a LeRobot dataset reads only those rows;
+/// viewbank's directory format is read whole.
+fn load_window(opts: &CheckedOptions) -> Result<Dataset> {
+    if crate::lerobot::is_lerobot(&opts.dataset) {
+        let opened = crate::lerobot::open(&opts.dataset, &opts.lerobot)?;
+        let layout = ShardLayout::new(opts.frames_per_shard as usize, opened.total_frames());
+        let shards = opts.partition.shards(layout.shards());
+        let window = if shards.is_empty() {
+            0..0
+        } else {
+            layout.frames(shards.start).start..layout.frames(shards.end - 1).end
+        };
+        return opened.load(window);
+    }
+    Dataset::load(
+        &opts.dataset,
+        LoadOptions {
+            strict: opts.strict_manifest,
+        },
+    )
 }
 
 /// The bank's image size: `--resize`, or the one size all frames share.
@@ -251,7 +278,10 @@ fn output_size(dataset: &Dataset, resize: Option<(u32, u32)>) -> Result<(u32, u3
     if let Some(r) = resize {
         return Ok(r);
     }
-    let first = &dataset.frames[0];
+    // A partition task with no shards loads no frames and writes nothing.
+    let Some(first) = dataset.frames.first() else {
+        return Ok((1, 1));
+    };
     if let Some(f) = dataset
         .frames
         .iter()
@@ -269,7 +299,7 @@ fn output_size(dataset: &Dataset, resize: Option<(u32, u32)>) -> Result<(u32, u3
                 f.height,
                 f.camera
             ),
-            path: dataset.root.join("frames.jsonl"),
+            path: dataset.manifest_path.clone(),
         });
     }
     Ok((first.width, first.height))

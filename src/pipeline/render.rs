@@ -119,6 +119,13 @@ pub(crate) fn render_frame(
         intrinsics: k_out,
         actions: frame.actions.as_ref().map(|a| a.data.clone()),
         state: frame.state.clone(),
+        action_valid: frame.actions.as_ref().map(|a| {
+            frame
+                .action_valid
+                .clone()
+                .unwrap_or_else(|| vec![true; a.steps])
+        }),
+        lerobot: frame.lerobot,
     };
     for c in kept {
         record.views.push(c.buffers.rgb);

@@ -33,9 +33,7 @@ impl ResumeState {
 
 /// Prepares `plan.out()` and finds what is left to do for this partition.
 pub(crate) fn resume(plan: &Plan<'_>) -> Result<ResumeState> {
-    let mine: Vec<usize> = (0..plan.layout.shards())
-        .filter(|&s| plan.opts.partition.owns(s))
-        .collect();
+    let mine: Vec<usize> = plan.opts.partition.shards(plan.layout.shards()).collect();
     prepare_out_dir(plan, &mine)?;
     let (mut kept, mut todo) = (Vec::new(), Vec::new());
     let (mut kept_frames, mut kept_failures) = (0usize, Vec::new());

@@ -28,7 +28,8 @@ use crate::bank::shard::PendingShard;
 use crate::dataset::Frame;
 use crate::error::{Error, Result};
 use crate::geometry::GeometrySource;
-use crate::imageio::{Rgb8, read_rgb};
+use crate::imageio::Rgb8;
+use crate::lerobot::decode::FrameDecoder;
 use crate::progress::Progress;
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -90,17 +91,6 @@ pub(crate) fn run_stages(
     })
 }
 
-/// Decodes a frame's image and checks its size against the camera.
-fn decode_frame(frame: &Frame) -> Result<Rgb8> {
-    let image = read_rgb(&frame.image).map_err(|msg| Error::Frame {
-        frame_id: frame.id.clone(),
-        msg,
-        path: frame.image.clone(),
-    })?;
-    frame.check_size("image", (image.width, image.height), &frame.image)?;
-    Ok(image)
-}
-
 /// Stage 1 (own thread): decodes frames and gets their geometry, in manifest order, in chunks
 /// of [`super::plan::Budget::geometry_chunk`]. A model runs here, overlapping the rendering of
 /// earlier frames. Decoding is here, not on the workers: this thread is otherwise idle while
@@ -115,8 +105,9 @@ fn geometry_stage(
     out: SyncSender<Result<Prepared>>,
 ) {
     let out_size = (plan.out_w, plan.out_h);
+    let mut decoder = FrameDecoder::new();
     for chunk in frames.chunks(plan.budget.geometry_chunk) {
-        let images: Result<Vec<Rgb8>> = chunk.iter().map(|f| decode_frame(f)).collect();
+        let images: Result<Vec<Rgb8>> = chunk.iter().map(|f| decoder.decode(f)).collect();
         let images = match images {
             Ok(i) => i,
             Err(e) => {

@@ -168,7 +168,7 @@ impl<'p> ShardWriter<'p> {
         let written: Vec<&Frame> = self
             .records
             .iter()
-            .map(|r| &self.plan.dataset.frames[r.frame_index])
+            .map(|r| self.plan.frame(r.frame_index))
             .collect();
         let metadata = shard_metadata(self.plan, self.shard, &written, &self.failures);
         let mut tensors = Vec::new();
@@ -206,7 +206,7 @@ fn shard_metadata(
         meta::FIRST_FRAME_INDEX,
         plan.layout.frames(shard).start.to_string(),
     );
-    put(meta::MANIFEST_FRAMES, ds.frames.len().to_string());
+    put(meta::MANIFEST_FRAMES, ds.total_frames.to_string());
     put(
         meta::FRAME_IDS,
         json(serde_json::json!(
@@ -217,11 +217,11 @@ fn shard_metadata(
         meta::FAILED,
         json(serde_json::to_value(failures).unwrap_or_default()),
     );
-    if ds.frames.iter().any(|f| f.episode.is_some()) {
+    if ds.has_episodes {
         let v: Vec<_> = written.iter().map(|f| f.episode.clone()).collect();
         put(meta::EPISODES, json(serde_json::json!(v)));
     }
-    if ds.frames.iter().any(|f| f.instruction.is_some()) {
+    if ds.has_instructions {
         let v: Vec<_> = written.iter().map(|f| f.instruction.clone()).collect();
         put(meta::INSTRUCTIONS, json(serde_json::json!(v)));
     }

@@ -11,6 +11,7 @@ use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 pub mod math;
+pub mod npz;
 
 use viewbank::bank::{ShardHeader, read_shard_header};
 

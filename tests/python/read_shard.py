@@ -37,8 +37,9 @@ DTYPES = {
     "frame_index": np.int64,
     "actions": np.float32,
     "state": np.float32,
+    "action_valid": np.bool_,
 }
-OPTIONAL = {"actions", "state"}
+OPTIONAL = {"actions", "state", "action_valid"}
 
 names = set(tensors)
 assert DTYPES.keys() - OPTIONAL <= names <= DTYPES.keys(), sorted(names)

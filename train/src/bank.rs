@@ -71,6 +71,8 @@ impl Bank {
                 width: bank.index.width as usize,
                 actions: Some((t, ACTION_DIM)),
                 state,
+                action_valid: file.has_tensor(viewbank::schema::tensor::ACTION_VALID),
+                lerobot: false,
             };
             // Extra tensors are left to `viewbank verify`; every tensor read here must conform.
             if let Some(violation) = file
@@ -154,6 +156,17 @@ impl Bank {
         v.chunks_exact(ACTION_DIM)
             .map(|c| std::array::from_fn(|j| f64::from(c[j])))
             .collect()
+    }
+
+    /// Per chunk position of frame `i`, whether the action is real: the bank's `action_valid`
+    /// (0 = padding past the episode's end), or all true for banks written before it existed.
+    pub fn action_valid(&self, i: usize) -> Vec<bool> {
+        let slab = self.slab(i, tensor::ACTION_VALID);
+        if slab.len() == self.horizon {
+            slab.iter().map(|&b| b != 0).collect()
+        } else {
+            vec![true; self.horizon]
+        }
     }
 
     /// The state of frame `i` (`S` values), when the bank has one.

@@ -104,14 +104,15 @@ pub fn pose_state(bank: &Bank, i: usize) -> Result<[f64; ACTION_DIM]> {
     }
 }
 
-/// Validity of each chunk position of frame `i` (1 valid, 0 padding).
-///
-/// Rule: banks of format `viewbank/1` store no per-position mask, and their chunks are complete
-/// expert plans (the fixtures' expert holds its final pose after the grasp, which is a real
-/// target, not padding), so every position is valid. Datasets that pad chunks past an episode's
-/// end must say so with a mask; when the schema gains one, this is the one place to read it.
-pub fn valid_mask(bank: &Bank, _i: usize) -> Vec<f32> {
-    vec![1.0; bank.horizon]
+/// Validity of each chunk position of frame `i` (1 valid, 0 padding): the bank's
+/// `action_valid`, which marks positions past an episode's end (LeRobot inputs pad them by
+/// repeating the last action, as LeRobot's `action_is_pad`). Banks without it (written before
+/// it existed) are all valid: their chunks are complete expert plans.
+pub fn valid_mask(bank: &Bank, i: usize) -> Vec<f32> {
+    bank.action_valid(i)
+        .into_iter()
+        .map(|v| if v { 1.0 } else { 0.0 })
+        .collect()
 }
 
 /// Standard deviations below this are raised to it (a constant dimension normalizes to 0).

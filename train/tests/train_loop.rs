@@ -191,3 +191,31 @@ fn copy_dir(from: &std::path::Path, to: &std::path::Path) -> std::io::Result<()>
     }
     Ok(())
 }
+
+#[test]
+fn a_lerobot_bank_trains_and_its_padding_is_masked() -> R {
+    let dir = common::lerobot_bank();
+    let bank = Arc::new(Bank::open(dir.path())?);
+    assert_eq!((bank.len(), bank.horizon), (18, 8));
+    // Episode 0 has 10 rows: frame 5's chunk has 5 real positions, frame 0's all 8.
+    let mask = viewbank_train::data::valid_mask(&bank, 5);
+    assert_eq!(mask, [1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0]);
+    assert_eq!(viewbank_train::data::valid_mask(&bank, 0), [1.0; 8]);
+    let steps = 30;
+    let mut t = Trainer::new(
+        Arc::clone(&bank),
+        config(Generator::Flow, steps),
+        Device::Cpu,
+    )?;
+    let before = probe(&t)?;
+    let mut loader = t.loader(1, 2);
+    for _ in 0..steps {
+        t.train_step(&loader.next_batch()?)?;
+    }
+    let after = probe(&t)?;
+    assert!(
+        after.is_finite() && after < before,
+        "loss {before} → {after}"
+    );
+    Ok(())
+}

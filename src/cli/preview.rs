@@ -1,0 +1,87 @@
+//! `viewbank preview`.
+
+use super::EXIT_OK;
+use anyhow::Context;
+use clap::Args;
+use std::path::PathBuf;
+use viewbank::preview::{PreviewOptions, render_sheet};
+
+/// Draw a contact sheet of a bank as a PNG: per frame the original image and its K
+/// synthesized views, each labelled with its coverage, |t| (cm) and rotation angle (°) of
+/// cam_k_from_cam; holes (pixels no point reached) in magenta.
+///
+/// Example: viewbank preview bank --frames 3 --masks --out sheet.png
+#[derive(Args, Debug)]
+pub struct PreviewArgs {
+    /// Bank directory (with index.json).
+    pub bank: PathBuf,
+    /// PNG file to write (written to a temporary name, then renamed).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The first frame, by id (as `viewbank inspect` and the shards list them).
+    #[arg(long, value_name = "ID", conflicts_with = "index")]
+    pub frame: Option<String>,
+    /// The first frame, by position among the bank's written frames (0-based).
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub index: usize,
+    /// Frames to stack, from the first one on.
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    pub frames: usize,
+    /// Add a row with each view's validity mask (white = a point reached the pixel).
+    #[arg(long)]
+    pub masks: bool,
+    /// Integer upscale of every tile (1 = the bank's size).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=16))]
+    pub scale: u32,
+    /// No summary line.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+impl PreviewArgs {
+    /// Runs the subcommand.
+    pub fn run(self) -> anyhow::Result<u8> {
+        let opts = PreviewOptions {
+            frame_id: self.frame.clone(),
+            index: self.index,
+            frames: self.frames,
+            masks: self.masks,
+            scale: self.scale,
+        };
+        let (sheet, layout) = render_sheet(&self.bank, &opts)
+            .with_context(|| format!("previewing {}", self.bank.display()))?;
+        let img = image::RgbImage::from_raw(sheet.width, sheet.height, sheet.data)
+            .context("sheet buffer has the wrong size")?;
+        let name = self
+            .out
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let tmp = self
+            .out
+            .with_file_name(format!(".{name}.tmp-{}", std::process::id()));
+        let written = img
+            .save_with_format(&tmp, image::ImageFormat::Png)
+            .with_context(|| format!("writing {}", tmp.display()))
+            .and_then(|()| {
+                std::fs::rename(&tmp, &self.out).with_context(|| {
+                    format!("renaming {} to {}", tmp.display(), self.out.display())
+                })
+            });
+        if written.is_err() {
+            let _ = std::fs::remove_file(&tmp);
+        }
+        written?;
+        if !self.quiet {
+            eprintln!(
+                "viewbank: wrote {} ({}x{} px: {} frame(s) × {} tiles)",
+                self.out.display(),
+                sheet.width,
+                sheet.height,
+                layout.frames,
+                layout.columns
+            );
+        }
+        Ok(EXIT_OK)
+    }
+}
