@@ -11,8 +11,9 @@ use serde::{Deserialize, Serialize};
 pub struct BankConfig {
     /// The format tag, `viewbank/1`.
     pub format: String,
-    /// sha256 of `cameras.json` followed by `frames.jsonl`.
-    pub dataset_sha256: String,
+    /// BLAKE3 of `cameras.json` followed by `frames.jsonl` (a LeRobot dataset: of its
+    /// metadata and calibration, docs/FORMAT.md), hex.
+    pub dataset_blake3: String,
     /// Synthesized views kept per frame (`--views`).
     pub views: u32,
     /// Smallest coverage a kept view must reach, a fraction in [0, 1] (`--min-coverage`).

@@ -9,7 +9,7 @@ use crate::error::{Error, Result};
 use crate::transform::{parse_pose, rigid_inverse};
 use nalgebra::Matrix4;
 use serde_json::{Map, Value};
-use sha2::{Digest, Sha256};
+
 use std::collections::{BTreeMap, HashSet};
 use std::path::{Component, Path, PathBuf};
 
@@ -174,13 +174,9 @@ pub struct Dataset {
     pub actions_shape: Option<(usize, usize)>,
     /// `S` of the state when the manifest has it.
     pub state_len: Option<usize>,
-    /// sha256 of `cameras.json` followed by `frames.jsonl` (a LeRobot dataset: its info,
+    /// BLAKE3 of `cameras.json` followed by `frames.jsonl` (a LeRobot dataset: its info,
     /// episode and task metadata and the calibration table), hex.
     pub digest: String,
-    /// Whether the bank gets per-frame episode names.
-    pub has_episodes: bool,
-    /// Whether the bank gets per-frame instructions.
-    pub has_instructions: bool,
     /// The file named by dataset-wide errors (`frames.jsonl`, or a LeRobot `meta/info.json`).
     pub manifest_path: PathBuf,
     /// The input's own settings for the bank config (`None` for the directory format).
@@ -197,37 +193,71 @@ pub struct LoadOptions {
 impl Dataset {
     /// Loads and validates `root/cameras.json` and `root/frames.jsonl`.
     pub fn load(root: &Path, opts: LoadOptions) -> Result<Dataset> {
+        Self::load_window(root, opts, |n| 0..n)
+    }
+
+    /// Loads the frames `window(n)` of a manifest of `n` frames (a partition task's shards):
+    /// one streaming pass hashes `frames.jsonl` and records where each non-empty line starts
+    /// (a compact line-offset index, 12 bytes a line), then only the window's lines are read
+    /// and parsed. Checks across frames (duplicate ids, consistent actions/state) cover the
+    /// window; with the whole manifest loaded that is every frame, and a partitioned bank's
+    /// shards are checked against each other by `viewbank index` and `verify`.
+    pub fn load_window(
+        root: &Path,
+        opts: LoadOptions,
+        window: impl FnOnce(usize) -> std::ops::Range<usize>,
+    ) -> Result<Dataset> {
         let cameras_path = root.join("cameras.json");
         let frames_path = root.join("frames.jsonl");
-        let cameras_bytes = std::fs::read(&cameras_path)
-            .map_err(|e| Error::io("reading cameras", &cameras_path, e))?;
-        let frames_bytes = std::fs::read(&frames_path)
-            .map_err(|e| Error::io("reading manifest", &frames_path, e))?;
+        let cameras_bytes = read_regular(&cameras_path)?;
+        let mut confinement = Confinement::new(root)?;
         let cameras = parse_cameras(&cameras_bytes, &cameras_path, opts)?;
-        let frames_text = std::str::from_utf8(&frames_bytes).map_err(|_| Error::Dataset {
-            msg: "manifest is not UTF-8".into(),
-            path: frames_path.clone(),
-        })?;
-
-        let frames_text = frames_text.strip_prefix('\u{feff}').unwrap_or(frames_text);
-        let mut frames = Vec::new();
+        let mut h = blake3::Hasher::new();
+        h.update(&cameras_bytes);
+        let lines = LineIndex::build(&frames_path, &mut h)?;
+        if lines.starts.is_empty() {
+            return Err(Error::Dataset {
+                msg: "empty manifest: no frames".into(),
+                path: frames_path,
+            });
+        }
+        let total = lines.starts.len();
+        let window = window(total);
+        let text = lines.read(&frames_path, window.clone())?;
+        let mut frames = Vec::with_capacity(window.len());
         let mut ids = HashSet::new();
-        for (line_no, line) in frames_text.lines().enumerate() {
-            if line.trim().is_empty() {
-                continue;
-            }
+        for (i, line) in text
+            .split('\n')
+            .filter(|l| !l.trim_start_matches('\u{feff}').trim().is_empty())
+            .enumerate()
+        {
+            let line_no = lines.line_nos[window.start + i] as usize;
+            let line = line.strip_suffix('\r').unwrap_or(line);
+            let line = if window.start + i == 0 {
+                line.strip_prefix('\u{feff}').unwrap_or(line)
+            } else {
+                line
+            };
             let frame = parse_frame(
                 line,
-                line_no + 1,
-                frames.len(),
+                line_no,
+                window.start + i,
                 root,
                 &frames_path,
                 &cameras,
                 opts,
             )?;
+            for p in std::iter::once(&frame.image).chain(frame.depth.as_ref()) {
+                confinement.check(p).map_err(|msg| Error::Manifest {
+                    line: line_no,
+                    frame_id: Some(frame.id.clone()),
+                    msg,
+                    path: frames_path.clone(),
+                })?;
+            }
             if !ids.insert(frame.id.clone()) {
                 return Err(Error::Manifest {
-                    line: line_no + 1,
+                    line: line_no,
                     frame_id: Some(frame.id),
                     msg: "duplicate frame id".into(),
                     path: frames_path,
@@ -235,10 +265,25 @@ impl Dataset {
             }
             frames.push(frame);
         }
+        if frames.len() != window.len() {
+            return Err(Error::Internal(format!(
+                "read {} manifest lines for a window of {}",
+                frames.len(),
+                window.len()
+            )));
+        }
         if frames.is_empty() {
-            return Err(Error::Dataset {
-                msg: "empty manifest: no frames".into(),
-                path: frames_path,
+            return Ok(Dataset {
+                root: root.to_path_buf(),
+                cameras,
+                frames,
+                first_frame: window.start,
+                total_frames: total,
+                actions_shape: None,
+                state_len: None,
+                digest: h.finalize().to_hex().to_string(),
+                manifest_path: frames_path,
+                source: None,
             });
         }
 
@@ -251,24 +296,155 @@ impl Dataset {
         })?
         .map(|s| s[0]);
 
-        let mut h = Sha256::new();
-        h.update(&cameras_bytes);
-        h.update(&frames_bytes);
         Ok(Dataset {
             root: root.to_path_buf(),
             cameras,
-            first_frame: 0,
-            total_frames: frames.len(),
-            has_episodes: frames.iter().any(|f| f.episode.is_some()),
-            has_instructions: frames.iter().any(|f| f.instruction.is_some()),
+            first_frame: window.start,
+            total_frames: total,
             frames,
             actions_shape,
             state_len,
-            digest: hex(&h.finalize()),
+            digest: h.finalize().to_hex().to_string(),
             manifest_path: frames_path,
             source: None,
         })
     }
+}
+
+/// Where each non-empty line of a manifest starts, built in one streaming pass that also
+/// feeds the bytes to the dataset digest.
+struct LineIndex {
+    /// Byte offset of each non-empty line.
+    starts: Vec<u64>,
+    /// Its 1-based line number.
+    line_nos: Vec<u32>,
+    /// The file's length, bytes.
+    len: u64,
+}
+
+impl LineIndex {
+    fn build(path: &Path, digest: &mut blake3::Hasher) -> Result<LineIndex> {
+        use std::io::BufRead;
+        let file = crate::imageio::open_regular(path).map_err(|msg| Error::Dataset {
+            msg: format!("manifest: {msg}"),
+            path: path.to_path_buf(),
+        })?;
+        let mut reader = std::io::BufReader::with_capacity(1 << 20, file);
+        let (mut starts, mut line_nos) = (Vec::new(), Vec::new());
+        let (mut offset, mut line_no) = (0u64, 0u32);
+        let mut line = Vec::new();
+        loop {
+            line.clear();
+            let n = reader
+                .read_until(b'\n', &mut line)
+                .map_err(|e| Error::io("reading manifest", path, e))?;
+            if n == 0 {
+                break;
+            }
+            digest.update(&line);
+            line_no = line_no.checked_add(1).ok_or_else(|| Error::Dataset {
+                msg: "manifest has more than 4294967295 lines".into(),
+                path: path.to_path_buf(),
+            })?;
+            let body = if offset == 0 {
+                line.strip_prefix(b"\xef\xbb\xbf").unwrap_or(&line)
+            } else {
+                &line[..]
+            };
+            if !body.iter().all(u8::is_ascii_whitespace) {
+                starts.push(offset);
+                line_nos.push(line_no);
+            }
+            offset += n as u64;
+        }
+        Ok(LineIndex {
+            starts,
+            line_nos,
+            len: offset,
+        })
+    }
+
+    /// The text of the non-empty lines `window` (with any empty lines between them).
+    fn read(&self, path: &Path, window: std::ops::Range<usize>) -> Result<String> {
+        use std::io::{Read, Seek, SeekFrom};
+        if window.is_empty() {
+            return Ok(String::new());
+        }
+        let start = self.starts[window.start];
+        let end = self.starts.get(window.end).copied().unwrap_or(self.len);
+        let mut file =
+            std::fs::File::open(path).map_err(|e| Error::io("reading manifest", path, e))?;
+        file.seek(SeekFrom::Start(start))
+            .map_err(|e| Error::io("reading manifest", path, e))?;
+        let mut bytes = Vec::with_capacity((end - start) as usize);
+        file.take(end - start)
+            .read_to_end(&mut bytes)
+            .map_err(|e| Error::io("reading manifest", path, e))?;
+        String::from_utf8(bytes).map_err(|e| Error::Manifest {
+            line: self.line_nos[window.start] as usize,
+            frame_id: None,
+            msg: format!(
+                "manifest is not UTF-8 (byte {} of these lines)",
+                e.utf8_error().valid_up_to()
+            ),
+            path: path.to_path_buf(),
+        })
+    }
+}
+
+/// Refuses paths that resolve (through symbolic links, `..` after a linked directory, ...)
+/// outside the canonical dataset directory. A path that does not exist is left to the "file
+/// not found" check before any work. Directories are resolved once each (a manifest's frames
+/// share a few), so a frame costs one `lstat` unless its file is itself a link.
+struct Confinement {
+    root: PathBuf,
+    dirs: std::collections::HashMap<PathBuf, Option<PathBuf>>,
+}
+
+impl Confinement {
+    fn new(root: &Path) -> Result<Confinement> {
+        Ok(Confinement {
+            root: std::fs::canonicalize(root).map_err(|e| Error::io("resolving", root, e))?,
+            dirs: std::collections::HashMap::new(),
+        })
+    }
+
+    fn check(&mut self, path: &Path) -> std::result::Result<(), String> {
+        let (Some(parent), Some(name)) = (path.parent(), path.file_name()) else {
+            return Ok(());
+        };
+        let real = match std::fs::symlink_metadata(path) {
+            Err(_) => return Ok(()),
+            Ok(m) if m.file_type().is_symlink() => std::fs::canonicalize(path).ok(),
+            Ok(_) => {
+                let dir = self
+                    .dirs
+                    .entry(parent.to_path_buf())
+                    .or_insert_with(|| std::fs::canonicalize(parent).ok());
+                dir.as_ref().map(|d| d.join(name))
+            }
+        };
+        match real {
+            Some(real) if !real.starts_with(&self.root) => Err(format!(
+                "{} resolves to {}, outside the dataset directory {}",
+                path.display(),
+                real.display(),
+                self.root.display()
+            )),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// Reads a whole regular file (a FIFO, device or directory is an error, not a hang).
+fn read_regular(path: &Path) -> Result<Vec<u8>> {
+    let mut file = crate::imageio::open_regular(path).map_err(|msg| Error::Dataset {
+        msg: format!("cannot read: {msg}"),
+        path: path.to_path_buf(),
+    })?;
+    let mut bytes = Vec::new();
+    std::io::Read::read_to_end(&mut file, &mut bytes).map_err(|e| Error::io("reading", path, e))?;
+    Ok(bytes)
 }
 
 /// Lowercase hex of bytes.

@@ -26,10 +26,43 @@ pub struct DepthMap {
     pub depth_m: Vec<f32>,
 }
 
+/// Opens `path` for reading only if it is a regular file: the check is on the opened file
+/// (`fstat`), not on the path, so a swap between check and read cannot slip a FIFO, a device or
+/// a directory in; on Linux the open itself does not block on a FIFO (`O_NONBLOCK`, which has no
+/// effect on regular files).
+pub fn open_regular(path: &Path) -> Result<std::fs::File, String> {
+    let mut opts = std::fs::OpenOptions::new();
+    opts.read(true);
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        opts.custom_flags(0o4000); // O_NONBLOCK
+    }
+    let file = opts.open(path).map_err(|e| format!("cannot open ({e})"))?;
+    let meta = file.metadata().map_err(|e| format!("cannot stat ({e})"))?;
+    if !meta.is_file() {
+        let ft = meta.file_type();
+        let what = if ft.is_dir() {
+            "a directory"
+        } else if ft.is_symlink() {
+            "a symbolic link"
+        } else {
+            "a FIFO, socket or device"
+        };
+        return Err(format!("not a regular file ({what})"));
+    }
+    Ok(file)
+}
+
+fn image_reader(path: &Path) -> Result<ImageReader<std::io::BufReader<std::fs::File>>, String> {
+    let file = open_regular(path)?;
+    Ok(ImageReader::new(std::io::BufReader::new(file)))
+}
+
 /// Decodes a PNG or JPEG into RGB8 (grey or alpha channels are converted).
 pub fn read_rgb(path: &Path) -> Result<Rgb8, String> {
-    let img = ImageReader::open(path)
-        .map_err(|e| format!("cannot open image ({e})"))?
+    let img = image_reader(path)
+        .map_err(|e| format!("image: {e}"))?
         .with_guessed_format()
         .map_err(|e| format!("cannot read image ({e})"))?
         .decode()
@@ -64,7 +97,12 @@ pub fn read_depth(path: &Path, depth_scale: f64) -> Result<DepthMap, String> {
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("npy"));
     let mut map = if is_npy {
-        let bytes = std::fs::read(path).map_err(|e| format!("cannot read depth ({e})"))?;
+        let mut bytes = Vec::new();
+        std::io::Read::read_to_end(
+            &mut open_regular(path).map_err(|e| format!("depth: {e}"))?,
+            &mut bytes,
+        )
+        .map_err(|e| format!("cannot read depth ({e})"))?;
         let a = crate::npy::read_f32_2d(&bytes).map_err(|e| format!("bad depth .npy: {e}"))?;
         DepthMap {
             width: a.cols as u32,
@@ -72,8 +110,8 @@ pub fn read_depth(path: &Path, depth_scale: f64) -> Result<DepthMap, String> {
             depth_m: a.data,
         }
     } else {
-        let img = ImageReader::open(path)
-            .map_err(|e| format!("cannot open depth ({e})"))?
+        let img = image_reader(path)
+            .map_err(|e| format!("depth: {e}"))?
             .with_guessed_format()
             .map_err(|e| format!("cannot read depth ({e})"))?
             .decode()

@@ -43,6 +43,10 @@ fn missing_ffmpeg(program: &Path, e: &std::io::Error) -> String {
     )
 }
 
+/// What the stderr thread reports per frame: its time (seconds) and, when logged, its size
+/// (W, H); or ffmpeg's own error messages.
+type LogEvent = Result<(f64, Option<(u32, u32)>), String>;
+
 /// One decoded frame: its presentation time in seconds and its RGB8 `[H, W, 3]` pixels.
 pub struct VideoFrame {
     /// Presentation time, seconds (the file's own clock).
@@ -58,8 +62,9 @@ pub struct VideoDecoder {
     height: u32,
     child: Child,
     stdout: ChildStdout,
-    /// Frame times from the stderr thread, in order; `Err` carries ffmpeg's own messages.
-    times: Receiver<Result<f64, String>>,
+    /// Frame times and sizes from the stderr thread, in order; `Err` carries ffmpeg's own
+    /// messages.
+    times: Receiver<LogEvent>,
     /// The last frame read and not yet handed out (it lies after a requested time).
     pending: Option<VideoFrame>,
     /// The time of the last frame read, seconds.
@@ -149,7 +154,13 @@ impl VideoDecoder {
             ));
         }
         let time_s = match self.times.recv() {
-            Ok(Ok(t)) => t,
+            Ok(Ok((_, Some(size)))) if size != (self.width, self.height) => {
+                return Err(format!(
+                    "the video's frames are {}x{}, not the {}x{} its dataset declares",
+                    size.0, size.1, self.width, self.height
+                ));
+            }
+            Ok(Ok((t, _))) => t,
             Ok(Err(msg)) => return Err(msg),
             Err(_) => return Err("ffmpeg's log ended before its frames".into()),
         };
@@ -205,7 +216,7 @@ impl Drop for VideoDecoder {
 
 /// Reads ffmpeg's stderr: sends each `showinfo` frame's time, and at the end (when ffmpeg
 /// reported errors and no frame) its last error lines.
-fn read_showinfo(stderr: impl Read, tx: &std::sync::mpsc::Sender<Result<f64, String>>) {
+fn read_showinfo(stderr: impl Read, tx: &std::sync::mpsc::Sender<LogEvent>) {
     let mut time_base: Option<(i64, i64)> = None;
     let mut errors: Vec<String> = Vec::new();
     for line in BufReader::new(stderr).lines() {
@@ -217,8 +228,14 @@ fn read_showinfo(stderr: impl Read, tx: &std::sync::mpsc::Sender<Result<f64, Str
             if let Some(tb) = rest.strip_prefix("config in time_base: ") {
                 time_base = parse_rational(tb.split(',').next().unwrap_or(""));
             } else if let Some(pts) = field_after(rest, "pts:") {
+                let size = field_after(rest, "s:").and_then(|s| {
+                    let (w, h) = s.split_once('x')?;
+                    Some((w.parse().ok()?, h.parse().ok()?))
+                });
                 let msg = match (pts.parse::<i64>(), time_base) {
-                    (Ok(p), Some((num, den))) if den != 0 => Ok(p as f64 * num as f64 / den as f64),
+                    (Ok(p), Some((num, den))) if den != 0 => {
+                        Ok((p as f64 * num as f64 / den as f64, size))
+                    }
                     _ => Err(format!(
                         "cannot read a frame time from ffmpeg's log: {rest}"
                     )),
@@ -277,13 +294,13 @@ mod tests {
     #[test]
     fn times_come_from_the_log() {
         let log = "[Parsed_showinfo_0 @ 0x1] config in time_base: 1/10240, frame_rate: 10/1\n\
-                   [Parsed_showinfo_0 @ 0x1] n:   0 pts:   5120 pts_time:0.5 pos: 1\n\
+                   [Parsed_showinfo_0 @ 0x1] n:   0 pts:   5120 pts_time:0.5 pos: 1 fmt:yuv420p sar:1/1 s:96x72 i:P\n\
                    [Parsed_showinfo_0 @ 0x1] n:   1 pts:   6144 pts_time:0.6 pos: 2\n";
         let (tx, rx) = channel();
         read_showinfo(log.as_bytes(), &tx);
         drop(tx);
         let times: Vec<_> = rx.iter().collect();
-        assert_eq!(times, vec![Ok(0.5), Ok(0.6)]);
+        assert_eq!(times, vec![Ok((0.5, Some((96, 72)))), Ok((0.6, None))]);
     }
 
     #[test]

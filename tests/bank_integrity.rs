@@ -3,7 +3,9 @@
 //! - 3: a shard copied over another is refused by `index` (a shard's frame range comes from its
 //!   file name and the config, not from its own metadata);
 //! - 4: non-finite or absurd calibration is refused when the dataset loads;
-//! - 8: `index.json` names only the bank's own shard files.
+//! - 8: `index.json` names only the bank's own shard files;
+//! - 1: frame paths that resolve outside the dataset (a symlink, `..` after a linked directory)
+//!   are refused, and only regular files are read (a FIFO is an error, not a hang).
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -171,4 +173,79 @@ fn issue12_small_cases_of_item_10() {
         run.stdout,
         run.stderr
     );
+}
+
+#[test]
+fn issue12_paths_resolving_outside_the_dataset_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = copy_fixtures(tmp.path());
+    let outside = tmp.path().join("outside");
+    std::fs::create_dir_all(outside.join("dir")).unwrap();
+    std::fs::copy(ds.join("rgb/ep0_000.png"), outside.join("secret.png")).unwrap();
+    // A symlinked file, and `..` after a symlinked directory (textually inside the dataset).
+    std::os::unix::fs::symlink(outside.join("secret.png"), ds.join("rgb/evil.png")).unwrap();
+    std::os::unix::fs::symlink(outside.join("dir"), ds.join("lnk")).unwrap();
+    for rel in ["rgb/evil.png", "lnk/../secret.png"] {
+        edit_frame(&ds, 0, |f| {
+            f.insert("image".into(), json!(rel));
+        });
+        let out = tmp.path().join("bank");
+        let run = generate(&ds, &out, &["--quiet"]);
+        run.expect_code(1);
+        assert_eq!(run.stderr_lines().len(), 1, "{}", run.stderr);
+        assert!(
+            run.stderr.contains("ep0/000")
+                && run.stderr.contains("secret.png")
+                && run.stderr.contains("outside the dataset directory"),
+            "{rel}: {}",
+            run.stderr
+        );
+        assert!(shard_names(&out).is_empty());
+    }
+    // A symlink that stays inside the dataset is fine.
+    std::os::unix::fs::symlink(ds.join("rgb/ep0_000.png"), ds.join("rgb/alias.png")).unwrap();
+    edit_frame(&ds, 0, |f| {
+        f.insert("image".into(), json!("rgb/alias.png"));
+    });
+    generate_ok(&ds, &tmp.path().join("ok"), &["--quiet"]);
+}
+
+#[test]
+fn issue12_fifos_and_directories_are_not_read() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = copy_fixtures(tmp.path());
+    let fifo = ds.join("rgb/fifo.png");
+    assert!(
+        std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .unwrap()
+            .success()
+    );
+    std::fs::create_dir(ds.join("rgb/dir.png")).unwrap();
+    for (rel, what) in [("rgb/fifo.png", "FIFO"), ("rgb/dir.png", "directory")] {
+        edit_frame(&ds, 1, |f| {
+            f.insert("image".into(), json!(rel));
+        });
+        let run = generate(&ds, &tmp.path().join("bank"), &["--quiet"]);
+        run.expect_code(1);
+        assert!(
+            run.stderr.contains("not a regular file") && run.stderr.contains(what),
+            "{rel}: {}",
+            run.stderr
+        );
+    }
+    // The manifest itself as a FIFO: an error at once, not a wait for a writer.
+    let ds2 = copy_fixtures(&tmp.path().join("second"));
+    std::fs::remove_file(ds2.join("frames.jsonl")).unwrap();
+    assert!(
+        std::process::Command::new("mkfifo")
+            .arg(ds2.join("frames.jsonl"))
+            .status()
+            .unwrap()
+            .success()
+    );
+    let run = generate(&ds2, &tmp.path().join("bank2"), &["--quiet"]);
+    run.expect_code(1);
+    assert!(run.stderr.contains("not a regular file"), "{}", run.stderr);
 }

@@ -133,7 +133,7 @@ fn a_bank_of_another_config_is_refused_unless_overwrite() {
     std::fs::write(ds.join("frames.jsonl"), lines.join("\n") + "\n").unwrap();
     let run = generate(&ds, &bank, &["--seed", "1", "-q"]);
     run.expect_code(1);
-    assert!(run.stderr.contains("dataset_sha256"), "{}", run.stderr);
+    assert!(run.stderr.contains("dataset_blake3"), "{}", run.stderr);
     // --overwrite with the same config keeps the shards (nothing to replace).
     let run = generate(
         &fixtures(),

@@ -18,13 +18,12 @@ pub mod info;
 pub mod table;
 
 use crate::camera::Intrinsics;
-use crate::dataset::{Actions, Camera, Dataset, Frame, ImageAt, LeRobotRow, LoadOptions, hex};
+use crate::dataset::{Actions, Camera, Dataset, Frame, ImageAt, LeRobotRow, LoadOptions};
 use crate::error::{Error, Result};
 use crate::transform::{parse_pose, rigid, rigid_inverse};
 use episodes::{Episode, Meta};
 use info::{Feature, Info};
 use nalgebra::{Matrix3, Matrix4, Rotation3, Vector3};
-use sha2::{Digest, Sha256};
 use std::collections::{BTreeMap, HashMap};
 use std::ops::Range;
 use std::path::{Path, PathBuf};
@@ -372,10 +371,10 @@ pub fn open(root: &Path, opts: &LeRobotOptions) -> Result<Opened> {
     };
     let has_action = vector("action")?;
     let has_state = vector("observation.state")?;
-    let mut h = Sha256::new();
+    let mut h = blake3::Hasher::new();
     h.update(&info.bytes);
     for f in &meta.files {
-        h.update(std::fs::read(f).map_err(|e| Error::io("reading", f, e))?);
+        h.update(&std::fs::read(f).map_err(|e| Error::io("reading", f, e))?);
     }
     h.update(&table_bytes);
     let selection = Selection::new(&meta, opts);
@@ -397,7 +396,7 @@ pub fn open(root: &Path, opts: &LeRobotOptions) -> Result<Opened> {
         cameras,
         selection,
         opts: opts.clone(),
-        digest: hex(&h.finalize()),
+        digest: h.finalize().to_hex().to_string(),
         has_action,
         has_state,
     })
@@ -564,8 +563,6 @@ impl Opened {
             actions_shape: self.has_action.map(|d| (chunk, d)),
             state_len: self.has_state,
             digest: self.digest.clone(),
-            has_episodes: true,
-            has_instructions: true,
             manifest_path: self.info.path.clone(),
             source: Some(source),
         })

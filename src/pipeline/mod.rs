@@ -82,16 +82,20 @@ fn check_inputs(plan: &Plan<'_>, todo: &[usize], geometry: &dyn GeometrySource) 
     for frame in todo.iter().flat_map(|&s| plan.shard_frames(s)) {
         geometry.check_frame(frame)?;
         for p in std::iter::once(&frame.image).chain(frame.depth.as_ref()) {
-            if !p.is_file() {
-                return Err(Error::Frame {
-                    frame_id: frame.id.clone(),
-                    msg: match frame.line {
-                        0 => "file not found".to_string(),
-                        line => format!("manifest line {line}: file not found"),
-                    },
-                    path: p.clone(),
-                });
-            }
+            let problem = match std::fs::metadata(p) {
+                Ok(m) if m.is_file() => continue,
+                Ok(m) if m.is_dir() => "not a regular file (a directory)",
+                Ok(_) => "not a regular file (a FIFO, socket or device)",
+                Err(_) => "file not found",
+            };
+            return Err(Error::Frame {
+                frame_id: frame.id.clone(),
+                msg: match frame.line {
+                    0 => problem.to_string(),
+                    line => format!("manifest line {line}: {problem}"),
+                },
+                path: p.clone(),
+            });
         }
     }
     Ok(())

@@ -181,7 +181,7 @@ impl<'a> Plan<'a> {
         let (out_w, out_h) = output_size(&dataset, opts.resize)?;
         let config = BankConfig {
             format: schema::FORMAT.to_string(),
-            dataset_sha256: dataset.digest.clone(),
+            dataset_blake3: dataset.digest.clone(),
             views: opts.views,
             min_coverage: opts.min_coverage,
             max_attempts: opts.max_attempts,
@@ -251,25 +251,29 @@ impl<'a> Plan<'a> {
     }
 }
 
-/// Loads the frames this partition's shards hold: a LeRobot dataset reads only those rows;
-/// viewbank's directory format is read whole.
-fn load_window(opts: &CheckedOptions) -> Result<Dataset> {
-    if crate::lerobot::is_lerobot(&opts.dataset) {
-        let opened = crate::lerobot::open(&opts.dataset, &opts.lerobot)?;
-        let layout = ShardLayout::new(opts.frames_per_shard as usize, opened.total_frames());
+/// Loads the frames this partition's shards hold: a LeRobot dataset reads only those rows,
+/// viewbank's directory format parses only those manifest lines.
+pub fn load_window(opts: &CheckedOptions) -> Result<Dataset> {
+    let window = |total: usize| {
+        let layout = ShardLayout::new(opts.frames_per_shard as usize, total);
         let shards = opts.partition.shards(layout.shards());
-        let window = if shards.is_empty() {
+        if shards.is_empty() {
             0..0
         } else {
             layout.frames(shards.start).start..layout.frames(shards.end - 1).end
-        };
-        return opened.load(window);
+        }
+    };
+    if crate::lerobot::is_lerobot(&opts.dataset) {
+        let opened = crate::lerobot::open(&opts.dataset, &opts.lerobot)?;
+        let w = window(opened.total_frames());
+        return opened.load(w);
     }
-    Dataset::load(
+    Dataset::load_window(
         &opts.dataset,
         LoadOptions {
             strict: opts.strict_manifest,
         },
+        window,
     )
 }
 

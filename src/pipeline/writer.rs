@@ -217,11 +217,13 @@ fn shard_metadata(
         meta::FAILED,
         json(serde_json::to_value(failures).unwrap_or_default()),
     );
-    if ds.has_episodes {
+    // Per shard (not per manifest), so that a shard's bytes do not depend on which frames
+    // the run loaded.
+    if written.iter().any(|f| f.episode.is_some()) {
         let v: Vec<_> = written.iter().map(|f| f.episode.clone()).collect();
         put(meta::EPISODES, json(serde_json::json!(v)));
     }
-    if ds.has_instructions {
+    if written.iter().any(|f| f.instruction.is_some()) {
         let v: Vec<_> = written.iter().map(|f| f.instruction.clone()).collect();
         put(meta::INSTRUCTIONS, json(serde_json::json!(v)));
     }
