@@ -200,6 +200,7 @@ fn check_shard(
     }
     let id = |fi: usize| ids.get(fi).map_or("?", String::as_str).to_string();
     p.extend(check_frame_indices(index, first, shard));
+    p.extend(check_finite(shard, f, &id));
     p.extend(check_intrinsics(shard, f, &id));
     p.extend(check_poses(index, shard, f, &id));
     let cov = read_f32s(shard.tensor_bytes(tensor::COVERAGE));
@@ -246,6 +247,36 @@ fn check_frame_indices(index: &BankIndex, first: usize, shard: &ShardData<Vec<u8
 }
 
 /// Every K is `[[fx,s,cx],[0,fy,cy],[0,0,1]]` with positive focal lengths.
+/// Every F32 and F64 tensor holds finite numbers only (NaN compares false in every other
+/// check, so it is looked for first); one problem per tensor, at its first bad frame.
+fn check_finite(
+    shard: &ShardData<Vec<u8>>,
+    frames: usize,
+    id: &dyn Fn(usize) -> String,
+) -> Vec<String> {
+    let mut p = Vec::new();
+    for def in &schema::TENSORS {
+        let values: Vec<f64> = match def.dtype {
+            schema::DType::F32 => read_f32s(shard.tensor_bytes(def.name))
+                .into_iter()
+                .map(f64::from)
+                .collect(),
+            schema::DType::F64 => read_f64s(shard.tensor_bytes(def.name)),
+            _ => continue,
+        };
+        if let Some(i) = values.iter().position(|x| !x.is_finite()) {
+            let per = (values.len() / frames.max(1)).max(1);
+            p.push(format!(
+                "frame {}: {} holds a non-finite value ({})",
+                id(i / per),
+                def.name,
+                values[i]
+            ));
+        }
+    }
+    p
+}
+
 fn check_intrinsics(
     shard: &ShardData<Vec<u8>>,
     frames: usize,

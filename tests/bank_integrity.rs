@@ -4,6 +4,7 @@
 //!   file name and the config, not from its own metadata);
 //! - 4: non-finite or absurd calibration is refused when the dataset loads;
 //! - 8: `index.json` names only the bank's own shard files;
+//! - 4 (verify's side): a non-finite value in any float tensor fails `verify`;
 //! - 1: frame paths that resolve outside the dataset (a symlink, `..` after a linked directory)
 //!   are refused, and only regular files are read (a FIFO is an error, not a hang).
 
@@ -248,4 +249,92 @@ fn issue12_fifos_and_directories_are_not_read() {
     let run = generate(&ds2, &tmp.path().join("bank2"), &["--quiet"]);
     run.expect_code(1);
     assert!(run.stderr.contains("not a regular file"), "{}", run.stderr);
+}
+
+/// Issue #12 item 4, verify's side: a NaN anywhere in a float tensor fails verify, naming the
+/// frame and the tensor (NaN compares false in the other checks, so they alone let it pass).
+#[test]
+fn issue12_non_finite_values_in_a_bank_fail_verify() {
+    for (tensor, frame, offset_in_frame, id) in [
+        ("cam_k_from_robot", 2usize, 3usize, "ep0/002"),
+        ("state", 4, 1, "ep1/001"),
+    ] {
+        let tmp = tempfile::tempdir().unwrap();
+        let bank = tmp.path().join("bank");
+        generate_ok(&fixtures(), &bank, &["--quiet"]);
+        let path = bank.join("shard-00000.safetensors");
+        let shard = Shard::open(&path);
+        let (a, b) = shard.header.tensors[tensor].data_offsets;
+        let start = shard.header.data_start as usize + a;
+        let dtype = shard.dtype(tensor);
+        let size = if dtype == "F64" { 8 } else { 4 };
+        let per_frame = (b - a) / 6;
+        let at = start + frame * per_frame + offset_in_frame * size;
+        let mut bytes = shard.bytes.clone();
+        if size == 8 {
+            bytes[at..at + 8].copy_from_slice(&f64::NAN.to_le_bytes());
+        } else {
+            bytes[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+        }
+        std::fs::write(&path, &bytes).unwrap();
+        let mut index = read_index(&bank);
+        index["shards"][0]["sha256"] = viewbank::bank::index::file_sha256(&path).unwrap().into();
+        std::fs::write(
+            bank.join("index.json"),
+            serde_json::to_string_pretty(&index).unwrap(),
+        )
+        .unwrap();
+        let run = viewbank([OsStr::new("verify"), bank.as_os_str()]);
+        run.expect_code(1);
+        assert!(
+            run.stderr
+                .contains(&format!("frame {id}: {tensor} holds a non-finite value")),
+            "{tensor}: {}",
+            run.stderr
+        );
+    }
+}
+
+/// Issue #12 item 10: MoGe-only flags with depth-file geometry are usage errors, not ignored.
+#[test]
+fn issue12_model_flags_without_a_model_are_usage_errors() {
+    let tmp = tempfile::tempdir().unwrap();
+    for flags in [
+        ["--edge-rtol", "-0.5"],
+        ["--edge-rtol", "0.2"],
+        ["--model-max-side", "64"],
+        ["--num-tokens", "1200"],
+    ] {
+        let out = tmp.path().join("bank");
+        let run = generate(&fixtures(), &out, &flags);
+        run.expect_code(2);
+        assert!(
+            run.stderr.contains(flags[0]) && run.stderr.contains("--model"),
+            "{flags:?}: {}",
+            run.stderr
+        );
+        assert!(shard_names(&out).is_empty());
+    }
+}
+
+/// Issue #12 item 10: rerunning a complete bank writes nothing (so it works on a read-only
+/// mount): index.json keeps its inode instead of being replaced by an identical copy.
+#[test]
+fn issue12_a_complete_rerun_does_not_rewrite_index_json() {
+    use std::os::unix::fs::MetadataExt;
+    let tmp = tempfile::tempdir().unwrap();
+    let bank = tmp.path().join("bank");
+    generate_ok(&fixtures(), &bank, &["--quiet"]);
+    let before = std::fs::metadata(bank.join("index.json")).unwrap().ino();
+    let run = generate_ok(&fixtures(), &bank, &["--quiet", "--json"]);
+    assert_eq!(run.json()["shards_kept"], 1);
+    assert_eq!(
+        std::fs::metadata(bank.join("index.json")).unwrap().ino(),
+        before
+    );
+    viewbank([OsStr::new("index"), bank.as_os_str(), OsStr::new("-q")]).expect_code(0);
+    assert_eq!(
+        std::fs::metadata(bank.join("index.json")).unwrap().ino(),
+        before
+    );
 }

@@ -92,7 +92,13 @@ impl BankIndex {
 
     /// Writes `BANK/index.json` atomically.
     pub fn write(&self, bank: &Path) -> Result<()> {
-        super::write_atomic(bank, schema::INDEX_FILE, self.to_json().as_bytes())
+        let json = self.to_json();
+        // An unchanged index is not rewritten, so a complete bank on a read-only mount reruns
+        // (and resumes to "all kept") without an error.
+        if std::fs::read(bank.join(schema::INDEX_FILE)).is_ok_and(|old| old == json.as_bytes()) {
+            return Ok(());
+        }
+        super::write_atomic(bank, schema::INDEX_FILE, json.as_bytes())
     }
 }
 

@@ -170,6 +170,19 @@ impl GenerateArgs {
             }
             (_, None) => GeometryKind::Depth,
         };
+        if kind == GeometryKind::Depth {
+            let model_only = [
+                (self.model.edge_rtol.is_some(), "--edge-rtol"),
+                (self.model.model_max_side.is_some(), "--model-max-side"),
+                (self.model.num_tokens.is_some(), "--num-tokens"),
+            ];
+            if let Some((_, flag)) = model_only.iter().find(|(given, _)| *given) {
+                return Err(viewbank::Error::Config(format!(
+                    "{flag} applies to MoGe geometry (--model), not to depth files"
+                ))
+                .into());
+            }
+        }
         let moge;
         let geometry: &dyn GeometrySource = match kind {
             GeometryKind::Depth => &DepthFiles,

@@ -48,7 +48,7 @@ pub struct ModelArgs {
     pub intra_threads: usize,
     /// Drop flying pixels at depth discontinuities: a pixel whose 3×3 neighbourhood max/min
     /// depth ratio exceeds 1 + R. Off by default.
-    #[arg(long, value_name = "R")]
+    #[arg(long, value_name = "R", allow_negative_numbers = true)]
     pub edge_rtol: Option<f64>,
     /// Also print ONNX Runtime's own warnings and errors on stderr, one line each (hidden by
     /// default: a failure is reported once, as viewbank's error).
