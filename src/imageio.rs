@@ -75,6 +75,42 @@ pub fn read_rgb(path: &Path) -> Result<Rgb8, String> {
     })
 }
 
+/// [`read_rgb`] for an image that must be at most `max_width`×`max_height` (its camera's
+/// size): a larger one is refused from its header, before any pixel is decoded or allocated
+/// (a small file can claim a huge image).
+pub fn read_rgb_at_most(path: &Path, max_width: u32, max_height: u32) -> Result<Rgb8, String> {
+    let mut reader = image_reader(path)
+        .map_err(|e| format!("image: {e}"))?
+        .with_guessed_format()
+        .map_err(|e| format!("cannot read image ({e})"))?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(max_width);
+    limits.max_image_height = Some(max_height);
+    reader.limits(limits);
+    let img = match reader.decode() {
+        Ok(img) => img,
+        Err(image::ImageError::Limits(_)) => {
+            let dims = image_reader(path)
+                .ok()
+                .and_then(|r| r.with_guessed_format().ok())
+                .and_then(|r| r.into_dimensions().ok());
+            return Err(match dims {
+                Some((w, h)) => format!(
+                    "image is {w}x{h}, larger than its camera's {max_width}x{max_height} (refused before decoding)"
+                ),
+                None => format!("image is larger than its camera's {max_width}x{max_height}"),
+            });
+        }
+        Err(e) => return Err(format!("cannot decode image ({e})")),
+    };
+    let rgb = img.to_rgb8();
+    Ok(Rgb8 {
+        width: rgb.width(),
+        height: rgb.height(),
+        data: rgb.into_raw(),
+    })
+}
+
 /// Decodes PNG or JPEG bytes (e.g. an image feature inside a LeRobot parquet) into RGB8.
 pub fn decode_rgb(bytes: &[u8]) -> Result<Rgb8, String> {
     let img = ImageReader::new(std::io::Cursor::new(bytes))

@@ -338,3 +338,62 @@ fn issue12_a_complete_rerun_does_not_rewrite_index_json() {
         before
     );
 }
+
+/// A PNG whose header claims `w`×`h` (IHDR only, no pixel data): a few dozen bytes.
+fn png_claiming(w: u32, h: u32) -> Vec<u8> {
+    fn crc32(bytes: &[u8]) -> u32 {
+        let mut c = 0xffff_ffffu32;
+        for &b in bytes {
+            c ^= u32::from(b);
+            for _ in 0..8 {
+                c = if c & 1 != 0 {
+                    0xedb8_8320 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
+            }
+        }
+        !c
+    }
+    let chunk = |kind: &[u8], data: &[u8]| {
+        let mut out = (data.len() as u32).to_be_bytes().to_vec();
+        let mut body = kind.to_vec();
+        body.extend_from_slice(data);
+        out.extend_from_slice(&body);
+        out.extend_from_slice(&crc32(&body).to_be_bytes());
+        out
+    };
+    let mut ihdr = w.to_be_bytes().to_vec();
+    ihdr.extend_from_slice(&h.to_be_bytes());
+    ihdr.extend_from_slice(&[8, 2, 0, 0, 0]); // 8-bit RGB
+    let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+    png.extend(chunk(b"IHDR", &ihdr));
+    png.extend(chunk(
+        b"IDAT",
+        &[0x78, 0x9c, 0x03, 0x00, 0x00, 0x00, 0x00, 0x01],
+    ));
+    png.extend(chunk(b"IEND", &[]));
+    png
+}
+
+/// Issue #12 item 7: an image that claims more pixels than its camera has is refused from its
+/// header, before decoding; `--threads` beyond any machine is a usage error.
+#[test]
+fn issue12_images_larger_than_their_camera_are_refused_before_decoding() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = copy_fixtures(tmp.path());
+    std::fs::write(ds.join("rgb/ep0_001.png"), png_claiming(12000, 12000)).unwrap();
+    let out = tmp.path().join("bank");
+    let run = generate(&ds, &out, &["--quiet"]);
+    run.expect_code(1);
+    assert!(
+        run.stderr.contains("ep0/001")
+            && run.stderr.contains("12000x12000")
+            && run.stderr.contains("96x72"),
+        "{}",
+        run.stderr
+    );
+    let run = generate(&fixtures(), &out, &["--threads", "100000"]);
+    run.expect_code(2);
+    assert!(run.stderr.contains("--threads"), "{}", run.stderr);
+}

@@ -5,7 +5,7 @@
 use super::table::{Table, as_i64, get, image_bytes};
 use crate::dataset::{Frame, ImageAt};
 use crate::error::{Error, Result};
-use crate::imageio::{Rgb8, decode_rgb, read_rgb};
+use crate::imageio::{Rgb8, decode_rgb, read_rgb_at_most};
 use crate::video::VideoDecoder;
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -45,7 +45,9 @@ impl FrameDecoder {
             path: frame.image.clone(),
         };
         let image = match &frame.image_at {
-            ImageAt::File => read_rgb(&frame.image).map_err(fail)?,
+            ImageAt::File => {
+                read_rgb_at_most(&frame.image, frame.width, frame.height).map_err(fail)?
+            }
             ImageAt::VideoTime(t) => {
                 let rgb = self
                     .video_frame(frame, *t)

@@ -18,6 +18,9 @@ pub const DEFAULT_SEED: u64 = 0;
 /// Default frames per shard.
 pub const DEFAULT_FRAMES_PER_SHARD: u32 = 16;
 pub use crate::perturb::{DEFAULT_MAX_ROTATION_DEG, DEFAULT_MAX_TRANSLATION_M};
+/// Most `--threads` a run may ask for (far beyond any machine's cores; a typo such as 100000
+/// would otherwise spend seconds spawning threads).
+pub const MAX_THREADS: usize = 1024;
 /// Largest `--resize` side, pixels.
 pub const MAX_RESIZE_SIDE: u32 = 16384;
 
@@ -99,6 +102,12 @@ impl GenerateOptions {
                 self.max_attempts, self.views
             )));
         }
+        if self.threads > MAX_THREADS {
+            return Err(Error::Config(format!(
+                "--threads {} is more than {MAX_THREADS}; use 0 for one per core",
+                self.threads
+            )));
+        }
         if self.frames_per_shard == 0 {
             return Err(Error::Config(
                 "--frames-per-shard must be at least 1".into(),
@@ -161,6 +170,10 @@ mod tests {
             },
             GenerateOptions {
                 resize: Some((0, 4)),
+                ..base.clone()
+            },
+            GenerateOptions {
+                threads: MAX_THREADS + 1,
                 ..base.clone()
             },
         ];
