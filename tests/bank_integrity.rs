@@ -397,3 +397,65 @@ fn issue12_images_larger_than_their_camera_are_refused_before_decoding() {
     run.expect_code(2);
     assert!(run.stderr.contains("--threads"), "{}", run.stderr);
 }
+
+/// Issue #12 item 9: a second `generate` of the same partition (or `index` while one writes
+/// index.json) exits 1 at once naming the holder's pid, instead of deleting the other's
+/// temporary files; other partitions work side by side; the lock file goes with the run.
+#[test]
+fn issue12_a_second_writer_of_the_same_partition_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bank = tmp.path().join("bank");
+    std::fs::create_dir_all(&bank).unwrap();
+    // Hold partition 0/2's lock as a running generate would.
+    let held = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(true)
+        .open(bank.join(".lock-0-of-2"))
+        .unwrap();
+    held.try_lock().unwrap();
+    std::fs::write(bank.join(".lock-0-of-2"), "4242\n").unwrap();
+    let args = ["--quiet", "--frames-per-shard", "2"];
+    let run = generate(
+        &fixtures(),
+        &bank,
+        &[&args[..], &["--partition", "0/2"]].concat(),
+    );
+    run.expect_code(1);
+    assert!(
+        run.stderr.contains("another viewbank process (pid 4242)")
+            && run.stderr.contains("partition 0/2"),
+        "{}",
+        run.stderr
+    );
+    assert!(shard_names(&bank).is_empty());
+    // Partition 1/2 is not blocked, and leaves no lock file behind.
+    generate(
+        &fixtures(),
+        &bank,
+        &[&args[..], &["--partition", "1/2"]].concat(),
+    )
+    .expect_code(0);
+    assert_eq!(
+        shard_names(&bank),
+        ["shard-00001.safetensors", "shard-00002.safetensors"]
+    );
+    assert!(!bank.join(".lock-1-of-2").exists());
+    drop(held);
+    // The stale lock file of a dead holder is taken over; index takes its own lock.
+    generate(
+        &fixtures(),
+        &bank,
+        &[&args[..], &["--partition", "0/2"]].concat(),
+    )
+    .expect_code(0);
+    let index_lock = std::fs::File::create(bank.join(".lock-index")).unwrap();
+    index_lock.try_lock().unwrap();
+    let run = viewbank([OsStr::new("index"), bank.as_os_str()]);
+    run.expect_code(1);
+    assert!(run.stderr.contains("index.json"), "{}", run.stderr);
+    drop(index_lock);
+    viewbank([OsStr::new("index"), bank.as_os_str(), OsStr::new("-q")]).expect_code(0);
+    assert_no_temp_files(&bank);
+}

@@ -5,6 +5,8 @@
 
 /// `index.json`.
 pub mod index;
+/// Advisory locks per partition and around `index.json`.
+pub mod lock;
 /// The one bank reader.
 pub mod reader;
 /// Shard files: writing and header parsing.

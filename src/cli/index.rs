@@ -24,6 +24,12 @@ pub struct IndexArgs {
 impl IndexArgs {
     /// Runs the subcommand.
     pub fn run(self) -> anyhow::Result<u8> {
+        let _lock = viewbank::bank::lock::BankLock::acquire(
+            &self.bank,
+            viewbank::bank::lock::INDEX_LOCK,
+            "index.json",
+        )
+        .with_context(|| format!("indexing {}", self.bank.display()))?;
         let idx = viewbank::bank::index::build_index(&self.bank, self.allow_partial)
             .with_context(|| format!("indexing {}", self.bank.display()))?;
         // After all partitions are done: temp files of killed index writes are stale.

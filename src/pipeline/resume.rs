@@ -3,6 +3,7 @@
 //! this partition's shards into those kept from an earlier run and those still to do.
 
 use super::plan::Plan;
+use crate::bank::lock::{BankLock, partition_lock_name};
 use crate::bank::reader::{self, ShardFile};
 use crate::bank::{FailedFrame, index::shards_present};
 use crate::config::BankConfig;
@@ -22,6 +23,8 @@ pub(crate) struct ResumeState {
     pub kept_frames: usize,
     /// Failed frames recorded by the kept shards.
     pub kept_failures: Vec<FailedFrame>,
+    /// This partition's lock, held until the run ends.
+    pub _lock: BankLock,
 }
 
 impl ResumeState {
@@ -34,6 +37,14 @@ impl ResumeState {
 /// Prepares `plan.out()` and finds what is left to do for this partition.
 pub(crate) fn resume(plan: &Plan<'_>) -> Result<ResumeState> {
     let mine: Vec<usize> = plan.opts.partition.shards(plan.layout.shards()).collect();
+    let out = plan.out();
+    std::fs::create_dir_all(out).map_err(|e| Error::io("creating output directory", out, e))?;
+    let p = plan.opts.partition;
+    let lock = BankLock::acquire(
+        out,
+        &partition_lock_name(p.index, p.count),
+        &format!("partition {}/{}", p.index, p.count),
+    )?;
     prepare_out_dir(plan, &mine)?;
     let (mut kept, mut todo) = (Vec::new(), Vec::new());
     let (mut kept_frames, mut kept_failures) = (0usize, Vec::new());
@@ -53,6 +64,7 @@ pub(crate) fn resume(plan: &Plan<'_>) -> Result<ResumeState> {
         todo,
         kept_frames,
         kept_failures,
+        _lock: lock,
     })
 }
 

@@ -68,6 +68,11 @@ pub(crate) fn write_index_if_complete(plan: &Plan<'_>, stages: &StagesOutput) ->
         .iter()
         .map(|w| (w.file.clone(), (w.bytes, w.sha256.clone())))
         .collect();
+    let _lock = crate::bank::lock::BankLock::acquire(
+        plan.out(),
+        crate::bank::lock::INDEX_LOCK,
+        "index.json",
+    )?;
     build_index_with_hashes(plan.out(), false, &known)?.write(plan.out())?;
     Ok(true)
 }
