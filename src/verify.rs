@@ -99,12 +99,23 @@ fn verify_shard(
             entry.bytes
         ));
     }
-    let sha = crate::dataset::hex(&Sha256::digest(&bytes));
-    if sha != entry.sha256 {
-        problems.push(format!(
-            "sha256 {sha} does not match the index ({})",
-            entry.sha256
-        ));
+    // The index names its algorithm by key: BLAKE3 (this version), SHA-256 (older banks).
+    match (&entry.blake3, &entry.sha256) {
+        (None, None) => problems.push("index.json gives no digest (blake3 or sha256)".into()),
+        (b3, sha) => {
+            if let Some(want) = b3 {
+                let got = blake3::hash(&bytes).to_hex().to_string();
+                if &got != want {
+                    problems.push(format!("blake3 {got} does not match the index ({want})"));
+                }
+            }
+            if let Some(want) = sha {
+                let got = crate::dataset::hex(&Sha256::digest(&bytes));
+                if &got != want {
+                    problems.push(format!("sha256 {got} does not match the index ({want})"));
+                }
+            }
+        }
     }
     if let Err(e) = safetensors::SafeTensors::deserialize(&bytes) {
         problems.push(format!("not valid safetensors ({e})"));

@@ -278,7 +278,7 @@ fn issue12_non_finite_values_in_a_bank_fail_verify() {
         }
         std::fs::write(&path, &bytes).unwrap();
         let mut index = read_index(&bank);
-        index["shards"][0]["sha256"] = viewbank::bank::index::file_sha256(&path).unwrap().into();
+        index["shards"][0]["blake3"] = viewbank::bank::index::file_blake3(&path).unwrap().into();
         std::fs::write(
             bank.join("index.json"),
             serde_json::to_string_pretty(&index).unwrap(),

@@ -35,11 +35,11 @@ fn patch(bank: &Path, edit: impl FnOnce(&mut Vec<u8>)) {
     std::fs::write(&path, bytes).unwrap();
 }
 
-/// Writes the shard's current size and sha256 into index.json.
+/// Writes the shard's current size and BLAKE3 into index.json.
 fn rehash(bank: &Path) {
     let mut index = read_index(bank);
     let path = bank.join(SHARD0);
-    index["shards"][0]["sha256"] = viewbank::bank::index::file_sha256(&path).unwrap().into();
+    index["shards"][0]["blake3"] = viewbank::bank::index::file_blake3(&path).unwrap().into();
     index["shards"][0]["bytes"] = std::fs::metadata(&path).unwrap().len().into();
     write_index(bank, &index);
 }
@@ -92,12 +92,12 @@ fn verify_json_reports_a_valid_bank() {
 }
 
 #[test]
-fn a_changed_byte_fails_the_sha256() {
+fn a_changed_byte_fails_the_digest() {
     let tmp = tempfile::tempdir().unwrap();
     let bank = make_bank(tmp.path());
     let at = tensor_range(&bank, "source_image").start + 100;
     patch(&bank, |b| b[at] ^= 1);
-    rejected(&bank, &[SHARD0, "sha256"]);
+    rejected(&bank, &[SHARD0, "blake3"]);
     let run = viewbank([OsStr::new("verify"), bank.as_os_str(), OsStr::new("--json")]);
     run.expect_code(1);
     assert!(!run.json()["problems"].as_array().unwrap().is_empty());
@@ -257,4 +257,28 @@ fn the_index_totals_are_checked() {
     let run = viewbank([OsStr::new("verify"), bank.as_os_str()]);
     run.expect_code(1);
     assert!(run.stderr.contains("index.json"), "{}", run.stderr);
+}
+
+/// Banks written before BLAKE3 name a `sha256` digest: they still verify, a changed byte fails
+/// that digest, and an entry with neither digest is a problem.
+#[test]
+fn older_banks_with_sha256_digests_still_verify() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bank = make_bank(tmp.path());
+    let path = bank.join(SHARD0);
+    let mut index = read_index(&bank);
+    let shard = index["shards"][0].as_object_mut().unwrap();
+    shard.remove("blake3").unwrap();
+    shard.insert(
+        "sha256".into(),
+        viewbank::bank::index::file_sha256(&path).unwrap().into(),
+    );
+    write_index(&bank, &index);
+    assert_verifies(&bank);
+    let at = tensor_range(&bank, "source_image").start + 7;
+    patch(&bank, |b| b[at] ^= 1);
+    rejected(&bank, &[SHARD0, "sha256"]);
+    index["shards"][0].as_object_mut().unwrap().remove("sha256");
+    write_index(&bank, &index);
+    rejected(&bank, &[SHARD0, "no digest"]);
 }

@@ -62,8 +62,8 @@ fn index_json_records_the_shards_the_defaults_and_the_coverage() {
     let shard_bytes = std::fs::read(bank.join(SHARD0)).unwrap();
     assert_eq!(shards[0]["bytes"], shard_bytes.len());
     assert_eq!(
-        shards[0]["sha256"],
-        viewbank::bank::index::file_sha256(&bank.join(SHARD0)).unwrap()
+        shards[0]["blake3"],
+        viewbank::bank::index::file_blake3(&bank.join(SHARD0)).unwrap()
     );
     let cfg = &index["config"];
     for (key, value) in [

@@ -151,28 +151,30 @@ def _flip_last_byte(path):
     path.write_bytes(bytes(data))
 
 
-def test_sha256_mismatch_only_with_verify(bank_copy):
+def test_blake3_mismatch_only_with_verify(bank_copy):
+    # viewbank writes BLAKE3 digests (index key "blake3").
     _flip_last_byte(bank_copy / "shard-00000.safetensors")
     Bank(bank_copy)  # sizes and headers are intact
     with pytest.raises(viewbank.DigestMismatchError) as e:
         Bank(bank_copy, verify=True)
-    assert "sha256" in str(e.value)
+    assert "blake3" in str(e.value)
 
 
-def test_blake3_digests_are_checked(bank_copy):
-    import blake3
-
-    def add(ix):
+def test_sha256_digests_of_older_banks_are_checked(bank_copy):
+    def to_sha256(ix):
         for s in ix["shards"]:
-            s["blake3"] = blake3.blake3((bank_copy / s["file"]).read_bytes()).hexdigest()
-            del s["sha256"]
+            data = (bank_copy / s["file"]).read_bytes()
+            import blake3
+            assert s["blake3"] == blake3.blake3(data).hexdigest()
+            s["sha256"] = hashlib.sha256(data).hexdigest()
+            del s["blake3"]
 
-    _edit_index(bank_copy, add)
+    _edit_index(bank_copy, to_sha256)
     Bank(bank_copy, verify=True)
     _flip_last_byte(bank_copy / "shard-00001.safetensors")
     with pytest.raises(viewbank.DigestMismatchError) as e:
         Bank(bank_copy, verify=True)
-    assert "blake3" in str(e.value)
+    assert "sha256" in str(e.value)
 
 
 def test_both_digests_are_checked(bank_copy):
@@ -181,18 +183,17 @@ def test_both_digests_are_checked(bank_copy):
     def add(ix):
         for s in ix["shards"]:
             data = (bank_copy / s["file"]).read_bytes()
-            assert s["sha256"] == hashlib.sha256(data).hexdigest()
-            s["blake3"] = "0" * 64  # wrong, while sha256 is right
+            assert s["blake3"] == blake3.blake3(data).hexdigest()
+            s["sha256"] = "0" * 64  # wrong, while blake3 is right
 
     _edit_index(bank_copy, add)
     with pytest.raises(viewbank.DigestMismatchError) as e:
         Bank(bank_copy, verify=True)
-    assert "blake3" in str(e.value)
-    assert blake3  # the package is installed for these tests
+    assert "sha256" in str(e.value)
 
 
 def test_no_digest_with_verify(bank_copy):
-    _edit_index(bank_copy, lambda ix: [s.pop("sha256") for s in ix["shards"]])
+    _edit_index(bank_copy, lambda ix: [s.pop("blake3") for s in ix["shards"]])
     Bank(bank_copy)
     with pytest.raises(viewbank.DigestUnavailableError):
         Bank(bank_copy, verify=True)

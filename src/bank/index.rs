@@ -35,8 +35,12 @@ pub struct ShardEntry {
     pub first_frame_index: usize,
     /// File size, bytes.
     pub bytes: u64,
-    /// sha256 of the whole file, hex.
-    pub sha256: String,
+    /// BLAKE3 of the whole file, hex (what this version writes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub blake3: Option<String>,
+    /// SHA-256 of the whole file, hex (banks written before BLAKE3; `verify` still checks it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sha256: Option<String>,
 }
 
 /// Coverage over all kept views (fractions of the image).
@@ -120,7 +124,27 @@ pub fn shards_present(bank: &Path) -> Result<Vec<usize>> {
     Ok(found)
 }
 
-/// sha256 of a file, hex.
+/// BLAKE3 of a file, hex (read in 1 MiB chunks).
+pub fn file_blake3(path: &Path) -> Result<String> {
+    let mut f = crate::imageio::open_regular(path).map_err(|msg| Error::ShardFile {
+        msg,
+        path: path.to_path_buf(),
+    })?;
+    let mut h = blake3::Hasher::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f
+            .read(&mut buf)
+            .map_err(|e| Error::io("reading", path, e))?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(h.finalize().to_hex().to_string())
+}
+
+/// sha256 of a file, hex (for banks written before BLAKE3).
 pub fn file_sha256(path: &Path) -> Result<String> {
     let mut f = std::fs::File::open(path).map_err(|e| Error::io("opening", path, e))?;
     let mut h = Sha256::new();
@@ -182,9 +206,9 @@ fn index_shard(
     let first_frame_index = shard.first_frame_index()?;
     check_frame_range(&shard, s, &config, first_frame_index)?;
     let bytes = shard.header.file_bytes;
-    let sha256 = match known.get(&name) {
-        Some((b, sha)) if *b == bytes => sha.clone(),
-        _ => file_sha256(&path)?,
+    let blake3 = match known.get(&name) {
+        Some((b, digest)) if *b == bytes => digest.clone(),
+        _ => file_blake3(&path)?,
     };
     Ok(IndexedShard {
         entry: ShardEntry {
@@ -192,7 +216,8 @@ fn index_shard(
             frames: shard.frames(),
             first_frame_index,
             bytes,
-            sha256,
+            blake3: Some(blake3),
+            sha256: None,
         },
         config,
         manifest_frames: shard.manifest_frames()?,
@@ -234,8 +259,8 @@ fn check_frame_range(
     Ok(())
 }
 
-/// [`build_index`], taking the sha256 of shards this process has just written (file name →
-/// (bytes, sha256)) instead of reading them again; other shards are hashed from disk.
+/// [`build_index`], taking the BLAKE3 of shards this process has just written (file name →
+/// (bytes, blake3)) instead of reading them again; other shards are hashed from disk.
 pub fn build_index_with_hashes(
     bank: &Path,
     allow_partial: bool,

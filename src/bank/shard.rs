@@ -9,7 +9,6 @@ use super::temp_name;
 use crate::error::{Error, Result};
 use crate::schema::{DType, TensorSpec};
 use serde_json::{Map, Value};
-use sha2::{Digest, Sha256};
 use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::io::{BufWriter, Read, Write};
@@ -28,8 +27,8 @@ pub struct TensorData<'a> {
 pub struct Written {
     /// File size, bytes.
     pub bytes: u64,
-    /// sha256 of the file, hex.
-    pub sha256: String,
+    /// BLAKE3 of the file, hex.
+    pub blake3: String,
 }
 
 /// Write buffer of a [`ShardStream`]: chunks of this size or larger bypass it.
@@ -84,7 +83,7 @@ pub fn write_shard_unsynced(
 /// before `finish`, it removes its temporary file.
 pub struct ShardStream {
     w: Option<BufWriter<std::fs::File>>,
-    hasher: Sha256,
+    hasher: blake3::Hasher,
     tmp: PathBuf,
     fin: PathBuf,
     /// File bytes written so far.
@@ -114,7 +113,7 @@ impl ShardStream {
         let data_start = 8 + header.len() as u64;
         let mut stream = ShardStream {
             w: Some(BufWriter::with_capacity(WRITE_BUFFER_BYTES, file)),
-            hasher: Sha256::new(),
+            hasher: blake3::Hasher::new(),
             tmp,
             fin,
             pos: 0,
@@ -202,7 +201,7 @@ impl ShardStream {
             fin: std::mem::take(&mut self.fin),
             written: Written {
                 bytes: self.pos,
-                sha256: crate::dataset::hex(&hasher.finalize()),
+                blake3: hasher.finalize().to_hex().to_string(),
             },
         })
     }

@@ -7,7 +7,8 @@ use std::path::PathBuf;
 
 /// Re-check every invariant of a bank: dtypes and shapes, rigid ΔT within the configured
 /// bounds, cam_k_from_robot = cam_k_from_cam · cam_from_robot, coverage equal to the mask mean
-/// and at least the minimum, black invalid pixels, and each shard's sha256.
+/// and at least the minimum, black invalid pixels, no non-finite number, and each shard's
+/// digest (BLAKE3, or SHA-256 for older banks).
 ///
 /// Exit code 0 when the bank is valid, 1 when a problem is found (each is printed).
 #[derive(Args, Debug)]

@@ -66,7 +66,7 @@ pub(crate) fn write_index_if_complete(plan: &Plan<'_>, stages: &StagesOutput) ->
     let known: BTreeMap<String, (u64, String)> = stages
         .written
         .iter()
-        .map(|w| (w.file.clone(), (w.bytes, w.sha256.clone())))
+        .map(|w| (w.file.clone(), (w.bytes, w.blake3.clone())))
         .collect();
     let _lock = crate::bank::lock::BankLock::acquire(
         plan.out(),

@@ -26,8 +26,8 @@ use std::collections::BTreeMap;
 pub(crate) struct ShardWritten {
     /// The shard's file name.
     pub file: String,
-    /// sha256 of the file, hex.
-    pub sha256: String,
+    /// BLAKE3 of the file, hex.
+    pub blake3: String,
     /// Frames written into it.
     pub frames: usize,
     /// Views written into it.
@@ -120,7 +120,7 @@ impl<'p> ShardWriter<'p> {
         };
         let info = ShardWritten {
             file: name,
-            sha256: pending.written.sha256.clone(),
+            blake3: pending.written.blake3.clone(),
             frames,
             views,
             bytes: pending.written.bytes,
