@@ -85,7 +85,13 @@ fn verify_shard(
     coverage_all: &mut Vec<f32>,
 ) -> Result<Option<usize>> {
     let path = bank.join(&entry.file);
-    let bytes = match std::fs::read(&path) {
+    let read = crate::imageio::open_regular(&path).and_then(|mut f| {
+        let mut b = Vec::new();
+        std::io::Read::read_to_end(&mut f, &mut b)
+            .map(|_| b)
+            .map_err(|e| e.to_string())
+    });
+    let bytes = match read {
         Ok(b) => b,
         Err(e) => {
             problems.push(format!("cannot read ({e})"));

@@ -459,3 +459,44 @@ fn issue12_a_second_writer_of_the_same_partition_is_refused() {
     viewbank([OsStr::new("index"), bank.as_os_str(), OsStr::new("-q")]).expect_code(0);
     assert_no_temp_files(&bank);
 }
+
+/// Issue #12 item 7: a FIFO under a shard's name makes verify, inspect and index fail at once
+/// (regular files only), not wait forever for a writer.
+#[test]
+fn issue12_a_fifo_as_a_shard_is_an_error_not_a_hang() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bank = tmp.path().join("bank");
+    generate_ok(&fixtures(), &bank, &["--quiet"]);
+    let shard = bank.join("shard-00000.safetensors");
+    std::fs::remove_file(&shard).unwrap();
+    assert!(
+        std::process::Command::new("mkfifo")
+            .arg(&shard)
+            .status()
+            .unwrap()
+            .success()
+    );
+    for cmd in ["verify", "inspect", "index"] {
+        let mut child = std::process::Command::new(BIN)
+            .args([cmd, bank.to_str().unwrap()])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+        let status = loop {
+            if let Some(s) = child.try_wait().unwrap() {
+                break s;
+            }
+            if std::time::Instant::now() > deadline {
+                child.kill().unwrap();
+                panic!("`viewbank {cmd}` hangs on a FIFO shard");
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        };
+        let mut err = String::new();
+        std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+        assert_eq!(status.code(), Some(1), "{cmd}: {err}");
+        assert!(err.contains("not a regular file"), "{cmd}: {err}");
+    }
+}

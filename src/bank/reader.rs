@@ -31,7 +31,15 @@ pub fn check_format(found: &str, path: &Path) -> Result<()> {
 
 fn read_index_value(root: &Path) -> Result<(serde_json::Value, PathBuf)> {
     let path = root.join(schema::INDEX_FILE);
-    let text = std::fs::read_to_string(&path).map_err(|e| Error::io("reading index", &path, e))?;
+    let mut text = String::new();
+    std::io::Read::read_to_string(
+        &mut crate::imageio::open_regular(&path).map_err(|m| Error::BankIndex {
+            msg: m,
+            path: path.clone(),
+        })?,
+        &mut text,
+    )
+    .map_err(|e| Error::io("reading index", &path, e))?;
     let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::BankIndex {
         msg: format!("bad index.json ({e})"),
         path: path.clone(),
@@ -385,7 +393,7 @@ pub fn read_tensor(shard: &ShardFile, name: &'static str) -> Result<Vec<u8>> {
             path: shard.path.clone(),
         })?;
     let path = &shard.path;
-    let mut f = std::fs::File::open(path).map_err(|e| Error::io("opening shard", path, e))?;
+    let mut f = crate::imageio::open_regular(path).map_err(|m| Error::shard_file(path, m))?;
     f.seek(std::io::SeekFrom::Start(
         shard.header.data_start + t.data_offsets.0 as u64,
     ))

@@ -319,7 +319,8 @@ impl ShardHeader {
 /// every tensor's offsets must match its shape and dtype, tensors must tile the data section,
 /// and the file must have exactly the size the header implies (so a truncated file is caught).
 pub fn read_shard_header(path: &Path) -> Result<ShardHeader> {
-    let mut f = std::fs::File::open(path).map_err(|e| Error::io("opening shard", path, e))?;
+    // A regular file only: a FIFO or device under a shard's name is an error, not a hang.
+    let mut f = crate::imageio::open_regular(path).map_err(|m| Error::shard_file(path, m))?;
     let file_bytes = f
         .metadata()
         .map_err(|e| Error::io("reading shard", path, e))?
