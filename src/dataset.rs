@@ -507,6 +507,14 @@ pub(crate) fn parse_cameras(
             path: path.to_path_buf(),
         });
     }
+    if opts.strict
+        && let Some((key, line)) = std::str::from_utf8(bytes).ok().and_then(repeated_key)
+    {
+        return Err(Error::Dataset {
+            msg: format!("line {line}: camera `{key}` is defined twice (--strict-manifest)"),
+            path: path.to_path_buf(),
+        });
+    }
     // serde_json's `Value` keeps no positions: find each camera's line for error messages.
     let key_lines = std::str::from_utf8(bytes)
         .map(top_level_key_lines)
@@ -574,8 +582,14 @@ pub(crate) fn parse_cameras(
 /// The 1-based line of each key of the top-level JSON object in `text` (the last occurrence
 /// when a key repeats, as serde_json keeps the last value). Assumes `text` is valid JSON.
 fn top_level_key_lines(text: &str) -> BTreeMap<String, usize> {
+    top_level_keys(text).into_iter().collect()
+}
+
+/// Every key of the top-level JSON object in `text` with its 1-based line, in order (a
+/// repeated key appears each time). Assumes `text` is valid JSON.
+fn top_level_keys(text: &str) -> Vec<(String, usize)> {
     let bytes = text.as_bytes();
-    let mut lines = BTreeMap::new();
+    let mut keys = Vec::new();
     let (mut depth, mut line, mut i) = (0usize, 1usize, 0usize);
     while i < bytes.len() {
         match bytes[i] {
@@ -593,14 +607,23 @@ fn top_level_key_lines(text: &str) -> BTreeMap<String, usize> {
                     && text[i + 1..].trim_start().starts_with(':')
                     && let Ok(key) = serde_json::from_str::<String>(&text[start..=i])
                 {
-                    lines.insert(key, line);
+                    keys.push((key, line));
                 }
             }
             _ => {}
         }
         i += 1;
     }
-    lines
+    keys
+}
+
+/// The first top-level key that `text` (a JSON object) repeats, with its line: JSON parsers
+/// keep the last value silently, so `--strict-manifest` refuses it.
+fn repeated_key(text: &str) -> Option<(String, usize)> {
+    let mut seen = HashSet::new();
+    top_level_keys(text)
+        .into_iter()
+        .find(|(k, _)| !seen.insert(k.clone()))
 }
 
 fn check_keys(m: &Map<String, Value>, allowed: &[&str]) -> std::result::Result<(), String> {
@@ -735,6 +758,9 @@ fn parse_frame(
     let e = |msg: String| mk(msg, Some(&id));
     if opts.strict {
         check_keys(m, FRAME_KEYS).map_err(e)?;
+        if let Some((key, _)) = repeated_key(line) {
+            return Err(e(format!("key `{key}` appears twice (--strict-manifest)")));
+        }
     }
     let str_field = |key: &str| -> std::result::Result<Option<String>, String> {
         match m.get(key) {
@@ -802,6 +828,11 @@ mod tests {
         assert_eq!(lines.len(), 2, "{lines:?}");
         assert_eq!(lines["front"], 2);
         assert_eq!(lines["s\"ide"], 5);
+        assert_eq!(repeated_key(text), None);
+        assert_eq!(
+            repeated_key("{\"id\": \"a\", \"x\": {\"id\": 1}, \"id\": \"b\"}"),
+            Some(("id".to_string(), 1))
+        );
     }
 
     #[test]

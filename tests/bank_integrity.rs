@@ -500,3 +500,46 @@ fn issue12_a_fifo_as_a_shard_is_an_error_not_a_hang() {
         assert!(err.contains("not a regular file"), "{cmd}: {err}");
     }
 }
+
+/// Issue #12 item 10: `--strict-manifest` refuses a key given twice (JSON parsers keep the last
+/// value silently), in frames.jsonl and in cameras.json; without it the last value is used.
+#[test]
+fn issue12_strict_manifest_refuses_repeated_keys() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = copy_fixtures(tmp.path());
+    let mut lines = manifest_lines(&ds);
+    lines[2] = lines[2].replacen("{", "{\"camera\": \"side\", ", 1);
+    std::fs::write(ds.join("frames.jsonl"), lines.join("\n") + "\n").unwrap();
+    let run = generate(
+        &ds,
+        &tmp.path().join("a"),
+        &["--quiet", "--strict-manifest"],
+    );
+    run.expect_code(1);
+    assert!(
+        run.stderr.contains("line 3") && run.stderr.contains("`camera` appears twice"),
+        "{}",
+        run.stderr
+    );
+    generate_ok(&ds, &tmp.path().join("b"), &["--quiet"]);
+    let ds2 = copy_fixtures(&tmp.path().join("second"));
+    let text = std::fs::read_to_string(ds2.join("cameras.json")).unwrap();
+    let front = text.find("\"front\"").unwrap();
+    let repeated = format!(
+        "{{\"front\": {{}}, {}",
+        &text[text.find('{').unwrap() + 1..]
+    );
+    assert!(front > 0);
+    std::fs::write(ds2.join("cameras.json"), repeated).unwrap();
+    let run = generate(
+        &ds2,
+        &tmp.path().join("c"),
+        &["--quiet", "--strict-manifest"],
+    );
+    run.expect_code(1);
+    assert!(
+        run.stderr.contains("camera `front` is defined twice"),
+        "{}",
+        run.stderr
+    );
+}
