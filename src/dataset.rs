@@ -210,7 +210,6 @@ impl Dataset {
         let cameras_path = root.join("cameras.json");
         let frames_path = root.join("frames.jsonl");
         let cameras_bytes = read_regular(&cameras_path)?;
-        let mut confinement = Confinement::new(root)?;
         let cameras = parse_cameras(&cameras_bytes, &cameras_path, opts)?;
         let mut h = blake3::Hasher::new();
         h.update(&cameras_bytes);
@@ -224,47 +223,15 @@ impl Dataset {
         let total = lines.starts.len();
         let window = window(total);
         let text = lines.read(&frames_path, window.clone())?;
-        let mut frames = Vec::with_capacity(window.len());
-        let mut ids = HashSet::new();
-        for (i, line) in text
-            .split('\n')
-            .filter(|l| !l.trim_start_matches('\u{feff}').trim().is_empty())
-            .enumerate()
-        {
-            let line_no = lines.line_nos[window.start + i] as usize;
-            let line = line.strip_suffix('\r').unwrap_or(line);
-            let line = if window.start + i == 0 {
-                line.strip_prefix('\u{feff}').unwrap_or(line)
-            } else {
-                line
-            };
-            let frame = parse_frame(
-                line,
-                line_no,
-                window.start + i,
-                root,
-                &frames_path,
-                &cameras,
-                opts,
-            )?;
-            for p in std::iter::once(&frame.image).chain(frame.depth.as_ref()) {
-                confinement.check(p).map_err(|msg| Error::Manifest {
-                    line: line_no,
-                    frame_id: Some(frame.id.clone()),
-                    msg,
-                    path: frames_path.clone(),
-                })?;
-            }
-            if !ids.insert(frame.id.clone()) {
-                return Err(Error::Manifest {
-                    line: line_no,
-                    frame_id: Some(frame.id),
-                    msg: "duplicate frame id".into(),
-                    path: frames_path,
-                });
-            }
-            frames.push(frame);
-        }
+        let frames = parse_window(
+            &text,
+            &lines,
+            window.start,
+            root,
+            &frames_path,
+            &cameras,
+            opts,
+        )?;
         if frames.len() != window.len() {
             return Err(Error::Internal(format!(
                 "read {} manifest lines for a window of {}",
@@ -309,6 +276,54 @@ impl Dataset {
             source: None,
         })
     }
+}
+
+/// Parses the manifest lines of a window (`text`, starting at non-empty line `first`): each
+/// frame checked, its paths confined to the dataset, ids unique within the window.
+fn parse_window(
+    text: &str,
+    lines: &LineIndex,
+    first: usize,
+    root: &Path,
+    frames_path: &Path,
+    cameras: &BTreeMap<String, Camera>,
+    opts: LoadOptions,
+) -> Result<Vec<Frame>> {
+    let mut confinement = Confinement::new(root)?;
+    let mut frames = Vec::new();
+    let mut ids = HashSet::new();
+    for (i, line) in text
+        .split('\n')
+        .filter(|l| !l.trim_start_matches('\u{feff}').trim().is_empty())
+        .enumerate()
+    {
+        let line_no = lines.line_nos[first + i] as usize;
+        let line = line.strip_suffix('\r').unwrap_or(line);
+        let line = if first + i == 0 {
+            line.strip_prefix('\u{feff}').unwrap_or(line)
+        } else {
+            line
+        };
+        let frame = parse_frame(line, line_no, first + i, root, frames_path, cameras, opts)?;
+        for p in std::iter::once(&frame.image).chain(frame.depth.as_ref()) {
+            confinement.check(p).map_err(|msg| Error::Manifest {
+                line: line_no,
+                frame_id: Some(frame.id.clone()),
+                msg,
+                path: frames_path.to_path_buf(),
+            })?;
+        }
+        if !ids.insert(frame.id.clone()) {
+            return Err(Error::Manifest {
+                line: line_no,
+                frame_id: Some(frame.id),
+                msg: "duplicate frame id".into(),
+                path: frames_path.to_path_buf(),
+            });
+        }
+        frames.push(frame);
+    }
+    Ok(frames)
 }
 
 /// Where each non-empty line of a manifest starts, built in one streaming pass that also

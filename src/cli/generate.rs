@@ -119,34 +119,8 @@ pub fn parse_resize(s: &str) -> Result<(u32, u32), String> {
 }
 
 impl GenerateArgs {
-    /// Runs the subcommand.
-    pub fn run(self) -> anyhow::Result<u8> {
-        let partition = match self.partition.as_deref() {
-            None => Partition::ALL,
-            Some(p) => p.parse().map_err(viewbank::Error::Config)?,
-        };
-        let opts = GenerateOptions {
-            bounds: PerturbationBounds {
-                min_translation_m: self.min_translation,
-                max_translation_m: self.max_translation,
-                min_rotation_deg: self.min_rotation,
-                max_rotation_deg: self.max_rotation,
-            },
-            views: self.views,
-            min_coverage: self.min_coverage,
-            max_attempts: self.max_attempts,
-            seed: self.seed,
-            frames_per_shard: self.frames_per_shard,
-            resize: self.resize,
-            partition,
-            threads: self.threads,
-            overwrite: self.overwrite,
-            fail_fast: self.fail_fast,
-            strict_manifest: self.strict_manifest,
-            lerobot: self.lerobot.options(),
-            ..GenerateOptions::new(&self.dataset, &self.out)
-        }
-        .checked()?;
+    /// The geometry source the flags select, refusing flags that would be ignored.
+    fn geometry_kind(&self) -> anyhow::Result<GeometryKind> {
         let kind = match (self.geometry, &self.model.model) {
             (Some(GeometryKind::Depth), Some(_)) => {
                 return Err(viewbank::Error::Config(
@@ -183,6 +157,38 @@ impl GenerateArgs {
                 .into());
             }
         }
+        Ok(kind)
+    }
+
+    /// Runs the subcommand.
+    pub fn run(self) -> anyhow::Result<u8> {
+        let partition = match self.partition.as_deref() {
+            None => Partition::ALL,
+            Some(p) => p.parse().map_err(viewbank::Error::Config)?,
+        };
+        let opts = GenerateOptions {
+            bounds: PerturbationBounds {
+                min_translation_m: self.min_translation,
+                max_translation_m: self.max_translation,
+                min_rotation_deg: self.min_rotation,
+                max_rotation_deg: self.max_rotation,
+            },
+            views: self.views,
+            min_coverage: self.min_coverage,
+            max_attempts: self.max_attempts,
+            seed: self.seed,
+            frames_per_shard: self.frames_per_shard,
+            resize: self.resize,
+            partition,
+            threads: self.threads,
+            overwrite: self.overwrite,
+            fail_fast: self.fail_fast,
+            strict_manifest: self.strict_manifest,
+            lerobot: self.lerobot.options(),
+            ..GenerateOptions::new(&self.dataset, &self.out)
+        }
+        .checked()?;
+        let kind = self.geometry_kind()?;
         let moge;
         let geometry: &dyn GeometrySource = match kind {
             GeometryKind::Depth => &DepthFiles,

@@ -750,27 +750,10 @@ impl Opened {
         let (actions, action_valid) = match self.has_action {
             None => (None, None),
             Some(d) => {
-                let t = self.opts.chunk;
-                let (mut values, mut valid) = (Vec::with_capacity(t * d), Vec::with_capacity(t));
-                for step in 0..t as u64 {
-                    let jj = (j + step).min(e.length - 1);
-                    let r = data.get(&(e.from_index + jj)).ok_or_else(|| {
-                        err(
-                            format!("no data row with index {}", e.from_index + jj),
-                            &e.data_file,
-                        )
-                    })?;
-                    values.extend(r.action.clone().unwrap_or_default());
-                    valid.push(j + step < e.length);
-                }
-                (
-                    Some(Actions {
-                        steps: t,
-                        dims: d,
-                        data: values,
-                    }),
-                    Some(valid),
-                )
+                let (a, v) = self
+                    .action_chunk(e, j, d, data)
+                    .map_err(|m| err(m, &e.data_file))?;
+                (Some(a), Some(v))
             }
         };
         Ok(Frame {
@@ -799,6 +782,35 @@ impl Opened {
                 task_index: row.task_index,
             }),
         })
+    }
+
+    /// The `--chunk` actions of episode `e` from its frame `j` on (the last one repeated past
+    /// the episode's end) and which positions are real.
+    fn action_chunk(
+        &self,
+        e: &Episode,
+        j: u64,
+        dims: usize,
+        data: &HashMap<u64, RowData>,
+    ) -> std::result::Result<(Actions, Vec<bool>), String> {
+        let t = self.opts.chunk;
+        let (mut values, mut valid) = (Vec::with_capacity(t * dims), Vec::with_capacity(t));
+        for step in 0..t as u64 {
+            let index = e.from_index + (j + step).min(e.length - 1);
+            let r = data
+                .get(&index)
+                .ok_or_else(|| format!("no data row with index {index}"))?;
+            values.extend(r.action.clone().unwrap_or_default());
+            valid.push(j + step < e.length);
+        }
+        Ok((
+            Actions {
+                steps: t,
+                dims,
+                data: values,
+            },
+            valid,
+        ))
     }
 
     fn calibration(
