@@ -13,6 +13,10 @@ cargo test --workspace --all-targets --locked "$@"
 # The Python package's tests run the binaries cargo test just built (`--all-targets` builds
 # the examples, among them the parity reference); python/tests/conftest.py builds them with
 # cargo itself when these variables are unset.
+# `cargo test` builds the examples as test harnesses only; build them as binaries here with the
+# same feature set (examples see dev-dependencies, as tests do), so nothing is recompiled and
+# pytest finds target/debug/examples/parity_reference instead of building it with other features.
+cargo build --workspace --examples --locked "$@"
 target=${CARGO_TARGET_DIR:-target}
 case "$target" in /*) ;; *) target="$PWD/$target" ;; esac
 profile=debug
