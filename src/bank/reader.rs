@@ -31,6 +31,9 @@ pub fn check_format(found: &str, path: &Path) -> Result<()> {
 
 fn read_index_value(root: &Path) -> Result<(serde_json::Value, PathBuf)> {
     let path = root.join(schema::INDEX_FILE);
+    // A missing index stays an I/O error (as callers expect); anything but a regular file is
+    // refused before it is opened for reading.
+    std::fs::metadata(&path).map_err(|e| Error::io("reading index", &path, e))?;
     let mut text = String::new();
     std::io::Read::read_to_string(
         &mut crate::imageio::open_regular(&path).map_err(|m| Error::BankIndex {
