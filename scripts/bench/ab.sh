@@ -4,7 +4,8 @@
 #   bash scripts/bench/ab.sh OLD_BINARY NEW_BINARY [FRAMES] [ROUNDS]
 # Times `generate --threads 1` and the default threads for each binary on FRAMES (default 100)
 # synthetic 640x480 RGB-D frames (the dataset of scripts/bench/run.sh), checks that both
-# binaries write the same index.json, and prints medians and the per-round ratios new/old.
+# binaries write the same index.json (AB_SAME_BANK=0: don't, when the format changed on purpose),
+# and prints medians and the per-round ratios new/old.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 A=$1 B=$2 FRAMES=${3:-100} ROUNDS=${4:-5}
@@ -25,7 +26,8 @@ for r in $(seq 1 "$ROUNDS"); do
       cp "$WORK/ab-out/index.json" "$WORK/ab-$which-index.json"
     done
   done
-  cmp -s <(grep -v tool_version "$WORK/ab-a-index.json") <(grep -v tool_version "$WORK/ab-b-index.json") \
+  # AB_SAME_BANK=0 skips this when the format changed on purpose (e.g. the digest algorithm).
+  [ "${AB_SAME_BANK:-1}" = 0 ] || cmp -s <(grep -v tool_version "$WORK/ab-a-index.json") <(grep -v tool_version "$WORK/ab-b-index.json") \
     || { echo "the two binaries wrote different banks" >&2; exit 1; }
 done
 rm -rf "$WORK/ab-out"
