@@ -59,6 +59,16 @@ fn image_reader(path: &Path) -> Result<ImageReader<std::io::BufReader<std::fs::F
     Ok(ImageReader::new(std::io::BufReader::new(file)))
 }
 
+/// A decoded image as RGB8 (grey or alpha channels are converted).
+fn to_rgb8(img: DynamicImage) -> Rgb8 {
+    let rgb = img.to_rgb8();
+    Rgb8 {
+        width: rgb.width(),
+        height: rgb.height(),
+        data: rgb.into_raw(),
+    }
+}
+
 /// Decodes a PNG or JPEG into RGB8 (grey or alpha channels are converted).
 pub fn read_rgb(path: &Path) -> Result<Rgb8, String> {
     let img = image_reader(path)
@@ -67,12 +77,7 @@ pub fn read_rgb(path: &Path) -> Result<Rgb8, String> {
         .map_err(|e| format!("cannot read image ({e})"))?
         .decode()
         .map_err(|e| format!("cannot decode image ({e})"))?;
-    let rgb = img.to_rgb8();
-    Ok(Rgb8 {
-        width: rgb.width(),
-        height: rgb.height(),
-        data: rgb.into_raw(),
-    })
+    Ok(to_rgb8(img))
 }
 
 /// [`read_rgb`] for an image that must be at most `max_width`×`max_height` (its camera's
@@ -103,12 +108,7 @@ pub fn read_rgb_at_most(path: &Path, max_width: u32, max_height: u32) -> Result<
         }
         Err(e) => return Err(format!("cannot decode image ({e})")),
     };
-    let rgb = img.to_rgb8();
-    Ok(Rgb8 {
-        width: rgb.width(),
-        height: rgb.height(),
-        data: rgb.into_raw(),
-    })
+    Ok(to_rgb8(img))
 }
 
 /// Decodes PNG or JPEG bytes (e.g. an image feature inside a LeRobot parquet) into RGB8.
@@ -118,12 +118,7 @@ pub fn decode_rgb(bytes: &[u8]) -> Result<Rgb8, String> {
         .map_err(|e| format!("cannot read image ({e})"))?
         .decode()
         .map_err(|e| format!("cannot decode image ({e})"))?;
-    let rgb = img.to_rgb8();
-    Ok(Rgb8 {
-        width: rgb.width(),
-        height: rgb.height(),
-        data: rgb.into_raw(),
-    })
+    Ok(to_rgb8(img))
 }
 
 /// Reads a depth map: `.npy` (float32/float64 metres) or a 16-bit grayscale PNG scaled by

@@ -126,39 +126,36 @@ pub fn shards_present(bank: &Path) -> Result<Vec<usize>> {
 
 /// BLAKE3 of a file, hex (read in 1 MiB chunks).
 pub fn file_blake3(path: &Path) -> Result<String> {
-    let mut f = crate::imageio::open_regular(path).map_err(|msg| Error::ShardFile {
-        msg,
-        path: path.to_path_buf(),
-    })?;
     let mut h = blake3::Hasher::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = f
-            .read(&mut buf)
-            .map_err(|e| Error::io("reading", path, e))?;
-        if n == 0 {
-            break;
-        }
-        h.update(&buf[..n]);
-    }
+    for_each_chunk(path, |c| {
+        h.update(c);
+    })?;
     Ok(h.finalize().to_hex().to_string())
 }
 
 /// sha256 of a file, hex (for banks written before BLAKE3).
 pub fn file_sha256(path: &Path) -> Result<String> {
-    let mut f = std::fs::File::open(path).map_err(|e| Error::io("opening", path, e))?;
     let mut h = Sha256::new();
+    for_each_chunk(path, |c| h.update(c))?;
+    Ok(crate::dataset::hex(&h.finalize()))
+}
+
+/// Feeds a regular file to `each` in 1 MiB chunks.
+fn for_each_chunk(path: &Path, mut each: impl FnMut(&[u8])) -> Result<()> {
+    let mut f = crate::imageio::open_regular(path).map_err(|msg| Error::ShardFile {
+        msg,
+        path: path.to_path_buf(),
+    })?;
     let mut buf = vec![0u8; 1 << 20];
     loop {
         let n = f
             .read(&mut buf)
             .map_err(|e| Error::io("reading", path, e))?;
         if n == 0 {
-            break;
+            return Ok(());
         }
-        h.update(&buf[..n]);
+        each(&buf[..n]);
     }
-    Ok(crate::dataset::hex(&h.finalize()))
 }
 
 /// Builds the index from the shards in `bank`. All shards the config implies must be present
