@@ -71,6 +71,10 @@ pub mod meta {
     pub const MANIFEST_FRAMES: &str = "manifest_frames";
     /// JSON array of `{"id", "frame_index", "reason"}` for the shard's failed frames.
     pub const FAILED: &str = "failed";
+    /// BLAKE3 (hex) of what the shard was made from: its frames' image and depth file bytes,
+    /// the calibration they used and the values passed through (docs/FORMAT.md). Resuming
+    /// rebuilds a shard whose inputs no longer match.
+    pub const INPUTS_BLAKE3: &str = "inputs_blake3";
 }
 
 /// Element types used by banks (safetensors dtype names).

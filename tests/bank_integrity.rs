@@ -543,3 +543,103 @@ fn issue12_strict_manifest_refuses_repeated_keys() {
         run.stderr
     );
 }
+
+/// Issue #12 item 4 (index.json's side): a NaN coverage is refused by `index` (it used to be
+/// written as `"mean": null`), and a non-finite statistic in `index.json` fails `verify` with
+/// one line saying which.
+#[test]
+fn issue12_non_finite_statistics_never_reach_or_pass_index_json() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bank = tmp.path().join("bank");
+    generate_ok(&fixtures(), &bank, &["--quiet"]);
+    let mut index = read_index(&bank);
+    index["coverage"]["mean"] = serde_json::Value::Null;
+    std::fs::write(
+        bank.join("index.json"),
+        serde_json::to_string_pretty(&index).unwrap(),
+    )
+    .unwrap();
+    let run = viewbank([OsStr::new("verify"), bank.as_os_str()]);
+    run.expect_code(1);
+    assert!(
+        run.stderr
+            .contains("coverage.mean is null, expected a finite number")
+            && run.stderr.contains("index.json"),
+        "{}",
+        run.stderr
+    );
+
+    let path = bank.join("shard-00000.safetensors");
+    let shard = Shard::open(&path);
+    let (a, _) = shard.header.tensors["coverage"].data_offsets;
+    let at = shard.header.data_start as usize + a + 4 * 5; // frame 0, view 5 (of 10)
+    let mut bytes = shard.bytes.clone();
+    bytes[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    std::fs::write(&path, &bytes).unwrap();
+    let run = viewbank([OsStr::new("index"), bank.as_os_str()]);
+    run.expect_code(1);
+    assert!(
+        run.stderr.contains("shard-00000.safetensors")
+            && run
+                .stderr
+                .contains("coverage of frame ep0/000 view 5 is NaN"),
+        "{}",
+        run.stderr
+    );
+}
+
+/// Issue #12 item 6: a frame whose metadata would not fit its share of the shard header fails
+/// (`metadata too large`, exit 3) instead of making a shard its own reader refuses; an id too
+/// long to be recorded even as failed is an error before any work.
+#[test]
+fn issue12_oversize_frame_metadata_fails_that_frame_not_the_shard() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = copy_fixtures(tmp.path());
+    // 16 frames a shard (the default) leave each frame about 6 MB of the 100 MB header.
+    let big = "x".repeat(7_000_000);
+    edit_frame(&ds, 2, |f| {
+        f.insert("instruction".into(), json!(big));
+    });
+    let bank = tmp.path().join("bank");
+    let run = generate(&ds, &bank, &["--json", "--quiet"]);
+    run.expect_code(3);
+    let summary = run.json();
+    assert_eq!(summary["frames_failed"], 1);
+    assert_eq!(summary["failed"][0]["id"], "ep0/002");
+    assert_eq!(summary["failed"][0]["reason"], "metadata too large");
+    assert_no_temp_files(&bank);
+    assert_verifies(&bank);
+    // With one frame a shard the same instruction fits and is stored.
+    let bank1 = tmp.path().join("bank1");
+    let summary = generate_ok(
+        &ds,
+        &bank1,
+        &["--frames-per-shard", "1", "--json", "--quiet"],
+    )
+    .json();
+    assert_eq!(summary["frames_failed"], 0);
+    assert_eq!(
+        Shard::of(&bank1, 2).meta_json("instructions")[0]
+            .as_str()
+            .map(str::len),
+        Some(7_000_000)
+    );
+    assert_verifies(&bank1);
+
+    // An id that could not even be recorded as failed.
+    let ds2 = copy_fixtures(&tmp.path().join("second"));
+    let long_id = "i".repeat(200_000);
+    edit_frame(&ds2, 0, |f| {
+        f.insert("id".into(), json!(long_id));
+    });
+    let bank2 = tmp.path().join("bank2");
+    let run = generate(&ds2, &bank2, &["--frames-per-shard", "1000", "--quiet"]);
+    run.expect_code(1);
+    assert!(
+        run.stderr.contains("its id is 200000 bytes")
+            && run.stderr.contains("--frames-per-shard 1000"),
+        "{}",
+        run.stderr
+    );
+    assert!(shard_names(&bank2).is_empty());
+}

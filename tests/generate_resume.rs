@@ -134,14 +134,16 @@ fn a_bank_of_another_config_is_refused_unless_overwrite() {
     let run = generate(&ds, &bank, &["--seed", "1", "-q"]);
     run.expect_code(1);
     assert!(run.stderr.contains("dataset_blake3"), "{}", run.stderr);
-    // --overwrite with the same config keeps the shards (nothing to replace).
+    // --overwrite with the same config rebuilds every shard too (issue #12: it used to keep
+    // them, stale inputs included).
     let run = generate(
         &fixtures(),
         &bank,
         &["--seed", "1", "--overwrite", "--json"],
     );
     run.expect_code(0);
-    assert_eq!(run.json()["shards_kept"], 1);
+    assert_eq!(run.json()["shards_kept"], 0);
+    assert_eq!(run.json()["shards_written"], 1);
 }
 
 #[test]

@@ -238,9 +238,10 @@ fn float64_npy_depth_equals_float32() {
     let a = viewbank::npy::read_f32_2d(&std::fs::read(&path).unwrap()).unwrap();
     let wide: Vec<f64> = a.data.iter().map(|&d| f64::from(d)).collect();
     std::fs::write(&path, npy_f64(a.rows, a.cols, &wide)).unwrap();
-    // Same manifest and cameras bytes, so the same config: the banks must be identical.
+    // Same manifest and cameras bytes, so the same config: the banks must hold the same data
+    // (only the input digest differs: the depth file's bytes are not the same).
     let (b32, b64) = (tmp.path().join("f32"), tmp.path().join("f64"));
     generate_ok(&fixtures(), &b32, &["-q"]);
     generate_ok(&ds, &b64, &["-q"]);
-    assert_same_bank(&b32, &b64);
+    assert_same_bank_data(&b32, &b64);
 }

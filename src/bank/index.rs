@@ -207,6 +207,20 @@ fn index_shard(
         Some((b, digest)) if *b == bytes => digest.clone(),
         _ => file_blake3(&path)?,
     };
+    let coverage = read_f32s(&read_tensor(&shard, tensor::COVERAGE)?);
+    if let Some(i) = coverage.iter().position(|c| !c.is_finite()) {
+        let views = (config.views as usize).max(1);
+        let ids = shard.frame_ids().unwrap_or_default();
+        let frame = ids.get(i / views).map_or("?", String::as_str);
+        return Err(Error::bank_layout(
+            &shard.path,
+            format!(
+                "coverage of frame {frame} view {} is {}, expected a finite fraction",
+                i % views,
+                coverage[i]
+            ),
+        ));
+    }
     Ok(IndexedShard {
         entry: ShardEntry {
             file: name,
@@ -219,7 +233,7 @@ fn index_shard(
         config,
         manifest_frames: shard.manifest_frames()?,
         failed: shard.failed()?,
-        coverage: read_f32s(&read_tensor(&shard, tensor::COVERAGE)?),
+        coverage,
         size,
     })
 }

@@ -56,12 +56,34 @@ pub fn read_index(root: &Path) -> Result<BankIndex> {
     let (value, path) = read_index_value(root)?;
     let found = value.get("format").and_then(|f| f.as_str()).unwrap_or("");
     check_format(found, &path)?;
+    check_statistics(&value, &path)?;
     let index: BankIndex = serde_json::from_value(value).map_err(|e| Error::BankIndex {
         msg: format!("bad index.json ({e})"),
         path: path.clone(),
     })?;
     check_shard_names(&index, &path)?;
     Ok(index)
+}
+
+/// `coverage` is null (no views) or holds finite numbers: JSON has no NaN, so a writer that
+/// met one wrote `null`, and serde's "invalid type: null" would not say what is wrong.
+fn check_statistics(value: &serde_json::Value, path: &Path) -> Result<()> {
+    let Some(cov) = value.get("coverage").filter(|c| !c.is_null()) else {
+        return Ok(());
+    };
+    for key in ["mean", "min", "p5"] {
+        let v = cov.get(key);
+        if !v.and_then(|v| v.as_f64()).is_some_and(f64::is_finite) {
+            return Err(Error::BankIndex {
+                msg: format!(
+                    "coverage.{key} is {}, expected a finite number (a NaN or infinite statistic)",
+                    v.map_or("missing".to_string(), |v| v.to_string())
+                ),
+                path: path.to_path_buf(),
+            });
+        }
+    }
+    Ok(())
 }
 
 /// Every shard `index.json` names is a plain shard file name of the bank

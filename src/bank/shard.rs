@@ -102,8 +102,18 @@ impl ShardStream {
         specs: &[TensorSpec],
     ) -> Result<ShardStream> {
         let header = encode_header(metadata, specs);
-        let tmp = dir.join(temp_name(name));
         let fin = dir.join(name);
+        // The reader's limit, checked before anything is written.
+        if header.len() as u64 > MAX_HEADER_BYTES {
+            return Err(Error::shard_file(
+                &fin,
+                format!(
+                    "its header would be {} bytes, above the {MAX_HEADER_BYTES}-byte limit",
+                    header.len()
+                ),
+            ));
+        }
+        let tmp = dir.join(temp_name(name));
         let file = std::fs::OpenOptions::new()
             .read(true)
             .write(true)
@@ -340,7 +350,12 @@ pub fn read_shard_header(path: &Path) -> Result<ShardHeader> {
 pub const MAX_HEADER_BYTES: u64 = 100_000_000;
 
 fn check_header_length(n: u64, file_bytes: u64) -> std::result::Result<(), String> {
-    if n > MAX_HEADER_BYTES || 8 + n > file_bytes {
+    if n > MAX_HEADER_BYTES {
+        return Err(format!(
+            "header length {n} is above the {MAX_HEADER_BYTES}-byte limit"
+        ));
+    }
+    if 8 + n > file_bytes {
         return Err(format!(
             "truncated or corrupt shard: header length {n} exceeds file size {file_bytes}"
         ));

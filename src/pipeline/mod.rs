@@ -20,6 +20,7 @@
 //!
 //! [`BankConfig`]: crate::config::BankConfig
 
+mod inputs;
 mod options;
 mod partition;
 /// The checked plan: shard layout and budget.
@@ -38,8 +39,8 @@ pub use options::{
 };
 pub use partition::Partition;
 pub use plan::{Budget, ShardLayout, available_cores, worker_threads};
-pub use render::{FailReason, REASON_COVERAGE, REASON_NO_GEOMETRY};
-pub use summary::GenerateSummary;
+pub use render::{FailReason, REASON_COVERAGE, REASON_METADATA_TOO_LARGE, REASON_NO_GEOMETRY};
+pub use summary::{GenerateSummary, RebuiltShard};
 
 use crate::error::{Error, Result};
 use crate::geometry::GeometrySource;
@@ -61,6 +62,9 @@ pub fn generate(
     check_inputs(&plan, &resume.todo, geometry)?;
     for &s in &resume.kept {
         progress.shard_done(&schema::shard_file_name(s), 0, true);
+    }
+    for (s, why) in &resume.rebuilt {
+        progress.note(&format!("{} rebuilt: {why}", schema::shard_file_name(*s)));
     }
     progress.start(resume.frames_to_do(&plan) as u64);
     let stages = stages::run_stages(&plan, &resume.todo, geometry, progress)?;

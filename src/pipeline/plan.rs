@@ -2,13 +2,16 @@
 //! shard holds ([`ShardLayout`], the one range formula) and how many threads, frames in flight
 //! and recycled buffers the run uses ([`Budget`]).
 
+use super::inputs::InputDigests;
 use super::options::CheckedOptions;
 use super::pool::Buffers;
+use crate::bank::shard::MAX_HEADER_BYTES;
 use crate::config::BankConfig;
 use crate::dataset::{Dataset, Frame, LoadOptions};
 use crate::error::{Error, Result};
 use crate::geometry::GeometrySource;
 use crate::schema::{self, ShardDims};
+use std::collections::HashSet;
 use std::ops::Range;
 use std::path::Path;
 
@@ -172,6 +175,74 @@ pub(crate) struct Plan<'a> {
     pub budget: Budget,
     /// Recycled buffers.
     pub buffers: Buffers,
+    /// Digests of the input files (shared files hashed once).
+    pub inputs: InputDigests,
+    /// How the shard header's size limit is shared among frames.
+    pub header: HeaderBudget,
+}
+
+/// The shard header's size limit ([`MAX_HEADER_BYTES`], the same constant the reader
+/// enforces), shared among frames: after a fixed part (the config, the tensor table, the
+/// keys), each frame of a shard may use `per_frame` bytes for its id, episode and
+/// instruction as they appear in the header. A frame that needs more is recorded as failed
+/// (`metadata too large`), so no shard is ever written that its reader would refuse. The
+/// share depends only on the config, so a frame's fate does not depend on its neighbours.
+#[derive(Debug)]
+pub struct HeaderBudget {
+    /// Header bytes each frame may use.
+    pub per_frame: usize,
+    /// Manifest indices of the loaded frames that need more.
+    pub oversize: HashSet<usize>,
+}
+
+/// Header bytes kept for everything but the frames' own metadata, besides the config.
+const HEADER_FIXED_BYTES: usize = 64 * 1024;
+
+/// Bytes a string takes in the header: JSON-escaped as an element of a metadata array, and
+/// that array escaped again as the metadata's string value; plus a separator.
+fn header_bytes_of(s: &str) -> usize {
+    let once = serde_json::Value::String(s.to_string()).to_string();
+    serde_json::Value::String(once).to_string().len() - 2 + 1
+}
+
+impl HeaderBudget {
+    /// Shares the header limit of a bank with `config` among `frames_per_shard` frames; a
+    /// frame that could not even be recorded as failed (its id alone is too long) is an error.
+    pub fn new(
+        config: &BankConfig,
+        frames_per_shard: usize,
+        frames: &[Frame],
+    ) -> Result<HeaderBudget> {
+        let fixed = header_bytes_of(&config.canonical_json()) + HEADER_FIXED_BYTES;
+        let limit = MAX_HEADER_BYTES as usize;
+        let per_frame = limit.saturating_sub(fixed) / frames_per_shard.max(1);
+        let mut oversize = HashSet::new();
+        for f in frames {
+            let id = header_bytes_of(&f.id);
+            // Recorded as failed: {"id":…,"frame_index":N,"reason":"metadata too large"}
+            let as_failed = id + 96;
+            if as_failed > per_frame {
+                return Err(Error::Frame {
+                    frame_id: f.id.chars().take(64).collect(),
+                    msg: format!(
+                        "its id is {} bytes; with --frames-per-shard {frames_per_shard} each frame has {per_frame} bytes of the {limit}-byte shard header (use fewer frames per shard or shorter ids)",
+                        f.id.len()
+                    ),
+                    path: f.image.clone(),
+                });
+            }
+            let written = id
+                + f.episode.as_deref().map_or(5, header_bytes_of)
+                + f.instruction.as_deref().map_or(5, header_bytes_of);
+            if written > per_frame {
+                oversize.insert(f.index);
+            }
+        }
+        Ok(HeaderBudget {
+            per_frame,
+            oversize,
+        })
+    }
 }
 
 impl<'a> Plan<'a> {
@@ -199,6 +270,7 @@ impl<'a> Plan<'a> {
             .max()
             .unwrap_or(0);
         let frames_per_shard = opts.frames_per_shard as usize;
+        let header = HeaderBudget::new(&config, frames_per_shard, &dataset.frames)?;
         let budget = Budget::new(
             opts.threads,
             geometry.batch_size(),
@@ -216,6 +288,8 @@ impl<'a> Plan<'a> {
             out_h,
             buffers: Buffers::new(out_w, out_h, &budget),
             budget,
+            inputs: InputDigests::default(),
+            header,
         })
     }
 
@@ -234,6 +308,11 @@ impl<'a> Plan<'a> {
     /// The frame with manifest index `index` (in the loaded window).
     pub fn frame(&self, index: usize) -> &Frame {
         &self.dataset.frames[index - self.dataset.first_frame]
+    }
+
+    /// The digest of shard `s`'s inputs as they are now (see `inputs.rs`).
+    pub fn shard_inputs(&self, s: usize) -> Result<String> {
+        self.inputs.shard(&self.dataset.root, self.shard_frames(s))
     }
 
     /// Tensor shapes of a shard of `frames` frames.

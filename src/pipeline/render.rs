@@ -22,6 +22,9 @@ use rayon::prelude::*;
 pub const REASON_COVERAGE: &str = "coverage";
 /// Reason recorded for a frame without any valid geometry.
 pub const REASON_NO_GEOMETRY: &str = "no geometry";
+/// Reason recorded for a frame whose metadata (id, episode, instruction) would not fit its
+/// share of the shard header ([`crate::bank::shard::MAX_HEADER_BYTES`] / frames per shard).
+pub const REASON_METADATA_TOO_LARGE: &str = "metadata too large";
 
 /// Why a frame was recorded as failed and skipped (not an error: the run goes on).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -30,6 +33,8 @@ pub enum FailReason {
     Coverage,
     /// The geometry source gave no valid depth at all.
     NoGeometry,
+    /// The frame's metadata would not fit its share of the shard header.
+    MetadataTooLarge,
 }
 
 impl FailReason {
@@ -38,6 +43,7 @@ impl FailReason {
         match self {
             FailReason::Coverage => REASON_COVERAGE,
             FailReason::NoGeometry => REASON_NO_GEOMETRY,
+            FailReason::MetadataTooLarge => REASON_METADATA_TOO_LARGE,
         }
     }
 }
@@ -79,6 +85,16 @@ pub(crate) fn render_frame(
     frame: &Frame,
     prepared: Prepared,
 ) -> Result<FrameOutcome> {
+    let failed = |reason: FailReason| {
+        Ok(FrameOutcome::Failed(FailedFrame {
+            id: frame.id.clone(),
+            frame_index: frame.index,
+            reason: reason.as_str().to_string(),
+        }))
+    };
+    if plan.header.oversize.contains(&frame.index) {
+        return failed(FailReason::MetadataTooLarge);
+    }
     let (ow, oh) = (plan.out_w, plan.out_h);
     let k_out = frame.k.scaled(frame.width, frame.height, ow, oh);
     let Prepared { image, depth } = prepared;
@@ -93,13 +109,6 @@ pub(crate) fn render_frame(
     let full = source_full.as_ref().unwrap_or(&source_out);
     fill_cloud(&mut cloud, frame, full, &source_out, &depth, (ow, oh))?;
     drop((source_full, depth));
-    let failed = |reason: FailReason| {
-        Ok(FrameOutcome::Failed(FailedFrame {
-            id: frame.id.clone(),
-            frame_index: frame.index,
-            reason: reason.as_str().to_string(),
-        }))
-    };
     if cloud.is_empty() {
         return failed(FailReason::NoGeometry);
     }

@@ -23,6 +23,8 @@ pub(crate) struct ResumeState {
     pub kept_frames: usize,
     /// Failed frames recorded by the kept shards.
     pub kept_failures: Vec<FailedFrame>,
+    /// Shards complete with this config but rebuilt, and why (`inputs changed`).
+    pub rebuilt: Vec<(usize, &'static str)>,
     /// This partition's lock, held until the run ends.
     pub _lock: BankLock,
 }
@@ -46,16 +48,29 @@ pub(crate) fn resume(plan: &Plan<'_>) -> Result<ResumeState> {
         &format!("partition {}/{}", p.index, p.count),
     )?;
     prepare_out_dir(plan, &mine)?;
-    let (mut kept, mut todo) = (Vec::new(), Vec::new());
+    let (mut kept, mut todo, mut rebuilt) = (Vec::new(), Vec::new(), Vec::new());
     let (mut kept_frames, mut kept_failures) = (0usize, Vec::new());
-    for &s in &mine {
-        match complete_shard(plan.out(), s, &plan.config) {
-            Some(shard) => {
+    let candidates: Vec<(usize, Option<ShardFile>)> = mine
+        .iter()
+        .map(|&s| {
+            let complete = (!plan.opts.overwrite)
+                .then(|| complete_shard(plan.out(), s, &plan.config))
+                .flatten();
+            (s, complete)
+        })
+        .collect();
+    for (s, check) in check_inputs_of(plan, candidates)? {
+        match check {
+            Kept::Yes(shard) => {
                 kept_frames += shard.frames();
                 kept_failures.extend(shard.failed()?);
                 kept.push(s);
             }
-            None => todo.push(s),
+            Kept::No(Some(why)) => {
+                rebuilt.push((s, why));
+                todo.push(s);
+            }
+            Kept::No(None) => todo.push(s),
         }
     }
     Ok(ResumeState {
@@ -64,6 +79,7 @@ pub(crate) fn resume(plan: &Plan<'_>) -> Result<ResumeState> {
         todo,
         kept_frames,
         kept_failures,
+        rebuilt,
         _lock: lock,
     })
 }
@@ -132,6 +148,55 @@ fn existing_config(out: &Path) -> Result<Option<(BankConfig, PathBuf)>> {
         }
     }
     Ok(None)
+}
+
+/// Whether a shard already present is kept; when not, why it is rebuilt (`None`: it was
+/// missing, incomplete or of another config).
+enum Kept {
+    Yes(Box<ShardFile>),
+    No(Option<&'static str>),
+}
+
+/// Why a complete shard whose inputs no longer match is rebuilt.
+pub(crate) const REBUILT_INPUTS_CHANGED: &str = "inputs changed";
+/// Why a complete shard written before input digests were recorded is rebuilt.
+pub(crate) const REBUILT_INPUTS_UNKNOWN: &str = "inputs not recorded (an older viewbank wrote it)";
+
+/// Hashes the inputs of each complete shard (in parallel, on the run's thread count) and
+/// keeps those whose recorded `inputs_blake3` still matches.
+fn check_inputs_of(
+    plan: &Plan<'_>,
+    candidates: Vec<(usize, Option<ShardFile>)>,
+) -> Result<Vec<(usize, Kept)>> {
+    use rayon::prelude::*;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(plan.budget.workers)
+        .build()
+        .map_err(|e| {
+            Error::Config(format!(
+                "cannot start {} threads ({e})",
+                plan.budget.workers
+            ))
+        })?;
+    pool.install(|| {
+        candidates
+            .into_par_iter()
+            .map(|(s, shard)| {
+                let Some(shard) = shard else {
+                    return Ok((s, Kept::No(None)));
+                };
+                let Some(recorded) = shard.header.metadata.get(schema::meta::INPUTS_BLAKE3) else {
+                    return Ok((s, Kept::No(Some(REBUILT_INPUTS_UNKNOWN))));
+                };
+                let now = plan.shard_inputs(s)?;
+                Ok(if *recorded == now {
+                    (s, Kept::Yes(Box::new(shard)))
+                } else {
+                    (s, Kept::No(Some(REBUILT_INPUTS_CHANGED)))
+                })
+            })
+            .collect()
+    })
 }
 
 /// A shard already present is kept when its header is intact and its config matches.

@@ -27,6 +27,9 @@ pub struct GenerateSummary {
     pub shards_written: usize,
     /// Shards found complete from an earlier run and kept.
     pub shards_kept: usize,
+    /// Shards found complete with this config but rebuilt because their inputs changed (or
+    /// were not recorded), by file name, with the reason.
+    pub shards_rebuilt: Vec<RebuiltShard>,
     /// Frames this run processed (those of the shards it wrote).
     pub frames_processed: usize,
     /// Frames held by this partition's shards (written now or kept).
@@ -52,6 +55,15 @@ pub struct GenerateSummary {
     pub geometry_s: f64,
     /// Worker threads used (see [`super::plan::worker_threads`]).
     pub worker_threads: usize,
+}
+
+/// A complete shard that was rebuilt, and why.
+#[derive(Clone, Debug, Serialize)]
+pub struct RebuiltShard {
+    /// Its file name.
+    pub file: String,
+    /// `inputs changed`, or `inputs not recorded (...)`.
+    pub reason: &'static str,
 }
 
 /// Writes `index.json` when every shard of the bank is now present (this run covers the whole
@@ -108,6 +120,14 @@ pub(crate) fn summarize(
         shards_in_partition: resume.mine.len(),
         shards_written: stages.written.len(),
         shards_kept: resume.kept.len(),
+        shards_rebuilt: resume
+            .rebuilt
+            .iter()
+            .map(|&(s, reason)| RebuiltShard {
+                file: crate::schema::shard_file_name(s),
+                reason,
+            })
+            .collect(),
         frames_processed,
         frames_written,
         frames_failed: failed.len(),

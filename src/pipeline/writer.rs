@@ -51,6 +51,8 @@ pub(crate) struct ShardWriter<'p> {
     streamed: usize,
     records: Vec<FrameRecord>,
     failures: Vec<FailedFrame>,
+    /// BLAKE3 of the shard's inputs (metadata `inputs_blake3`).
+    inputs: String,
 }
 
 impl<'p> ShardWriter<'p> {
@@ -60,7 +62,12 @@ impl<'p> ShardWriter<'p> {
         let frames = plan.shard_frames(s);
         let name = schema::shard_file_name(s);
         let dims = plan.shard_dims(frames.len());
-        let stream = if schema::views_first(&dims) {
+        let inputs = plan.shard_inputs(s)?;
+        // A frame that will fail for its metadata would make the up-front header wrong.
+        let any_oversize = frames
+            .iter()
+            .any(|f| plan.header.oversize.contains(&f.index));
+        let stream = if schema::views_first(&dims) && !any_oversize {
             let specs = schema::shard_tensors(&dims);
             if specs.first().map(|t| t.name) != Some(tensor::VIEWS) {
                 return Err(Error::Internal(format!(
@@ -68,7 +75,7 @@ impl<'p> ShardWriter<'p> {
                 )));
             }
             let all: Vec<&Frame> = frames.iter().collect();
-            let metadata = shard_metadata(plan, s, &all, &[]);
+            let metadata = shard_metadata(plan, s, &inputs, &all, &[]);
             Some(ShardStream::create(plan.out(), &name, &metadata, &specs)?)
         } else {
             None
@@ -82,6 +89,7 @@ impl<'p> ShardWriter<'p> {
             streamed: 0,
             records: Vec::with_capacity(frames.len()),
             failures: Vec::new(),
+            inputs,
         })
     }
 
@@ -170,7 +178,13 @@ impl<'p> ShardWriter<'p> {
             .iter()
             .map(|r| self.plan.frame(r.frame_index))
             .collect();
-        let metadata = shard_metadata(self.plan, self.shard, &written, &self.failures);
+        let metadata = shard_metadata(
+            self.plan,
+            self.shard,
+            &self.inputs,
+            &written,
+            &self.failures,
+        );
         let mut tensors = Vec::new();
         for spec in schema::shard_tensors(&self.plan.shard_dims(self.records.len())) {
             let chunks = encode(&self.name, spec.name, &mut self.records)?;
@@ -190,6 +204,7 @@ fn encode(shard: &str, name: &str, records: &mut [FrameRecord]) -> Result<schema
 fn shard_metadata(
     plan: &Plan<'_>,
     shard: usize,
+    inputs: &str,
     written: &[&Frame],
     failures: &[FailedFrame],
 ) -> BTreeMap<String, String> {
@@ -207,6 +222,7 @@ fn shard_metadata(
         plan.layout.frames(shard).start.to_string(),
     );
     put(meta::MANIFEST_FRAMES, ds.total_frames.to_string());
+    put(meta::INPUTS_BLAKE3, inputs.to_string());
     put(
         meta::FRAME_IDS,
         json(serde_json::json!(

@@ -273,6 +273,31 @@ pub fn assert_same_bank(a: &Path, b: &Path) {
     }
 }
 
+/// Asserts that two banks made from different input files hold the same data: every shard's
+/// tensors byte for byte and its metadata except `inputs_blake3` (which names the input
+/// bytes, so it differs by design).
+#[allow(dead_code)]
+pub fn assert_same_bank_data(a: &Path, b: &Path) {
+    let (na, nb) = (shard_names(a), shard_names(b));
+    assert_eq!(na, nb, "banks hold different shards");
+    for name in &na {
+        let (sa, sb) = (Shard::open(&a.join(name)), Shard::open(&b.join(name)));
+        let strip = |s: &Shard| {
+            let mut m = s.header.metadata.clone();
+            m.remove("inputs_blake3");
+            m
+        };
+        assert_eq!(strip(&sa), strip(&sb), "{name}: metadata differs");
+        assert_ne!(
+            sa.header.metadata.get("inputs_blake3"),
+            sb.header.metadata.get("inputs_blake3"),
+            "{name}: the inputs differ, so must their digests"
+        );
+        let data = |s: &Shard| s.bytes[s.header.data_start as usize..].to_vec();
+        assert!(data(&sa) == data(&sb), "{name}: tensor data differs");
+    }
+}
+
 /// `index.json` of a bank.
 pub fn read_index(bank: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(bank.join("index.json")).unwrap()).unwrap()

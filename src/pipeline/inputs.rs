@@ -1,0 +1,221 @@
+//! What a shard is made from, as one BLAKE3 digest (`inputs_blake3` in the shard's metadata):
+//! resuming compares it with the inputs as they are now and rebuilds a shard whose inputs
+//! changed, instead of keeping it because its config matches.
+//!
+//! The digest covers, for each of the shard's frames in manifest order: the frame id; the
+//! image file's path (relative to the dataset) and the BLAKE3 of its bytes, and where in that
+//! file the frame is (a video time, a parquet row); the same for the depth file; the camera
+//! size, intrinsics, `cam_from_robot` and depth scale the frame used; and the values passed
+//! through to the bank (episode, instruction, actions and their validity, state, LeRobot row).
+//! Each field is length-prefixed, so no two different inputs hash alike by concatenation.
+//!
+//! A file that many frames share (a video, a LeRobot data parquet holding PNG bytes) is hashed
+//! once per run; a per-frame image or depth file is hashed each time it is needed, so the
+//! cache stays small however many frames the dataset has.
+
+use crate::dataset::{Frame, ImageAt};
+use crate::error::{Error, Result};
+use std::collections::HashMap;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+/// Buffers at least this large are hashed with BLAKE3's rayon-parallel update.
+const PARALLEL_HASH_BYTES: usize = 1 << 22;
+
+/// File digests of one run, with the shared files' digests cached.
+#[derive(Default)]
+pub(crate) struct InputDigests {
+    shared: Mutex<HashMap<PathBuf, [u8; 32]>>,
+}
+
+impl InputDigests {
+    /// The digest of the inputs of `frames` (one shard's, in manifest order), hex.
+    pub fn shard(&self, root: &Path, frames: &[Frame]) -> Result<String> {
+        let mut h = blake3::Hasher::new();
+        field(&mut h, b"viewbank inputs/1");
+        for f in frames {
+            self.frame(&mut h, root, f)?;
+        }
+        Ok(h.finalize().to_hex().to_string())
+    }
+
+    fn frame(&self, h: &mut blake3::Hasher, root: &Path, f: &Frame) -> Result<()> {
+        field(h, f.id.as_bytes());
+        field(h, relative(root, &f.image).as_bytes());
+        let shared = !matches!(f.image_at, ImageAt::File);
+        field(h, &self.file(&f.image, shared, &f.id)?);
+        match &f.image_at {
+            ImageAt::File => field(h, b"file"),
+            ImageAt::VideoTime(t) => field(h, &t.to_le_bytes()),
+            ImageAt::ParquetRow { column, index } => {
+                field(h, column.as_bytes());
+                field(h, &index.to_le_bytes());
+            }
+        }
+        match &f.depth {
+            Some(d) => {
+                field(h, relative(root, d).as_bytes());
+                field(h, &self.file(d, false, &f.id)?);
+            }
+            None => field(h, b""),
+        }
+        let k = &f.k;
+        let numbers: Vec<f64> = [f64::from(f.width), f64::from(f.height)]
+            .into_iter()
+            .chain([k.fx, k.fy, k.cx, k.cy, k.skew])
+            .chain(f.cam_from_robot.iter().copied())
+            .chain([f.depth_scale])
+            .collect();
+        field(h, &f64s(&numbers));
+        optional(h, f.episode.as_deref().map(str::as_bytes));
+        optional(h, f.instruction.as_deref().map(str::as_bytes));
+        let actions = f.actions.as_ref().map(|a| {
+            let mut b = (a.steps as u64).to_le_bytes().to_vec();
+            b.extend((a.dims as u64).to_le_bytes());
+            b.extend(a.data.iter().flat_map(|v| v.to_le_bytes()));
+            b
+        });
+        optional(h, actions.as_deref());
+        let valid: Option<Vec<u8>> = f
+            .action_valid
+            .as_ref()
+            .map(|v| v.iter().map(|&b| u8::from(b)).collect());
+        optional(h, valid.as_deref());
+        let state: Option<Vec<u8>> = f
+            .state
+            .as_ref()
+            .map(|s| s.iter().flat_map(|v| v.to_le_bytes()).collect());
+        optional(h, state.as_deref());
+        let row = f.lerobot.map(|r| {
+            [r.index, r.episode_index, r.frame_index, r.task_index]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .chain(r.timestamp.to_le_bytes())
+                .collect::<Vec<u8>>()
+        });
+        optional(h, row.as_deref());
+        Ok(())
+    }
+
+    /// BLAKE3 of a file's bytes; cached when the file is `shared` by many frames.
+    fn file(&self, path: &Path, shared: bool, frame_id: &str) -> Result<[u8; 32]> {
+        if shared && let Some(d) = self.lock().get(path) {
+            return Ok(*d);
+        }
+        let d = file_blake3(path).map_err(|msg| Error::Frame {
+            frame_id: frame_id.to_string(),
+            msg: format!("hashing its input: {msg}"),
+            path: path.to_path_buf(),
+        })?;
+        if shared {
+            self.lock().insert(path.to_path_buf(), d);
+        }
+        Ok(d)
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<PathBuf, [u8; 32]>> {
+        // A panic elsewhere cannot leave the map half-updated: insert is one call.
+        self.shared.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+/// BLAKE3 of a regular file's bytes, in 4 MiB reads; a read that fills the buffer is hashed
+/// with the rayon-parallel update (on the calling rayon pool).
+pub(crate) fn file_blake3(path: &Path) -> std::result::Result<[u8; 32], String> {
+    let mut f = crate::imageio::open_regular(path)?;
+    let mut h = blake3::Hasher::new();
+    let mut buf = vec![0u8; PARALLEL_HASH_BYTES];
+    loop {
+        let n = read_full(&mut f, &mut buf).map_err(|e| format!("cannot read ({e})"))?;
+        if n == PARALLEL_HASH_BYTES {
+            h.update_rayon(&buf);
+        } else {
+            h.update(&buf[..n]);
+            return Ok(*h.finalize().as_bytes());
+        }
+    }
+}
+
+/// Reads until `buf` is full or the file ends; the bytes read.
+fn read_full(f: &mut std::fs::File, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut n = 0;
+    while n < buf.len() {
+        match f.read(&mut buf[n..]) {
+            Ok(0) => break,
+            Ok(k) => n += k,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(n)
+}
+
+/// A path relative to the dataset directory (so that moving the dataset keeps its digests).
+fn relative(root: &Path, path: &Path) -> String {
+    path.strip_prefix(root)
+        .unwrap_or(path)
+        .to_string_lossy()
+        .into_owned()
+}
+
+fn field(h: &mut blake3::Hasher, bytes: &[u8]) {
+    h.update(&(bytes.len() as u64).to_le_bytes());
+    h.update(bytes);
+}
+
+fn optional(h: &mut blake3::Hasher, bytes: Option<&[u8]>) {
+    match bytes {
+        Some(b) => {
+            h.update(&[1]);
+            field(h, b);
+        }
+        None => {
+            h.update(&[0]);
+        }
+    }
+}
+
+fn f64s(values: &[f64]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn file_digest_equals_blake3_of_the_bytes_across_the_parallel_threshold() {
+        let dir = tempfile::tempdir().unwrap();
+        for len in [0, 17, PARALLEL_HASH_BYTES, PARALLEL_HASH_BYTES + 5] {
+            let bytes: Vec<u8> = (0..len).map(|i| (i * 31 % 251) as u8).collect();
+            let p = dir.path().join(format!("f{len}"));
+            std::fs::write(&p, &bytes).unwrap();
+            assert_eq!(file_blake3(&p).unwrap(), *blake3::hash(&bytes).as_bytes());
+        }
+    }
+
+    #[test]
+    fn fields_are_length_prefixed() {
+        let digest = |parts: &[&[u8]]| {
+            let mut h = blake3::Hasher::new();
+            for p in parts {
+                field(&mut h, p);
+            }
+            h.finalize()
+        };
+        assert_ne!(digest(&[b"ab", b"c"]), digest(&[b"a", b"bc"]));
+    }
+
+    #[test]
+    fn a_fifo_is_refused_not_waited_on() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("fifo");
+        let ok = std::process::Command::new("mkfifo")
+            .arg(&p)
+            .status()
+            .unwrap();
+        assert!(ok.success());
+        assert!(file_blake3(&p).unwrap_err().contains("not a regular file"));
+    }
+}
