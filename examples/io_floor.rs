@@ -27,10 +27,9 @@ fn main() {
         .par_iter()
         .map(|f| {
             let img = viewbank::imageio::read_rgb(&f.image).unwrap();
-            let depth = f
-                .depth
-                .as_ref()
-                .map(|d| viewbank::imageio::read_depth(d, f.depth_scale).unwrap());
+            let depth = f.depth.as_ref().map(|d| {
+                viewbank::imageio::read_depth(d, f.depth_scale, f.width, f.height).unwrap()
+            });
             img.data.len() + depth.map_or(0, |d| d.depth_m.len())
         })
         .sum();

@@ -96,6 +96,21 @@ pub enum Error {
     /// The geometry source failed for a frame.
     #[error("frame {frame_id}: geometry: {msg}")]
     Geometry { frame_id: String, msg: String },
+    /// An allocation failed (exit code 1): what was being allocated, and how much.
+    #[error("out of memory: cannot allocate {bytes} bytes for {what}")]
+    OutOfMemory { what: String, bytes: u64 },
+}
+
+/// A zeroed `len`-byte buffer, or [`Error::OutOfMemory`] naming `what` when the allocation
+/// fails (under `ulimit -v`, for one), instead of aborting the process.
+pub fn try_zeroed(len: usize, what: impl FnOnce() -> String) -> Result<Vec<u8>> {
+    let mut v = Vec::new();
+    v.try_reserve_exact(len).map_err(|_| Error::OutOfMemory {
+        what: what(),
+        bytes: len as u64,
+    })?;
+    v.resize(len, 0);
+    Ok(v)
 }
 
 impl Error {

@@ -73,11 +73,12 @@ impl GeometrySource for DepthFiles {
 fn read_depth_file(frame: &Frame) -> Result<DepthMap> {
     DepthFiles.check_frame(frame)?;
     let path = frame.depth.clone().unwrap_or_default();
-    let map = crate::imageio::read_depth(&path, frame.depth_scale).map_err(|msg| Error::Frame {
-        frame_id: frame.id.clone(),
-        msg,
-        path: path.clone(),
-    })?;
+    let map = crate::imageio::read_depth(&path, frame.depth_scale, frame.width, frame.height)
+        .map_err(|msg| Error::Frame {
+            frame_id: frame.id.clone(),
+            msg,
+            path: path.clone(),
+        })?;
     frame.check_size("depth", (map.width, map.height), &path)?;
     Ok(map)
 }

@@ -121,32 +121,49 @@ pub fn decode_rgb(bytes: &[u8]) -> Result<Rgb8, String> {
     Ok(to_rgb8(img))
 }
 
-/// Reads a depth map: `.npy` (float32/float64 metres) or a 16-bit grayscale PNG scaled by
-/// `depth_scale` metres per unit. Invalid values become 0.
-pub fn read_depth(path: &Path, depth_scale: f64) -> Result<DepthMap, String> {
+/// Reads a depth map of at most `max_width`×`max_height` (its camera's size): `.npy`
+/// (float32/float64 metres; the header is checked before the data is read) or a 16-bit
+/// grayscale PNG scaled by `depth_scale` metres per unit (refused from its header when
+/// larger). Invalid values become 0.
+pub fn read_depth(
+    path: &Path,
+    depth_scale: f64,
+    max_width: u32,
+    max_height: u32,
+) -> Result<DepthMap, String> {
     let is_npy = path
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("npy"));
     let mut map = if is_npy {
-        let mut bytes = Vec::new();
-        std::io::Read::read_to_end(
-            &mut open_regular(path).map_err(|e| format!("depth: {e}"))?,
-            &mut bytes,
-        )
-        .map_err(|e| format!("cannot read depth ({e})"))?;
-        let a = crate::npy::read_f32_2d(&bytes).map_err(|e| format!("bad depth .npy: {e}"))?;
+        let mut f = open_regular(path).map_err(|e| format!("depth: {e}"))?;
+        let len = f
+            .metadata()
+            .map_err(|e| format!("cannot stat depth ({e})"))?
+            .len();
+        let mut r = std::io::BufReader::new(&mut f);
+        let a =
+            crate::npy::read_f32_2d_bounded(&mut r, len, max_height as usize, max_width as usize)
+                .map_err(|e| format!("bad depth .npy: {e}"))?;
         DepthMap {
             width: a.cols as u32,
             height: a.rows as u32,
             depth_m: a.data,
         }
     } else {
-        let img = image_reader(path)
+        let mut reader = image_reader(path)
             .map_err(|e| format!("depth: {e}"))?
             .with_guessed_format()
-            .map_err(|e| format!("cannot read depth ({e})"))?
-            .decode()
-            .map_err(|e| format!("cannot decode depth ({e})"))?;
+            .map_err(|e| format!("cannot read depth ({e})"))?;
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(max_width);
+        limits.max_image_height = Some(max_height);
+        reader.limits(limits);
+        let img = reader.decode().map_err(|e| match e {
+            image::ImageError::Limits(_) => format!(
+                "depth image is larger than its camera's {max_width}x{max_height} (refused before decoding)"
+            ),
+            e => format!("cannot decode depth ({e})"),
+        })?;
         let DynamicImage::ImageLuma16(luma) = img else {
             return Err(format!(
                 "depth PNG must be 16-bit grayscale (depth units), found {:?}",

@@ -57,9 +57,11 @@ pub fn verify_bank(bank: &Path) -> Result<VerifyReport> {
     let index = read_index(bank)?;
     let mut report = VerifyReport::default();
     let mut coverage_all = Vec::new();
+    let mut indices_all: Vec<i64> = Vec::new();
     for entry in &index.shards {
         let mut problems = Vec::new();
-        if let Some(frames) = verify_shard(bank, &index, entry, &mut problems, &mut coverage_all)? {
+        let seen = (&mut coverage_all, &mut indices_all);
+        if let Some(frames) = verify_shard(bank, &index, entry, &mut problems, seen)? {
             report.shards += 1;
             report.frames += frames;
             report.views += frames * index.views as usize;
@@ -72,17 +74,49 @@ pub fn verify_bank(bank: &Path) -> Result<VerifyReport> {
     report
         .problems
         .extend(index_problems(&index, &coverage_all));
+    report.problems.extend(cover_problems(&index, indices_all));
     Ok(report)
 }
 
+/// Every manifest frame is in exactly one place: written once in some shard, or recorded as
+/// failed, never both, none missing (a bank that lost or doubled frames never verifies).
+fn cover_problems(index: &BankIndex, mut all: Vec<i64>) -> Vec<String> {
+    all.extend(index.failed.iter().map(|f| f.frame_index as i64));
+    all.sort_unstable();
+    let mut p = Vec::new();
+    let n = index.manifest_frames as i64;
+    if let Some(w) = all.windows(2).find(|w| w[0] == w[1]) {
+        p.push(format!(
+            "manifest frame {} is in the bank twice (written twice, or written and failed)",
+            w[0]
+        ));
+    }
+    let mut want = 0i64;
+    for &fi in &all {
+        if fi > want {
+            p.push(format!(
+                "manifest frame {want} is neither written nor recorded as failed"
+            ));
+            break;
+        }
+        want = want.max(fi + 1);
+    }
+    if p.is_empty() && want < n {
+        p.push(format!(
+            "manifest frame {want} is neither written nor recorded as failed"
+        ));
+    }
+    p
+}
+
 /// Checks one shard; returns its frame count when it could be parsed (its problems go to
-/// `problems`, its coverage values to `coverage_all`).
+/// `problems`, its coverage values and frame indices to `seen`).
 fn verify_shard(
     bank: &Path,
     index: &BankIndex,
     entry: &ShardEntry,
     problems: &mut Vec<String>,
-    coverage_all: &mut Vec<f32>,
+    (coverage_all, indices_all): (&mut Vec<f32>, &mut Vec<i64>),
 ) -> Result<Option<usize>> {
     let path = bank.join(&entry.file);
     let read = crate::imageio::open_regular(&path).and_then(|mut f| {
@@ -140,6 +174,7 @@ fn verify_shard(
         &shard,
         coverage_all,
     ));
+    indices_all.extend(read_i64s(shard.tensor_bytes(tensor::FRAME_INDEX)));
     let frames = shard.file.frames();
     if frames != entry.frames {
         problems.push(format!(

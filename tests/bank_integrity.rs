@@ -643,3 +643,221 @@ fn issue12_oversize_frame_metadata_fails_that_frame_not_the_shard() {
     );
     assert!(shard_names(&bank2).is_empty());
 }
+
+/// A `.npy` header (version 1.0) claiming `shape`, followed by `data` bytes.
+fn npy_claiming(shape: &str, data: usize) -> Vec<u8> {
+    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape}, }}");
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut out = b"\x93NUMPY\x01\x00".to_vec();
+    out.extend((header.len() as u16).to_le_bytes());
+    out.extend(header.as_bytes());
+    out.extend(std::iter::repeat_n(0u8, data));
+    out
+}
+
+/// Issue #12 item 7: depth files are checked from their header before their data is read or
+/// decoded: a `.npy` claiming more than its camera, one whose shape overflows, one whose length
+/// disagrees with its shape, and a depth PNG claiming 12000×12000.
+#[test]
+fn issue12_depth_files_are_checked_from_their_header() {
+    let cases: [(&str, Vec<u8>, &str); 4] = [
+        (
+            "depth/ep1_000.npy",
+            npy_claiming("(100000, 100000)", 64),
+            "array is 100000x100000 (rows x cols), larger than its camera's 72x96",
+        ),
+        (
+            "depth/ep1_000.npy",
+            npy_claiming("(18446744073709551615, 2)", 64),
+            "is too large (its size overflows)",
+        ),
+        (
+            "depth/ep1_000.npy",
+            npy_claiming("(72, 96)", 100),
+            "shape (72, 96) needs",
+        ),
+        (
+            "depth/ep0_001.png",
+            png_claiming(12000, 12000),
+            "larger than its camera's 96x72 (refused before decoding)",
+        ),
+    ];
+    for (file, bytes, expected) in cases {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = copy_fixtures(tmp.path());
+        std::fs::write(ds.join(file), bytes).unwrap();
+        let out = tmp.path().join("bank");
+        let run = generate(&ds, &out, &["--quiet"]);
+        run.expect_code(1);
+        assert!(
+            run.stderr.contains(expected) && run.stderr.contains(file),
+            "{file}: {}",
+            run.stderr
+        );
+        assert!(shard_names(&out).is_empty());
+    }
+}
+
+/// Issue #12 item 7: settings whose buffers cannot be allocated (`--resize 16384x16384` under
+/// an address-space limit) are a one-line error (exit 1, what and how much), not an abort.
+#[test]
+fn issue12_running_out_of_memory_is_an_error_not_an_abort() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("bank");
+    let script = format!(
+        "ulimit -v 3000000 && exec '{}' generate '{}' --out '{}' --resize 16384x16384 --quiet",
+        env!("CARGO_BIN_EXE_viewbank"),
+        fixtures().display(),
+        out.display()
+    );
+    let run = std::process::Command::new("sh")
+        .arg("-c")
+        .arg(&script)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(run.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("out of memory: cannot allocate") && stderr.contains("16384x16384"),
+        "{stderr}"
+    );
+    assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+    assert!(shard_names(&out).is_empty());
+}
+
+/// A tmpfs of `kb` KiB mounted on a fresh directory, unmounted when dropped.
+struct Tmpfs(std::path::PathBuf, #[allow(dead_code)] tempfile::TempDir);
+
+impl Tmpfs {
+    fn mount(kb: u64) -> Tmpfs {
+        let dir = tempfile::tempdir().unwrap();
+        let at = dir.path().join("fs");
+        std::fs::create_dir(&at).unwrap();
+        let ok = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={kb}k"), "tmpfs"])
+            .arg(&at)
+            .status()
+            .unwrap();
+        assert!(ok.success(), "mount tmpfs (the test runs as root)");
+        Tmpfs(at, dir)
+    }
+
+    fn resize(&self, kb: u64) {
+        let ok = std::process::Command::new("mount")
+            .args(["-o", &format!("remount,size={kb}k")])
+            .arg(&self.0)
+            .status()
+            .unwrap();
+        assert!(ok.success());
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount").arg(&self.0).status();
+    }
+}
+
+fn is_root() -> bool {
+    std::process::Command::new("id")
+        .arg("-u")
+        .output()
+        .is_ok_and(|o| o.stdout.trim_ascii() == b"0")
+}
+
+/// Issue #12 item 10: a disk that fills up at any point of a run (a shard's data, its last
+/// buffered bytes, `index.json`) leaves no temporary file and nothing broken under a final
+/// name, says so in one line, and the same command finishes the bank once there is room.
+/// Needs root for tmpfs (CI runs as root).
+#[test]
+fn issue12_enospc_leaves_no_temp_file_and_resumes() {
+    if !is_root() {
+        eprintln!("not root: tmpfs cannot be mounted here; CI runs this test as root");
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let reference = tmp.path().join("reference");
+    let args = ["--frames-per-shard", "2", "--quiet"];
+    generate_ok(&fixtures(), &reference, &args);
+    // Shards are ~600 KiB each; these sizes stop the run in each shard, in the last
+    // buffered bytes of shard 2, and in index.json.
+    let mut sizes: Vec<u64> = vec![200, 700, 1200];
+    sizes.extend((1736..=1800).step_by(8));
+    let mut failures = 0;
+    for kb in sizes {
+        let fs = Tmpfs::mount(kb);
+        let bank = fs.0.join("bank");
+        let run = generate(&fixtures(), &bank, &args);
+        assert_no_temp_files(&bank);
+        match run.code {
+            0 => assert_same_bank(&reference, &bank),
+            1 => {
+                failures += 1;
+                assert!(
+                    run.stderr.contains("No space left on device")
+                        && run.stderr.trim().lines().count() == 1
+                        && run.stderr.matches("os error 28").count() == 1,
+                    "{kb} KiB: {}",
+                    run.stderr
+                );
+                for name in shard_names(&bank) {
+                    Shard::open(&bank.join(name)); // complete, or it would not parse
+                }
+                fs.resize(4096);
+                generate_ok(&fixtures(), &bank, &args);
+                assert_same_bank(&reference, &bank);
+            }
+            c => panic!("{kb} KiB: exit {c}: {}", run.stderr),
+        }
+    }
+    assert!(failures >= 5, "the sizes must make runs fail ({failures})");
+}
+
+/// Issue #12 item 3: a frame id in two shards (a shard's metadata edited, same length) is
+/// refused by `index`, and `verify` finds a manifest frame that is both written and failed.
+#[test]
+fn issue12_doubled_frames_never_index_or_verify() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bank = tmp.path().join("bank");
+    generate_ok(&fixtures(), &bank, &["--frames-per-shard", "2", "--quiet"]);
+    let good_index = std::fs::read(bank.join("index.json")).unwrap();
+
+    let mut index = read_index(&bank);
+    index["failed"] = json!([{"id": "ep0/001", "frame_index": 1, "reason": "coverage"}]);
+    index["manifest_frames"] = json!(7);
+    std::fs::write(
+        bank.join("index.json"),
+        serde_json::to_string_pretty(&index).unwrap(),
+    )
+    .unwrap();
+    let run = viewbank([OsStr::new("verify"), bank.as_os_str()]);
+    run.expect_code(1);
+    assert!(
+        run.stdout.contains("manifest frame 1 is in the bank twice")
+            || run.stderr.contains("manifest frame 1 is in the bank twice"),
+        "{}{}",
+        run.stdout,
+        run.stderr
+    );
+    std::fs::write(bank.join("index.json"), good_index).unwrap();
+
+    let path = bank.join("shard-00001.safetensors");
+    let mut bytes = std::fs::read(&path).unwrap();
+    let at = bytes
+        .windows(9)
+        .position(|w| w == b"ep0/002\\\"")
+        .expect("shard 1 names ep0/002");
+    bytes[at..at + 7].copy_from_slice(b"ep0/000");
+    std::fs::write(&path, &bytes).unwrap();
+    let run = viewbank([OsStr::new("index"), bank.as_os_str()]);
+    run.expect_code(1);
+    assert!(
+        run.stderr
+            .contains("frame id ep0/000 is also in shard-00000.safetensors"),
+        "{}",
+        run.stderr
+    );
+}

@@ -6,7 +6,7 @@ use super::reader::{SchemaViolation, ShardFile, read_f32s, read_tensor};
 use crate::config::BankConfig;
 use crate::error::{Error, Result};
 use crate::pipeline::ShardLayout;
-use crate::schema::{self, tensor};
+use crate::schema::{self, meta, tensor};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
@@ -171,6 +171,8 @@ struct IndexedShard {
     manifest_frames: usize,
     failed: Vec<FailedFrame>,
     coverage: Vec<f32>,
+    /// Its frame ids (checked distinct across the bank).
+    ids: Vec<String>,
     /// `(width, height)` of its source images.
     size: Option<(u32, u32)>,
 }
@@ -207,6 +209,7 @@ fn index_shard(
         Some((b, digest)) if *b == bytes => digest.clone(),
         _ => file_blake3(&path)?,
     };
+    let ids = check_frame_lists(&shard)?;
     let coverage = read_f32s(&read_tensor(&shard, tensor::COVERAGE)?);
     if let Some(i) = coverage.iter().position(|c| !c.is_finite()) {
         let views = (config.views as usize).max(1);
@@ -235,7 +238,38 @@ fn index_shard(
         failed: shard.failed()?,
         coverage,
         size,
+        ids,
     })
+}
+
+/// The shard's per-frame metadata lists (ids, episodes, instructions) have one entry per
+/// frame, and its ids are distinct.
+fn check_frame_lists(shard: &ShardFile) -> Result<Vec<String>> {
+    let frames = shard.frames();
+    let bad = |msg: String| Err(Error::bank_layout(&shard.path, msg));
+    let ids = shard.frame_ids()?;
+    if ids.len() != frames {
+        return bad(format!(
+            "frame_ids lists {} ids for {frames} frames",
+            ids.len()
+        ));
+    }
+    for (key, list) in [
+        (meta::EPISODES, shard.episodes()?),
+        (meta::INSTRUCTIONS, shard.instructions()?),
+    ] {
+        if let Some(l) = list.filter(|l| l.len() != frames) {
+            return bad(format!(
+                "{key} lists {} entries for {frames} frames",
+                l.len()
+            ));
+        }
+    }
+    let mut seen = std::collections::HashSet::new();
+    if let Some(dup) = ids.iter().find(|id| !seen.insert(id.as_str())) {
+        return bad(format!("frame id {dup} appears twice"));
+    }
+    Ok(ids)
 }
 
 /// A shard holds the frames its file name implies: shard s starts at manifest frame
@@ -285,8 +319,20 @@ pub fn build_index_with_hashes(
         ));
     }
     let mut shards: Vec<IndexedShard> = Vec::with_capacity(present.len());
+    let mut ids: std::collections::HashMap<String, usize> = std::collections::HashMap::new();
     for &s in &present {
-        let one = index_shard(bank, s, known)?;
+        let mut one = index_shard(bank, s, known)?;
+        for id in std::mem::take(&mut one.ids) {
+            if let Some(other) = ids.insert(id.clone(), s) {
+                return Err(Error::bank_layout(
+                    bank.join(&one.entry.file),
+                    format!(
+                        "frame id {id} is also in {}",
+                        schema::shard_file_name(other)
+                    ),
+                ));
+            }
+        }
         if let Some(first) = shards.first()
             && first.config != one.config
         {

@@ -219,7 +219,10 @@ impl ShardStream {
 
 impl Drop for ShardStream {
     fn drop(&mut self) {
-        if self.w.take().is_some() {
+        // `finish` takes `tmp` when it hands the file on; otherwise (an error on the way,
+        // a flush that failed with ENOSPC included) the temporary file goes.
+        drop(self.w.take());
+        if !self.tmp.as_os_str().is_empty() {
             let _ = std::fs::remove_file(&self.tmp);
         }
     }

@@ -72,7 +72,7 @@ pub fn main() -> ExitCode {
             if is_broken_pipe(&err) {
                 return ExitCode::from(EXIT_OK);
             }
-            eprintln!("viewbank: error: {}", one_line(&format!("{err:#}")));
+            eprintln!("viewbank: error: {}", one_line(&chain_message(&err)));
             let usage = err.chain().any(|c| {
                 c.downcast_ref::<viewbank::Error>()
                     .is_some_and(viewbank::Error::is_usage)
@@ -80,6 +80,23 @@ pub fn main() -> ExitCode {
             ExitCode::from(if usage { EXIT_USAGE } else { EXIT_ERROR })
         }
     }
+}
+
+/// The error and its causes joined by `: `, skipping a cause whose text the message already
+/// holds (an I/O error's own message names its cause).
+fn chain_message(err: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in err.chain() {
+        let text = cause.to_string();
+        if out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
 }
 
 /// Joins the lines of a message (some decoders' errors span several) so that every error is

@@ -279,6 +279,7 @@ impl<'a> Plan<'a> {
             u64::from(out_w) * u64::from(out_h),
             source_pixels,
         );
+        preflight_memory(&budget, opts.views as usize, out_w, out_h, source_pixels)?;
         Ok(Plan {
             opts,
             layout: ShardLayout::new(frames_per_shard, dataset.total_frames),
@@ -328,6 +329,36 @@ impl<'a> Plan<'a> {
             lerobot: self.dataset.frames.iter().any(|f| f.lerobot.is_some()),
         }
     }
+}
+
+/// Reserves, and frees at once, what the first frame needs at the least — its views and two
+/// rejected candidates (RGB + mask), its point cloud (positions and colours), its source
+/// image and each worker's z-buffer — so that settings that cannot fit (`--resize 16384x16384`
+/// under `ulimit -v`) fail before any work with [`Error::OutOfMemory`], not an abort. Under a
+/// cgroup limit (no address-space limit) the kernel grants the reservation and may kill the
+/// process later instead; docs/SCALING.md has the memory model to size a job by.
+fn preflight_memory(
+    budget: &Budget,
+    views: usize,
+    out_w: u32,
+    out_h: u32,
+    source_pixels: u64,
+) -> Result<()> {
+    let out_pix = u64::from(out_w) * u64::from(out_h);
+    let bytes = ((views as u64 + 2) * 4 * out_pix)
+        .saturating_add(15 * source_pixels.max(out_pix))
+        .saturating_add(3 * source_pixels)
+        .saturating_add(8 * out_pix * budget.workers as u64);
+    let len = usize::try_from(bytes).unwrap_or(usize::MAX);
+    let mut probe: Vec<u8> = Vec::new();
+    probe.try_reserve_exact(len).map_err(|_| Error::OutOfMemory {
+        what: format!(
+            "one frame's working set ({views} views of {out_w}x{out_h} plus two candidates, its point cloud and {} z-buffers)",
+            budget.workers
+        ),
+        bytes,
+    })?;
+    Ok(())
 }
 
 /// Loads the frames this partition's shards hold: a LeRobot dataset reads only those rows,

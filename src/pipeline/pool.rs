@@ -4,6 +4,7 @@
 //! neither zeroing nor fresh pages (the splat writes every byte).
 
 use super::plan::Budget;
+use crate::error::{Result, try_zeroed};
 use crate::splat::PointCloud;
 use std::sync::Mutex;
 
@@ -22,10 +23,14 @@ impl<T> Pool<T> {
         }
     }
 
+    /// A recycled item, if any.
+    pub(crate) fn take(&self) -> Option<T> {
+        self.free.lock().ok().and_then(|mut f| f.pop())
+    }
+
     /// A recycled item, or `make()`.
     pub(crate) fn take_or(&self, make: impl FnOnce() -> T) -> T {
-        let recycled = self.free.lock().ok().and_then(|mut f| f.pop());
-        recycled.unwrap_or_else(make)
+        self.take().unwrap_or_else(make)
     }
 
     /// Gives an item back (dropped when the pool is full).
@@ -65,12 +70,17 @@ impl Buffers {
         }
     }
 
-    /// An H·W·3 view buffer and an H·W mask buffer, with unspecified contents.
-    pub(crate) fn view_buffers(&self) -> ViewBuffers {
-        ViewBuffers {
-            rgb: self.rgb.take_or(|| vec![0u8; 3 * self.n_pix]),
-            mask: self.masks.take_or(|| vec![0u8; self.n_pix]),
-        }
+    /// An H·W·3 view buffer and an H·W mask buffer, with unspecified contents; running out of
+    /// memory is an error, not an abort.
+    pub(crate) fn view_buffers(&self) -> Result<ViewBuffers> {
+        let take = |pool: &Pool<Vec<u8>>, len: usize, what: &str| match pool.take() {
+            Some(b) => Ok(b),
+            None => try_zeroed(len, || format!("a view's {what} buffer")),
+        };
+        Ok(ViewBuffers {
+            rgb: take(&self.rgb, 3 * self.n_pix, "RGB")?,
+            mask: take(&self.masks, self.n_pix, "mask")?,
+        })
     }
 
     /// Gives an image or mask buffer back to its pool (buffers of other sizes are freed).

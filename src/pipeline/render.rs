@@ -112,7 +112,7 @@ pub(crate) fn render_frame(
     if cloud.is_empty() {
         return failed(FailReason::NoGeometry);
     }
-    let Some(kept) = select_views(plan, frame, &cloud, &k_out) else {
+    let Some(kept) = select_views(plan, frame, &cloud, &k_out)? else {
         return failed(FailReason::Coverage);
     };
     let views = kept.len();
@@ -179,13 +179,13 @@ fn fill_cloud(
 }
 
 /// Draws candidates until `views` reach the minimum coverage (in draw order) or the attempts
-/// run out (`None`; every buffer is then recycled).
+/// run out (`None`; every buffer is then recycled). Running out of memory is an error.
 fn select_views(
     plan: &Plan<'_>,
     frame: &Frame,
     cloud: &crate::splat::PointCloud,
     k_out: &crate::camera::Intrinsics,
-) -> Option<Vec<Candidate>> {
+) -> Result<Option<Vec<Candidate>>> {
     let cfg = &plan.config;
     let (ow, oh) = (plan.out_w, plan.out_h);
     let views = cfg.views as usize;
@@ -198,10 +198,13 @@ fn select_views(
         let batch = ((views - kept.len()) as u32).min(cfg.max_attempts - attempts);
         let draws: Vec<(Matrix4<f64>, ViewBuffers)> = (0..batch)
             .map(|_| {
-                let bufs = spare.pop().unwrap_or_else(|| plan.buffers.view_buffers());
-                (cfg.bounds.sample(&mut rng), bufs)
+                let bufs = match spare.pop() {
+                    Some(b) => b,
+                    None => plan.buffers.view_buffers()?,
+                };
+                Ok((cfg.bounds.sample(&mut rng), bufs))
             })
-            .collect();
+            .collect::<Result<_>>()?;
         attempts += batch;
         let rendered: Vec<Candidate> = draws
             .into_par_iter()
@@ -240,7 +243,7 @@ fn select_views(
         for c in kept {
             plan.buffers.recycle_view(c.buffers);
         }
-        return None;
+        return Ok(None);
     }
-    Some(kept)
+    Ok(Some(kept))
 }
