@@ -23,6 +23,8 @@ pub const FORMAT: &str = "viewbank-train/1";
 pub const MODEL_FILE: &str = "model.safetensors";
 /// File of the AdamW moments in a checkpoint directory.
 pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+/// The EMA of the weights (runs with `--ema`), the weights `eval` uses by default.
+pub const EMA_FILE: &str = "ema.safetensors";
 /// File of the [`CheckpointMeta`] in a checkpoint directory.
 pub const META_FILE: &str = "checkpoint.json";
 /// File in the run directory naming the newest checkpoint directory.
@@ -85,6 +87,9 @@ pub fn save(trainer: &Trainer, run: &Path) -> Result<PathBuf> {
     }
     std::fs::create_dir_all(&tmp).map_err(io("creating checkpoint", &tmp))?;
     trainer.params.save(&tmp.join(MODEL_FILE))?;
+    if let Some(ema) = &trainer.ema {
+        ema.save(&tmp.join(EMA_FILE))?;
+    }
     trainer.opt.save(&tmp.join(OPTIMIZER_FILE))?;
     let meta = CheckpointMeta {
         format: FORMAT.into(),
@@ -151,6 +156,28 @@ pub fn load_policy(dir: &Path, device: &Device) -> Result<(CheckpointMeta, Param
     Ok((meta, params))
 }
 
+/// Which weights of a checkpoint to evaluate.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Weights {
+    /// The EMA when the run kept one (`--ema`), else the raw weights.
+    Default,
+    /// The optimizer's own weights.
+    Raw,
+}
+
+/// The metadata and the weights `which` of checkpoint `dir`, and whether they are the EMA.
+pub fn load_eval_policy(
+    dir: &Path,
+    device: &Device,
+    which: Weights,
+) -> Result<(CheckpointMeta, Params, bool)> {
+    let meta = read_meta(dir)?;
+    let use_ema = which == Weights::Default && meta.train.ema.enabled;
+    let file = if use_ema { EMA_FILE } else { MODEL_FILE };
+    let params = Params::load(&dir.join(file), &meta.policy, device)?;
+    Ok((meta, params, use_ema))
+}
+
 /// A trainer restored from checkpoint `dir` on `bank`, which must be the bank it trained on.
 pub fn load_trainer(bank: Arc<Bank>, dir: &Path, device: Device) -> Result<Trainer> {
     let (meta, params) = load_policy(dir, &device)?;
@@ -170,11 +197,15 @@ pub fn load_trainer(bank: Arc<Bank>, dir: &Path, device: Device) -> Result<Train
         &params,
         &device,
     )?;
+    let ema = match meta.train.ema.enabled {
+        true => Some(Params::load(&dir.join(EMA_FILE), &meta.policy, &device)?),
+        false => None,
+    };
     Trainer::assemble(
         bank,
         meta.train,
         meta.policy,
-        params,
+        (params, ema),
         opt,
         meta.normalizer,
         meta.split,

@@ -7,7 +7,8 @@ use crate::error::{Result, TrainError};
 use crate::model::Pool;
 use crate::objectives::EquivarianceConfig;
 use crate::optim::AdamWConfig;
-use crate::schedule::BetaSchedule;
+use crate::recipe::{EmaConfig, EqWeighting, FlowTime, Normalization, SamplingConfig};
+use crate::schedule::{BetaSchedule, Ddpm};
 use serde::{Deserialize, Serialize};
 
 /// The method variants of the paper's comparisons.
@@ -129,11 +130,44 @@ pub struct TrainConfig {
     /// How the image encoder pools its last feature map.
     #[serde(default)]
     pub pool: Pool,
+    /// Normalization of the targets and the state (checkpoints without it: z-score).
+    #[serde(default = "zscore")]
+    pub normalization: Normalization,
+    /// How `eval` samples (checkpoints without it: [`SamplingConfig::legacy`]).
+    #[serde(default = "SamplingConfig::legacy")]
+    pub sampling: SamplingConfig,
+    /// EMA of the weights (checkpoints without it: none).
+    #[serde(default = "EmaConfig::off")]
+    pub ema: EmaConfig,
+    /// Linear warm-up, steps (at most 10 % of the run is used); `None`: one epoch (checkpoints
+    /// without it).
+    #[serde(default)]
+    pub warmup_steps: Option<u64>,
+    /// Per-sample weighting of L_eq on DDPM recoveries (checkpoints without it: none).
+    #[serde(default = "eq_none")]
+    pub eq_weighting: EqWeighting,
+    /// Cap κ_g on the per-position gripper term of L_eq (`None`: uncapped, the paper).
+    #[serde(default)]
+    pub eq_gripper_cap: Option<f64>,
+    /// Flow-matching time distribution.
+    #[serde(default)]
+    pub flow_time: FlowTime,
 }
 
 fn robot_frame() -> TargetFrame {
     TargetFrame::Robot
 }
+
+fn zscore() -> Normalization {
+    Normalization::Zscore
+}
+
+fn eq_none() -> EqWeighting {
+    EqWeighting::None
+}
+
+/// Warm-up steps requested by default (Diffusion Policy's and LeRobot's 500).
+pub const DEFAULT_WARMUP_STEPS: u64 = 500;
 
 impl TrainConfig {
     /// The defaults of a variant and generator (the paper's weights).
@@ -156,7 +190,34 @@ impl TrainConfig {
             adamw: AdamWConfig::default(),
             state_frame: variant.frame(),
             pool: Pool::Avg,
+            normalization: Normalization::Minmax,
+            sampling: SamplingConfig::default(),
+            ema: EmaConfig::default(),
+            warmup_steps: Some(DEFAULT_WARMUP_STEPS),
+            eq_weighting: Self::default_eq_weighting(generator),
+            eq_gripper_cap: None,
+            flow_time: FlowTime::Paper,
         }
+    }
+
+    /// `alpha-bar` for DDPM (its recoveries are ill-conditioned at high noise), `none` for flow
+    /// (a flow recovery Â = x_τ + (1 − τ)·Û scales the velocity error by 1 − τ ≤ 1).
+    pub fn default_eq_weighting(generator: Generator) -> EqWeighting {
+        match generator {
+            Generator::Ddpm => EqWeighting::AlphaBar,
+            Generator::Flow => EqWeighting::None,
+        }
+    }
+
+    /// The DDPM schedule (also built for flow runs, which do not use it).
+    pub fn ddpm(&self) -> Ddpm {
+        Ddpm::new(self.beta_schedule, self.ddpm_steps)
+    }
+
+    /// Whether L_eq's statistics and the normalization include the synthesized views: the
+    /// views this variant trains on.
+    pub fn trains_on_synth_views(&self) -> bool {
+        self.uses_synth()
     }
 
     /// How targets and the state are made from a bank frame.
@@ -198,6 +259,21 @@ impl TrainConfig {
             if !(v >= 0.0 && v.is_finite()) {
                 return bad(format!("--{name} must be ≥ 0, got {v}"));
             }
+        }
+        let ddpm = self.ddpm();
+        self.sampling.validate(match self.generator {
+            Generator::Ddpm => Some(&ddpm),
+            Generator::Flow => None,
+        })?;
+        if self.generator == Generator::Flow && self.eq_weighting != EqWeighting::None {
+            return bad(
+                "--eq-weighting applies to DDPM recoveries; flow recoveries are well conditioned and take none (docs/TRAINING.md)".into(),
+            );
+        }
+        if let Some(c) = self.eq_gripper_cap
+            && !(c > 0.0 && c.is_finite())
+        {
+            return bad(format!("--eq-gripper-cap must be > 0, got {c}"));
         }
         for (name, v) in [
             ("beta-p", e.beta_p),

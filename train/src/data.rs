@@ -4,6 +4,7 @@
 use crate::actions::{ACTION_DIM, ActionRepr, FrameChange, absolute_to_delta};
 use crate::bank::Bank;
 use crate::error::{Result, TrainError};
+use crate::recipe::Normalization;
 use serde::{Deserialize, Serialize};
 
 /// The frame targets are expressed in.
@@ -118,32 +119,59 @@ pub fn valid_mask(bank: &Bank, i: usize) -> Vec<f32> {
 /// Standard deviations below this are raised to it (a constant dimension normalizes to 0).
 pub const STD_FLOOR: f64 = 1e-3;
 
-/// Per-dimension normalization `(x − mean) / std` of the targets and the state, fit on the
-/// training frames (targets of the original and all synthesized views; likewise the state when
-/// it is given in the camera frame). Saved with checkpoints.
+/// Per-dimension affine normalization `(x − mean) / std` of the targets and the state, fit on
+/// the training frames and saved with checkpoints. For z-score `mean`/`std` are the moments;
+/// for min-max they are the centre `(max + min)/2` and half-range `(max − min)/2` of each
+/// dimension, so the fitted values span [−1, 1]. Which views the statistics cover is the
+/// caller's choice ([`ViewSet`]): the views the variant trains on.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Normalizer {
-    /// Mean of each of the 8 target dimensions (metres for position).
+    /// Offset of each of the 8 target dimensions (metres for position): the mean (z-score) or
+    /// the centre of the range (min-max).
     pub action_mean: [f64; ACTION_DIM],
-    /// Standard deviation of each target dimension, at least [`STD_FLOOR`].
+    /// Scale of each target dimension, at least [`STD_FLOOR`]: the standard deviation
+    /// (z-score) or half the range (min-max).
     pub action_std: [f64; ACTION_DIM],
-    /// Mean of each state dimension (empty when the bank has no state).
+    /// Offset of each state dimension (empty when the bank has no state).
     pub state_mean: Vec<f64>,
-    /// Standard deviation of each state dimension, at least [`STD_FLOOR`].
+    /// Scale of each state dimension, at least [`STD_FLOOR`].
     pub state_std: Vec<f64>,
 }
 
+/// Which views' targets (and camera-frame states) the normalization statistics cover.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ViewSet {
+    /// The original view only (variants without the synthesized branch).
+    Original,
+    /// The original and every synthesized view.
+    All,
+}
+
 impl Normalizer {
-    /// Fits the statistics over `frames` of `bank`.
+    /// Fits z-score statistics over `frames` of `bank`, original and all synthesized views
+    /// (what checkpoints before `--normalization` used).
     pub fn fit(bank: &Bank, frames: &[usize], spec: &TargetSpec) -> Result<Normalizer> {
-        let mut acc = Moments::new(ACTION_DIM);
-        let mut st = Moments::new(bank.state_dim.unwrap_or(0));
+        Self::fit_with(bank, frames, spec, Normalization::Zscore, ViewSet::All)
+    }
+
+    /// Fits `kind` statistics over the `views` of `frames` of `bank`.
+    pub fn fit_with(
+        bank: &Bank,
+        frames: &[usize],
+        spec: &TargetSpec,
+        kind: Normalization,
+        views: ViewSet,
+    ) -> Result<Normalizer> {
+        let mut acc = Stats::new(ACTION_DIM);
+        let mut st = Stats::new(bank.state_dim.unwrap_or(0));
         for &i in frames {
             let chunk = spec.robot_chunk(bank, i)?;
             let valid = valid_mask(bank, i);
-            let mut views = vec![bank.cam_from_robot(i)];
-            views.extend((0..bank.views()).map(|k| bank.cam_k_from_robot(i, k)));
-            for m in &views {
+            let mut mats = vec![bank.cam_from_robot(i)];
+            if views == ViewSet::All {
+                mats.extend((0..bank.views()).map(|k| bank.cam_k_from_robot(i, k)));
+            }
+            for m in &mats {
                 for (a, v) in spec.targets(&chunk, m).iter().zip(&valid) {
                     if *v > 0.0 {
                         acc.add(a.iter().copied());
@@ -154,15 +182,15 @@ impl Normalizer {
                 match spec.state_frame {
                     TargetFrame::Robot => st.add(s.iter().map(|&x| f64::from(x))),
                     TargetFrame::Camera => {
-                        for m in &views {
+                        for m in &mats {
                             st.add(spec.view_state(&s, m).iter().map(|&x| f64::from(x)));
                         }
                     }
                 }
             }
         }
-        let (am, asd) = acc.finish();
-        let (sm, ssd) = st.finish();
+        let (am, asd) = acc.finish(kind);
+        let (sm, ssd) = st.finish(kind);
         Ok(Normalizer {
             action_mean: std::array::from_fn(|j| am[j]),
             action_std: std::array::from_fn(|j| asd[j]),
@@ -190,18 +218,23 @@ impl Normalizer {
     }
 }
 
-struct Moments {
+/// Running moments and range of each dimension.
+struct Stats {
     n: f64,
     sum: Vec<f64>,
     sq: Vec<f64>,
+    min: Vec<f64>,
+    max: Vec<f64>,
 }
 
-impl Moments {
-    fn new(d: usize) -> Moments {
-        Moments {
+impl Stats {
+    fn new(d: usize) -> Stats {
+        Stats {
             n: 0.0,
             sum: vec![0.0; d],
             sq: vec![0.0; d],
+            min: vec![f64::INFINITY; d],
+            max: vec![f64::NEG_INFINITY; d],
         }
     }
     fn add(&mut self, x: impl Iterator<Item = f64>) {
@@ -209,21 +242,37 @@ impl Moments {
         for (j, v) in x.enumerate().take(self.sum.len()) {
             self.sum[j] += v;
             self.sq[j] += v * v;
+            self.min[j] = self.min[j].min(v);
+            self.max[j] = self.max[j].max(v);
         }
     }
-    /// Mean and population std (floored at [`STD_FLOOR`]); 0 and 1 with no samples.
-    fn finish(&self) -> (Vec<f64>, Vec<f64>) {
+    /// Offset and scale (floored at [`STD_FLOOR`]); 0 and 1 with no samples. Z-score: mean and
+    /// population std; min-max: centre and half-range.
+    fn finish(&self, kind: Normalization) -> (Vec<f64>, Vec<f64>) {
+        let d = self.sum.len();
         if self.n == 0.0 {
-            return (vec![0.0; self.sum.len()], vec![1.0; self.sum.len()]);
+            return (vec![0.0; d], vec![1.0; d]);
         }
-        let mean: Vec<f64> = self.sum.iter().map(|s| s / self.n).collect();
-        let std = self
-            .sq
-            .iter()
-            .zip(&mean)
-            .map(|(q, m)| (q / self.n - m * m).max(0.0).sqrt().max(STD_FLOOR))
-            .collect();
-        (mean, std)
+        match kind {
+            Normalization::Zscore => {
+                let mean: Vec<f64> = self.sum.iter().map(|s| s / self.n).collect();
+                let std = self
+                    .sq
+                    .iter()
+                    .zip(&mean)
+                    .map(|(q, m)| (q / self.n - m * m).max(0.0).sqrt().max(STD_FLOOR))
+                    .collect();
+                (mean, std)
+            }
+            Normalization::Minmax => (0..d)
+                .map(|j| {
+                    (
+                        0.5 * (self.max[j] + self.min[j]),
+                        (0.5 * (self.max[j] - self.min[j])).max(STD_FLOOR),
+                    )
+                })
+                .unzip(),
+        }
     }
 }
 

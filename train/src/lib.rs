@@ -24,6 +24,7 @@ pub mod model;
 pub mod objectives;
 pub mod optim;
 pub mod pose;
+pub mod recipe;
 pub mod rng;
 pub mod run;
 pub mod sampler;

@@ -195,6 +195,29 @@ impl Params {
         Ok(Params { vars })
     }
 
+    /// An independent copy (new variables holding the same values).
+    pub fn deep_copy(&self) -> Result<Params> {
+        let mut vars = BTreeMap::new();
+        for (k, v) in &self.vars {
+            vars.insert(
+                k.clone(),
+                Var::from_tensor(&v.as_tensor().detach().copy()?)?,
+            );
+        }
+        Ok(Params { vars })
+    }
+
+    /// `self ← decay·self + (1 − decay)·other`, parameter by parameter (an EMA update).
+    pub fn ema_update(&self, other: &Params, decay: f64) -> Result<()> {
+        for (k, v) in &self.vars {
+            let o = other.get(k)?.detach();
+            let next =
+                (v.as_tensor().detach().affine(decay, 0.0)? + o.affine(1.0 - decay, 0.0)?)?;
+            v.set(&next)?;
+        }
+        Ok(())
+    }
+
     /// Number of scalars.
     pub fn count(&self) -> usize {
         self.vars.values().map(|v| v.elem_count()).sum()
@@ -282,6 +305,35 @@ pub fn timestep_embedding(time: &Tensor, dim: usize) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ema_update_equals_its_closed_form_on_a_toy() -> Result<()> {
+        // θ_n = n (a parameter that counts steps); with DP's schedule the EMA after N updates is
+        // Σ_n θ_n (1 − d_n) Π_{m>n} d_m, computed here in f64 and compared.
+        let cfg = PolicyConfig::new(8, 8, 0, 1);
+        let dev = Device::Cpu;
+        let params = Params::init(&cfg, 0, &dev)?;
+        let ema = params.deep_copy()?;
+        let ecfg = crate::recipe::EmaConfig::default();
+        let name = "time.fc.bias";
+        let start = f64::from(params.get(name)?.to_vec1::<f32>()?[0]);
+        let mut want = start;
+        for n in 1..=20u64 {
+            let v = params.vars[name]
+                .as_tensor()
+                .ones_like()?
+                .affine(n as f64, 0.0)?;
+            params.vars[name].set(&v)?;
+            let d = ecfg.decay(n);
+            ema.ema_update(&params, d)?;
+            want = d * want + (1.0 - d) * n as f64;
+        }
+        let got = f64::from(ema.get(name)?.to_vec1::<f32>()?[0]);
+        assert!((got - want).abs() < 1e-4, "{got} vs {want}");
+        // The first update copies (decay 0), so the start value is forgotten.
+        assert!((want - start).abs() > 1.0);
+        Ok(())
+    }
 
     #[test]
     fn spatial_softmax_finds_a_peak() -> Result<()> {

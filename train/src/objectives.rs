@@ -90,6 +90,21 @@ pub fn equivariance_terms(
     valid: &Tensor,
     cfg: &EquivarianceConfig,
 ) -> Result<EquivarianceTerms> {
+    equivariance_terms_weighted(a_robot_orig, a_robot_synth, valid, cfg, None, None)
+}
+
+/// [`equivariance_terms`] with a per-sample weight `w` `[B]` on every position of sample b
+/// (the average still divides by the number of valid positions, so weights below 1 shrink the
+/// loss rather than being renormalized away) and an optional cap κ_g on the per-position
+/// gripper term, as κ_p and κ_R cap theirs. `None`, `None` is the paper's loss.
+pub fn equivariance_terms_weighted(
+    a_robot_orig: &Tensor,
+    a_robot_synth: &Tensor,
+    valid: &Tensor,
+    cfg: &EquivarianceConfig,
+    sample_weights: Option<&Tensor>,
+    gripper_cap: Option<f64>,
+) -> Result<EquivarianceTerms> {
     let orig = a_robot_orig.detach();
     let synth = a_robot_synth;
     let (b, t, d) = synth.dims3()?;
@@ -117,9 +132,17 @@ pub fn equivariance_terms(
     // Gripper.
     let dg = (orig.narrow(2, 7, 1)? - synth.narrow(2, 7, 1)?)?.squeeze(2)?;
     let dg = smooth_l1(&dg, cfg.beta_g)?;
+    let dg = match gripper_cap {
+        Some(cap) => dg.minimum(cap)?,
+        None => dg,
+    };
     let count = valid.sum_all()?.maximum(1.0)?;
+    let weighted = match sample_weights {
+        Some(w) => valid.broadcast_mul(&w.to_dtype(valid.dtype())?.reshape((b, 1))?)?,
+        None => valid.clone(),
+    };
     let avg = |x: &Tensor, w: f64| -> Result<Tensor> {
-        x.mul(&valid)?.sum_all()?.div(&count)?.affine(w, 0.0)
+        x.mul(&weighted)?.sum_all()?.div(&count)?.affine(w, 0.0)
     };
     let p = avg(&dp, cfg.lambda_p)?;
     let r = avg(&dr, cfg.lambda_r)?;

@@ -15,6 +15,8 @@ pub const NOISE: u64 = 3;
 pub const INIT: u64 = 4;
 /// Stream tag: eval's sampling noise (index = bank frame index).
 pub const EVAL: u64 = 5;
+/// Stream tag: `eval --diagnose`'s pure-noise probes (index = bank frame index).
+pub const DIAGNOSE: u64 = 6;
 
 fn splitmix64(mut z: u64) -> u64 {
     z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);

@@ -8,7 +8,7 @@
 use crate::actions::{ACTION_DIM, FrameChange, apply_changes};
 use crate::bank::Bank;
 use crate::config::{Generator, TrainConfig};
-use crate::data::{Normalizer, Split};
+use crate::data::{Normalizer, Split, ViewSet};
 use crate::error::Result;
 use crate::loader::{BatchMaker, HostBatch, Loader};
 use crate::model::{Params, PolicyConfig, forward};
@@ -16,7 +16,7 @@ use crate::objectives::{self, masked_mse, scalar, unit_quat};
 use crate::optim::{AdamW, learning_rate};
 use crate::rng::{self, normals, rng_for};
 use crate::sampler::Sampler;
-use crate::schedule::{Ddpm, flow};
+use crate::schedule::Ddpm;
 use candle_core::{Device, Tensor};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -57,6 +57,8 @@ pub struct Trainer {
     pub params: Params,
     /// The optimizer and its moments.
     pub opt: AdamW,
+    /// The EMA of the weights (`--ema`), updated after every optimizer step.
+    pub ema: Option<Params>,
     /// Normalization statistics fit on the training frames.
     pub norm: Normalizer,
     /// Training and held-out frames.
@@ -78,7 +80,12 @@ impl Trainer {
         let split = Split::new(&bank, cfg.holdout)?;
         let spec = cfg.target_spec();
         spec.check_state(bank.state_dim)?;
-        let norm = Normalizer::fit(&bank, &split.train, &spec)?;
+        let views = if cfg.trains_on_synth_views() {
+            ViewSet::All
+        } else {
+            ViewSet::Original
+        };
+        let norm = Normalizer::fit_with(&bank, &split.train, &spec, cfg.normalization, views)?;
         let (h, w) = bank.image_size();
         let policy = PolicyConfig {
             pool: cfg.pool,
@@ -86,7 +93,21 @@ impl Trainer {
         };
         let params = Params::init(&policy, cfg.seed, &device)?;
         let opt = AdamW::new(cfg.adamw, &params)?;
-        Self::assemble(bank, cfg, policy, params, opt, norm, split, device, 0)
+        let ema = match cfg.ema.enabled {
+            true => Some(params.deep_copy()?),
+            false => None,
+        };
+        Self::assemble(
+            bank,
+            cfg,
+            policy,
+            (params, ema),
+            opt,
+            norm,
+            split,
+            device,
+            0,
+        )
     }
 
     /// Wires the parts together (also used when resuming from a checkpoint).
@@ -95,7 +116,7 @@ impl Trainer {
         bank: Arc<Bank>,
         cfg: TrainConfig,
         policy: PolicyConfig,
-        params: Params,
+        (params, ema): (Params, Option<Params>),
         opt: AdamW,
         norm: Normalizer,
         split: Split,
@@ -116,6 +137,7 @@ impl Trainer {
             policy,
             params,
             opt,
+            ema,
             norm,
             split,
             ddpm,
@@ -125,9 +147,13 @@ impl Trainer {
         })
     }
 
-    /// Warm-up length: one epoch of the training frames.
+    /// Warm-up length: `--warmup-steps` capped at 10 % of the run (checkpoints from before
+    /// the setting: one epoch of the training frames).
     pub fn warmup_steps(&self) -> u64 {
-        self.maker.sampler.steps_per_epoch() as u64
+        match self.cfg.warmup_steps {
+            Some(w) => crate::recipe::warmup_steps(w, self.cfg.steps),
+            None => self.maker.sampler.steps_per_epoch() as u64,
+        }
     }
 
     /// A loader positioned at the next step's batch.
@@ -143,6 +169,9 @@ impl Trainer {
         let grads = total.backward()?;
         self.opt.step(&self.params, &grads, lr)?;
         self.step += 1;
+        if let Some(ema) = &self.ema {
+            ema.ema_update(&self.params, self.cfg.ema.decay(self.step))?;
+        }
         log.step = self.step;
         log.lr = lr;
         log.step_ms = started.elapsed().as_secs_f64() * 1e3;
@@ -210,11 +239,14 @@ impl Trainer {
             if self.cfg.lambda_eq != 0.0 {
                 let robot_c = self.psi(&clean_c, &hb.psi_c)?;
                 let robot_s = self.psi(&clean_s, &hb.psi_s)?;
-                let terms = objectives::equivariance_terms(
+                let weights = self.eq_weights(&times, dev)?;
+                let terms = objectives::equivariance_terms_weighted(
                     &robot_c,
                     &robot_s,
                     &valid,
                     &self.cfg.equivariance,
+                    weights.as_ref(),
+                    self.cfg.eq_gripper_cap,
                 )?;
                 total = (total + (&terms.total * self.cfg.lambda_eq)?)?;
                 log.eq = Some(scalar(&terms.total)?);
@@ -237,7 +269,7 @@ impl Trainer {
             }
             Generator::Flow => Times::Flow(
                 (0..b)
-                    .map(|_| flow::tau_from_uniform(r.random::<f64>()))
+                    .map(|_| self.cfg.flow_time.tau_from_uniform(r.random::<f64>()))
                     .collect(),
             ),
         }
@@ -271,6 +303,17 @@ impl Trainer {
                 pred,
                 &Tensor::from_slice(taus, taus.len(), dev)?,
             )?,
+        })
+    }
+
+    /// Per-sample L_eq weights `[B]` (`--eq-weighting`; `None` when every weight is 1).
+    fn eq_weights(&self, times: &Times, dev: &Device) -> Result<Option<Tensor>> {
+        Ok(match (times, self.cfg.eq_weighting) {
+            (_, crate::recipe::EqWeighting::None) | (Times::Flow(_), _) => None,
+            (Times::Ddpm(ts, _), w) => {
+                let v: Vec<f32> = ts.iter().map(|&t| w.weight(&self.ddpm, t) as f32).collect();
+                Some(Tensor::from_vec(v, ts.len(), dev)?)
+            }
         })
     }
 

@@ -133,3 +133,103 @@ fn a_bank_without_actions_is_refused_clearly() {
         "{err}"
     );
 }
+
+/// Issue #16: the sampler and EMA options reach `eval`: an unclipped sampler that starts at
+/// t = T − 1 is a one-line usage error, the overrides show in the report, `--raw-weights`
+/// evaluates other weights than the EMA, and `--diagnose` reports its figures.
+#[test]
+fn eval_sampler_options_ema_and_diagnose() {
+    let bank = common::bank();
+    let run = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+    let train = |extra: &[&str]| {
+        bin()
+            .args(["train", "--bank"])
+            .arg(bank.path())
+            .arg("--out")
+            .arg(run.path())
+            .args([
+                "--variant",
+                "oc-vla++",
+                "--steps",
+                "4",
+                "--batch",
+                "2",
+                "--lr",
+                "1e-3",
+            ])
+            .args(extra)
+            .output()
+            .unwrap_or_else(|e| panic!("{e}"))
+    };
+    let refused = train(&["--clip-sample", "false", "--ddim-spacing", "trailing"]);
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert_eq!(refused.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("starts at t = 99") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+    let ok = train(&[]);
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    let ckpt = run.path().join("step-00000004");
+    for f in ["model.safetensors", "ema.safetensors", "checkpoint.json"] {
+        assert!(ckpt.join(f).is_file(), "{f}");
+    }
+    let eval = |extra: &[&str]| -> (Option<i32>, serde_json::Value, String) {
+        let o = bin()
+            .args(["eval", "--bank"])
+            .arg(bank.path())
+            .arg("--checkpoint")
+            .arg(run.path())
+            .arg("--json")
+            .args(extra)
+            .output()
+            .unwrap_or_else(|e| panic!("{e}"));
+        (
+            o.status.code(),
+            serde_json::from_slice(&o.stdout).unwrap_or_default(),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        )
+    };
+    let (code, ema, err) = eval(&["--diagnose"]);
+    assert_eq!(code, Some(0), "{err}");
+    assert_eq!(ema["weights"], "ema");
+    assert_eq!(ema["sampling"]["clip_sample"], true);
+    assert_eq!(ema["sampling"]["inference_steps"], 10);
+    let d = &ema["diagnose"];
+    assert_eq!(d["probes"].as_array().map(Vec::len), Some(3), "{d}");
+    assert_eq!(d["probes"][2]["time"], "t = 99");
+    for key in ["mean_predictor_cm", "sample_spread_cm", "target_spread_cm"] {
+        assert!(d[key].as_f64().is_some_and(f64::is_finite), "{key}: {d}");
+    }
+    assert!(
+        ema["original"]["final_translation_cm_p90"]
+            .as_f64()
+            .is_some()
+    );
+    let (code, raw, err) = eval(&[
+        "--raw-weights",
+        "--ddim-spacing",
+        "trailing",
+        "--inference-steps",
+        "100",
+    ]);
+    assert_eq!(code, Some(0), "{err}");
+    assert_eq!(raw["weights"], "raw");
+    assert_eq!(raw["sampling"]["ddim_spacing"], "trailing");
+    assert!(
+        raw["original"]["translation_cm"]
+            .as_f64()
+            .is_some_and(f64::is_finite)
+    );
+    assert_ne!(
+        raw["original"]["translation_cm"],
+        ema["original"]["translation_cm"]
+    );
+    let (code, _, err) = eval(&["--clip-sample", "false", "--ddim-spacing", "linspace"]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("explodes"), "{err}");
+}

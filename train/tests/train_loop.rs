@@ -82,9 +82,7 @@ fn checkpoint_save_load_gives_identical_predictions() -> R {
         &bank,
         run.path(),
         &Device::Cpu,
-        viewbank_train::eval::EvalSplit::Heldout,
-        0,
-        viewbank_train::eval::SUCCESS_RADIUS_CM,
+        &viewbank_train::eval::EvalOptions::default(),
     )?;
     assert_eq!(
         (

@@ -5,7 +5,9 @@ use clap::Args;
 use std::io::Write;
 use std::path::PathBuf;
 use viewbank_train::bank::Bank;
-use viewbank_train::eval::{EvalSplit, evaluate};
+use viewbank_train::checkpoint::Weights;
+use viewbank_train::eval::{EvalOptions, EvalSplit, SamplingOverrides, evaluate};
+use viewbank_train::recipe::DdimSpacing;
 
 /// Open-loop error of a checkpoint in the robot frame (translation cm, rotation degrees,
 /// gripper), for the original views and the synthesized ones, plus the final chunk target's
@@ -16,7 +18,11 @@ use viewbank_train::eval::{EvalSplit, evaluate};
 /// is used.
 ///
 /// Example: `viewbank-train eval --bank bank --checkpoint runs/ocvla` (a run directory means
-/// its latest checkpoint). Samples with 10-step DDIM or 10 Euler steps.
+/// its latest checkpoint). Samples as the checkpoint was trained to (by default 10-step DDIM
+/// with the clean estimate clipped to ±1, or 10 Euler steps), with the EMA weights when the
+/// run kept them; the flags below override. `--diagnose` adds whether the policy uses the
+/// image: its clean estimate from pure noise vs the mean predictor, the sample spread vs the
+/// target spread, and the per-dimension correlation.
 #[derive(Args, Debug)]
 pub struct EvalArgs {
     /// The bank directory (with index.json).
@@ -40,6 +46,21 @@ pub struct EvalArgs {
     /// Print the report as JSON instead of a table.
     #[arg(long)]
     json: bool,
+    /// Override the checkpoint's DDIM clipping of the clean estimate to ±1: true or false.
+    #[arg(long, action = clap::ArgAction::Set)]
+    clip_sample: Option<bool>,
+    /// Override the checkpoint's DDIM timestep spacing: leading, trailing or linspace.
+    #[arg(long)]
+    ddim_spacing: Option<DdimSpacing>,
+    /// Override the checkpoint's inference steps (DDIM: 1..=T; flow: Euler steps).
+    #[arg(long)]
+    inference_steps: Option<usize>,
+    /// Evaluate the optimizer's raw weights instead of the EMA.
+    #[arg(long)]
+    raw_weights: bool,
+    /// Also report whether the policy uses the image (see above; `diagnose` in --json).
+    #[arg(long)]
+    diagnose: bool,
 }
 
 impl EvalArgs {
@@ -48,15 +69,24 @@ impl EvalArgs {
         let device = super::device(&self.device)?;
         let bank = Bank::open(&self.bank)
             .with_context(|| format!("opening bank {}", self.bank.display()))?;
-        let report = evaluate(
-            &bank,
-            &self.checkpoint,
-            &device,
-            self.split,
-            self.seed,
-            self.success_radius_cm,
-        )
-        .with_context(|| format!("evaluating {}", self.checkpoint.display()))?;
+        let opts = EvalOptions {
+            split: self.split,
+            seed: self.seed,
+            success_radius_cm: self.success_radius_cm,
+            weights: if self.raw_weights {
+                Weights::Raw
+            } else {
+                Weights::Default
+            },
+            sampling: SamplingOverrides {
+                clip_sample: self.clip_sample,
+                ddim_spacing: self.ddim_spacing,
+                inference_steps: self.inference_steps,
+            },
+            diagnose: self.diagnose,
+        };
+        let report = evaluate(&bank, &self.checkpoint, &device, &opts)
+            .with_context(|| format!("evaluating {}", self.checkpoint.display()))?;
         let text = if self.json {
             serde_json::to_string_pretty(&report)? + "\n"
         } else {

@@ -9,6 +9,7 @@ use viewbank_train::actions::ActionRepr;
 use viewbank_train::config::{Generator, TrainConfig, Variant};
 use viewbank_train::data::TargetFrame;
 use viewbank_train::model::Pool;
+use viewbank_train::recipe::{DdimSpacing, EqWeighting, FlowTime, Normalization};
 use viewbank_train::run::{RunOptions, train};
 use viewbank_train::schedule::BetaSchedule;
 
@@ -38,9 +39,39 @@ pub struct TrainArgs {
     /// Pairs (original + synthesized view) per batch.
     #[arg(long, default_value_t = 32)]
     batch: usize,
-    /// Peak learning rate (after one epoch of linear warm-up; cosine to 1% of it).
+    /// Peak learning rate (after --warmup-steps of linear warm-up; cosine to 1% of it).
     #[arg(long, default_value_t = 1e-4)]
     lr: f64,
+    /// Linear warm-up of the learning rate, steps (at most 10 % of --steps is used).
+    #[arg(long, default_value_t = viewbank_train::config::DEFAULT_WARMUP_STEPS)]
+    warmup_steps: u64,
+    /// Target and state normalization: minmax (to [−1, 1], over the views the variant trains
+    /// on) or zscore.
+    #[arg(long, default_value = "minmax")]
+    normalization: Normalization,
+    /// DDIM: clip the clean estimate to ±1 (normalized units) at every step: true or false.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    clip_sample: bool,
+    /// DDIM timestep spacing: leading, trailing or linspace (diffusers' names).
+    #[arg(long, default_value = "leading")]
+    ddim_spacing: DdimSpacing,
+    /// Inference steps (DDIM steps, 1..=T; or flow Euler steps), recorded for eval.
+    #[arg(long, default_value_t = viewbank_train::schedule::INFERENCE_STEPS)]
+    inference_steps: usize,
+    /// Keep an EMA of the weights (Diffusion Policy's schedule) and evaluate it: true or false.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    ema: bool,
+    /// Per-sample weight of L_eq on DDPM recoveries: none (the paper), alpha-bar (ᾱ_t) or
+    /// snr-cap (min(SNR, 5)/5). Default: alpha-bar for ddpm, none for flow.
+    #[arg(long)]
+    eq_weighting: Option<EqWeighting>,
+    /// Cap κ_g of L_eq's per-position gripper term (default: none, the paper).
+    #[arg(long)]
+    eq_gripper_cap: Option<f64>,
+    /// Flow time distribution: paper (τ ~ Beta(1.5, 1), weight at the clean end) or pi0 (the
+    /// same on the noise-side time, weight at the noisy end).
+    #[arg(long, default_value = "paper")]
+    flow_time: FlowTime,
     /// Seed of the initialisation, sampler, views and noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -146,6 +177,15 @@ impl TrainArgs {
         c.ddpm_steps = self.ddpm_steps;
         c.holdout = self.holdout;
         c.pool = self.pool;
+        c.warmup_steps = Some(self.warmup_steps);
+        c.normalization = self.normalization;
+        c.sampling.clip_sample = self.clip_sample;
+        c.sampling.ddim_spacing = self.ddim_spacing;
+        c.sampling.inference_steps = self.inference_steps;
+        c.ema.enabled = self.ema;
+        c.eq_weighting = self.eq_weighting.unwrap_or(c.eq_weighting);
+        c.eq_gripper_cap = self.eq_gripper_cap;
+        c.flow_time = self.flow_time;
         c.state_frame = match self.state_frame {
             StateFrameArg::Auto => self.variant.frame(),
             StateFrameArg::Camera => TargetFrame::Camera,
