@@ -41,6 +41,7 @@ fn maker(dir: &std::path::Path) -> Arc<BatchMaker> {
         sampler,
         spec,
         norm,
+        mask_channel: false,
     })
 }
 

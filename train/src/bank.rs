@@ -190,6 +190,13 @@ impl Bank {
         self.slab(i, tensor::SOURCE_IMAGE)
     }
 
+    /// The validity mask of synthesized view `k` of frame `i`, 0/1 `[H, W]`.
+    pub fn mask(&self, i: usize, k: usize) -> &[u8] {
+        let all = self.slab(i, tensor::MASKS);
+        let per = all.len() / self.views().max(1);
+        all.get(k * per..(k + 1) * per).unwrap_or(&[])
+    }
+
     /// Synthesized view `k` of frame `i`, RGB8 `[H, W, 3]`.
     pub fn view(&self, i: usize, k: usize) -> &[u8] {
         let all = self.slab(i, tensor::VIEWS);

@@ -152,6 +152,15 @@ pub struct TrainConfig {
     /// Flow-matching time distribution.
     #[serde(default)]
     pub flow_time: FlowTime,
+    /// FiLM conditioning of the visual features by (time, state) (checkpoints without it: off).
+    #[serde(default)]
+    pub film: bool,
+    /// Coordinate channels on the input image (checkpoints without it: off).
+    #[serde(default)]
+    pub coord_channels: bool,
+    /// The view's validity mask as a 4th input channel (checkpoints without it: off).
+    #[serde(default)]
+    pub mask_channel: bool,
 }
 
 fn robot_frame() -> TargetFrame {
@@ -197,6 +206,9 @@ impl TrainConfig {
             eq_weighting: Self::default_eq_weighting(generator),
             eq_gripper_cap: None,
             flow_time: FlowTime::Paper,
+            film: true,
+            coord_channels: true,
+            mask_channel: false,
         }
     }
 

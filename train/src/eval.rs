@@ -16,7 +16,7 @@ use crate::checkpoint::{self, BankInfo, CheckpointMeta};
 use crate::config::Generator;
 use crate::data::{TargetSpec, pose_state, valid_mask};
 use crate::error::{Result, TrainError};
-use crate::loader::push_chw;
+use crate::loader::{push_chw, push_mask};
 use crate::model::{Params, PolicyConfig, forward};
 use crate::recipe::{DdimSpacing, SamplingConfig};
 use crate::rng::{self, normals, rng_for};
@@ -360,12 +360,19 @@ impl FrameEval<'_> {
         let mut mats = vec![bank.cam_from_robot(i)];
         mats.extend((0..bank.views()).map(|k| bank.cam_k_from_robot(i, k)));
         let n = mats.len();
-        let mut images = Vec::with_capacity(n * 3 * h * w);
+        let ch = meta.policy.image_channels();
+        let mut images = Vec::with_capacity(n * ch * h * w);
         push_chw(bank.source_image(i), h, w, &mut images);
+        if meta.policy.mask_channel {
+            push_mask(None, h, w, &mut images);
+        }
         for k in 0..bank.views() {
             push_chw(bank.view(i, k), h, w, &mut images);
+            if meta.policy.mask_channel {
+                push_mask(Some(bank.mask(i, k)), h, w, &mut images);
+            }
         }
-        let images = Tensor::from_vec(images, (n, 3, h, w), device)?;
+        let images = Tensor::from_vec(images, (n, ch, h, w), device)?;
         let state = match bank.state(i) {
             Some(s) if meta.policy.state_dim > 0 => {
                 // Each view sees the state in its own frame (camera-frame states differ per view).
@@ -560,9 +567,13 @@ impl FrameEval<'_> {
         } = *self;
         let (h, w) = bank.image_size();
         let m = bank.cam_from_robot(i);
-        let mut image = Vec::with_capacity(3 * h * w);
+        let ch = meta.policy.image_channels();
+        let mut image = Vec::with_capacity(ch * h * w);
         push_chw(bank.source_image(i), h, w, &mut image);
-        let image = Tensor::from_vec(image, (1, 3, h, w), device)?;
+        if meta.policy.mask_channel {
+            push_mask(None, h, w, &mut image);
+        }
+        let image = Tensor::from_vec(image, (1, ch, h, w), device)?;
         let state = match bank.state(i) {
             Some(s) if meta.policy.state_dim > 0 => {
                 let row = meta.normalizer.normalize_state(&spec.view_state(&s, &m));

@@ -24,9 +24,9 @@ pub struct HostBatch {
     pub width: usize,
     /// Chunk length T.
     pub horizon: usize,
-    /// Original views c: `[B, 3, H, W]` RGB in [0, 1].
+    /// Original views c: `[B, C, H, W]` in [0, 1]: RGB, then (with the mask channel) 1.
     pub image_c: Vec<f32>,
-    /// Synthesized views c′: `[B, 3, H, W]`.
+    /// Synthesized views c′: `[B, C, H, W]`: RGB, then (with the mask channel) the view's mask.
     pub image_s: Vec<f32>,
     /// Normalized state `[B, S]` as seen from the original views (empty when the bank has none).
     pub state: Vec<f32>,
@@ -56,6 +56,8 @@ pub struct BatchMaker {
     pub spec: TargetSpec,
     /// Normalization statistics of targets and state.
     pub norm: Normalizer,
+    /// Append each view's validity mask as a 4th image plane (all 1 for the original view).
+    pub mask_channel: bool,
 }
 
 impl BatchMaker {
@@ -84,6 +86,10 @@ impl BatchMaker {
             let bank = &self.bank;
             push_chw(bank.source_image(it.frame), h, w, &mut hb.image_c);
             push_chw(bank.view(it.frame, it.view), h, w, &mut hb.image_s);
+            if self.mask_channel {
+                push_mask(None, h, w, &mut hb.image_c);
+                push_mask(Some(bank.mask(it.frame, it.view)), h, w, &mut hb.image_s);
+            }
             let state = bank.state(it.frame);
             let chunk = self.spec.robot_chunk(bank, it.frame)?;
             for (m, target, psi, st) in [
@@ -111,6 +117,14 @@ impl BatchMaker {
             hb.valid.extend(valid_mask(bank, it.frame));
         }
         Ok(hb)
+    }
+}
+
+/// Appends a validity-mask plane `[H, W]` of 0/1 (`None`: all 1, an original view).
+pub fn push_mask(mask: Option<&[u8]>, h: usize, w: usize, out: &mut Vec<f32>) {
+    match mask {
+        Some(m) => out.extend(m.iter().take(h * w).map(|&v| f32::from(v.min(1)))),
+        None => out.extend(std::iter::repeat_n(1.0f32, h * w)),
     }
 }
 
@@ -229,6 +243,7 @@ mod tests {
             sampler,
             spec,
             norm,
+            mask_channel: false,
         })
     }
 

@@ -36,6 +36,20 @@ pub struct PolicyConfig {
     /// How the last feature map becomes the image feature (checkpoints without it: average).
     #[serde(default)]
     pub pool: Pool,
+    /// FiLM (Perez et al. 2018): each convolution's output is modulated, per channel, by
+    /// `(1 + γ)·h + β` with `[γ, β]` a linear map of the (timestep embedding, state), so the
+    /// visual features are conditioned on where in the denoising and where the robot is.
+    /// Checkpoints without it: off.
+    #[serde(default)]
+    pub film: bool,
+    /// Two coordinate channels (x, y in [−1, 1], pixel centres) appended to the input image
+    /// (CoordConv, Liu et al. 2018). Checkpoints without it: off.
+    #[serde(default)]
+    pub coord_channels: bool,
+    /// The view's validity mask as a fourth input channel (1 where the pixel holds a
+    /// reprojected point; all 1 for an original view). Checkpoints without it: off.
+    #[serde(default)]
+    pub mask_channel: bool,
 }
 
 /// Pooling of the encoder's last feature map `[B, C, h, w]`.
@@ -84,7 +98,20 @@ impl PolicyConfig {
             time_dim: 64,
             hidden: 256,
             pool: Pool::Avg,
+            film: false,
+            coord_channels: false,
+            mask_channel: false,
         }
+    }
+
+    /// Channels of the image the caller passes: RGB, plus the mask with `mask_channel`.
+    pub fn image_channels(&self) -> usize {
+        3 + usize::from(self.mask_channel)
+    }
+
+    /// Channels of the first convolution's input (the image plus the coordinate channels).
+    pub fn input_channels(&self) -> usize {
+        self.image_channels() + 2 * usize::from(self.coord_channels)
     }
 
     /// Every parameter: name and shape, in a fixed order.
@@ -98,10 +125,16 @@ impl PolicyConfig {
             v.push((format!("{name}.weight"), w));
             v.push((format!("{name}.bias"), vec![out]));
         };
-        add("encoder.conv1", vec![c1, 3, 5, 5]);
+        add("encoder.conv1", vec![c1, self.input_channels(), 5, 5]);
         add("encoder.conv2", vec![c2, c1, 3, 3]);
         add("encoder.conv3", vec![c3, c2, 3, 3]);
         add("time.fc", vec![self.time_dim, self.time_dim]);
+        if self.film {
+            let cond = self.time_dim + self.state_dim;
+            for (k, c) in [c1, c2, c3].into_iter().enumerate() {
+                add(&format!("film.conv{}", k + 1), vec![2 * c, cond]);
+            }
+        }
         add("head.fc1", vec![self.hidden, mlp_in]);
         add("head.fc2", vec![self.hidden, self.hidden]);
         add("head.fc3", vec![chunk, self.hidden]);
@@ -224,9 +257,9 @@ impl Params {
     }
 }
 
-/// The policy's forward pass: `image` `[B, 3, H, W]` in [0, 1], `state` `[B, S]` (normalized;
-/// `None` when S = 0), `time` `[B]` in [0, 1] (t/T for DDPM, τ for flow), `noisy` `[B, T, 8]`
-/// → `[B, T, 8]`.
+/// The policy's forward pass: `image` `[B, C, H, W]` in [0, 1] (C = RGB, plus the validity
+/// mask with `mask_channel`), `state` `[B, S]` (normalized; `None` when S = 0), `time` `[B]` in
+/// [0, 1] (t/T for DDPM, τ for flow), `noisy` `[B, T, 8]` → `[B, T, 8]`.
 pub fn forward(
     p: &Params,
     cfg: &PolicyConfig,
@@ -236,27 +269,46 @@ pub fn forward(
     noisy: &Tensor,
 ) -> Result<Tensor> {
     let b = noisy.dim(0)?;
-    let conv = |x: &Tensor, name: &str, stride: usize, pad: usize| -> Result<Tensor> {
-        let w = p.get(&format!("{name}.weight"))?;
-        let bias = p.get(&format!("{name}.bias"))?.reshape((1, (), 1, 1))?;
-        Ok(x.conv2d(w, pad, stride, 1, 1)?
-            .broadcast_add(&bias)?
-            .silu()?)
-    };
     let linear = |x: &Tensor, name: &str| -> Result<Tensor> {
         let w = p.get(&format!("{name}.weight"))?;
         let bias = p.get(&format!("{name}.bias"))?;
         Ok(x.matmul(&w.t()?)?.broadcast_add(bias)?)
     };
-    let x = image.affine(2.0, -1.0)?;
-    let x = conv(&x, "encoder.conv1", 2, 2)?;
-    let x = conv(&x, "encoder.conv2", 2, 1)?;
-    let x = conv(&x, "encoder.conv3", 2, 1)?;
+    let temb = linear(&timestep_embedding(time, cfg.time_dim)?, "time.fc")?.silu()?;
+    let cond = match state {
+        Some(s) if cfg.film => Some(Tensor::cat(&[&temb, s], 1)?),
+        _ if cfg.film => Some(temb.clone()),
+        _ => None,
+    };
+    let conv = |x: &Tensor, k: usize, stride: usize, pad: usize| -> Result<Tensor> {
+        let name = format!("encoder.conv{k}");
+        let w = p.get(&format!("{name}.weight"))?;
+        let bias = p.get(&format!("{name}.bias"))?.reshape((1, (), 1, 1))?;
+        let h = x.conv2d(w, pad, stride, 1, 1)?.broadcast_add(&bias)?;
+        let h = match &cond {
+            Some(c) => {
+                let gb = linear(c, &format!("film.conv{k}"))?;
+                let ch = h.dim(1)?;
+                let gamma = gb.narrow(1, 0, ch)?.reshape((b, ch, 1, 1))?;
+                let beta = gb.narrow(1, ch, ch)?.reshape((b, ch, 1, 1))?;
+                (h.broadcast_mul(&(gamma + 1.0)?)?).broadcast_add(&beta)?
+            }
+            None => h,
+        };
+        Ok(h.silu()?)
+    };
+    let mut x = image.affine(2.0, -1.0)?;
+    if cfg.coord_channels {
+        let (_, _, h, w) = x.dims4()?;
+        x = Tensor::cat(&[&x, &coord_planes(b, h, w, x.device())?], 1)?;
+    }
+    let x = conv(&x, 1, 2, 2)?;
+    let x = conv(&x, 2, 2, 1)?;
+    let x = conv(&x, 3, 2, 1)?;
     let img = match cfg.pool {
         Pool::Avg => x.mean(D::Minus1)?.mean(D::Minus1)?, // global average pool → [B, C]
         Pool::SpatialSoftmax => spatial_softmax(&x)?,
     };
-    let temb = linear(&timestep_embedding(time, cfg.time_dim)?, "time.fc")?.silu()?;
     let mut parts = vec![img, temb];
     if let Some(s) = state {
         parts.push(s.clone());
@@ -266,6 +318,23 @@ pub fn forward(
     let h = linear(&h, "head.fc1")?.silu()?;
     let h = linear(&h, "head.fc2")?.silu()?;
     Ok(linear(&h, "head.fc3")?.reshape((b, cfg.horizon, ACTION_DIM))?)
+}
+
+/// The coordinate channels `[B, 2, h, w]`: x then y, each in [−1, 1] at pixel centres
+/// (−1 and 1 at the first and last pixel), as [`spatial_softmax`]'s grid.
+pub fn coord_planes(b: usize, h: usize, w: usize, dev: &Device) -> Result<Tensor> {
+    let coord = |i: usize, n: usize| {
+        if n > 1 {
+            (2.0 * i as f64 / (n - 1) as f64 - 1.0) as f32
+        } else {
+            0.0
+        }
+    };
+    let mut v = Vec::with_capacity(2 * h * w);
+    v.extend((0..h * w).map(|p| coord(p % w, w)));
+    v.extend((0..h * w).map(|p| coord(p / w, h)));
+    let one = Tensor::from_vec(v, (1, 2, h, w), dev)?;
+    Ok(one.broadcast_as((b, 2, h, w))?.contiguous()?)
 }
 
 /// Spatial softmax of `x` `[B, C, h, w]` → `[B, 2C]` (see [`Pool::SpatialSoftmax`]).
@@ -345,6 +414,57 @@ mod tests {
         assert!(
             (out[0] - 0.5).abs() < 1e-4 && (out[1] - 1.0).abs() < 1e-4,
             "{out:?}"
+        );
+        Ok(())
+    }
+
+    #[test]
+    fn film_coords_and_mask_change_the_shapes_and_the_output() -> Result<()> {
+        let dev = Device::Cpu;
+        let base = PolicyConfig::new(8, 12, 3, 2);
+        let full = PolicyConfig {
+            film: true,
+            coord_channels: true,
+            mask_channel: true,
+            ..base.clone()
+        };
+        let shape = |c: &PolicyConfig, n: &str| {
+            c.param_shapes()
+                .into_iter()
+                .find(|(k, _)| k == n)
+                .map(|(_, s)| s)
+        };
+        assert_eq!(
+            shape(&full, "encoder.conv1.weight"),
+            Some(vec![16, 6, 5, 5])
+        );
+        assert_eq!(shape(&full, "film.conv3.weight"), Some(vec![128, 64 + 3]));
+        assert_eq!(shape(&base, "film.conv1.weight"), None);
+        let params = Params::init(&full, 1, &dev)?;
+        let image = Tensor::rand(0f32, 1f32, (2, 4, 8, 12), &dev)?;
+        let state = Tensor::rand(-1f32, 1f32, (2, 3), &dev)?;
+        let noisy = Tensor::rand(-1f32, 1f32, (2, 2, 8), &dev)?;
+        let t = |v: f32| Tensor::from_vec(vec![v; 2], 2, &dev);
+        let a = forward(&params, &full, &image, Some(&state), &t(0.1)?, &noisy)?;
+        assert_eq!(a.dims(), &[2, 2, 8]);
+        let b = forward(&params, &full, &image, Some(&state), &t(0.9)?, &noisy)?;
+        let diff = (a - b)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(diff > 0.0);
+        // The mask channel matters.
+        let masked = image.narrow(1, 0, 3)?;
+        let zeros = Tensor::zeros((2, 1, 8, 12), DType::F32, &dev)?;
+        let no_mask = Tensor::cat(&[&masked, &zeros], 1)?;
+        let c = forward(&params, &full, &no_mask, Some(&state), &t(0.1)?, &noisy)?;
+        let d = forward(&params, &full, &image, Some(&state), &t(0.1)?, &noisy)?;
+        assert!((c - d)?.abs()?.max_all()?.to_scalar::<f32>()? > 0.0);
+        let planes = coord_planes(1, 2, 3, &dev)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        assert_eq!(
+            planes,
+            vec![
+                -1.0, 0.0, 1.0, -1.0, 0.0, 1.0, -1.0, -1.0, -1.0, 1.0, 1.0, 1.0
+            ]
         );
         Ok(())
     }

@@ -89,6 +89,9 @@ impl Trainer {
         let (h, w) = bank.image_size();
         let policy = PolicyConfig {
             pool: cfg.pool,
+            film: cfg.film,
+            coord_channels: cfg.coord_channels,
+            mask_channel: cfg.mask_channel,
             ..PolicyConfig::new(h, w, bank.state_dim.unwrap_or(0), bank.horizon)
         };
         let params = Params::init(&policy, cfg.seed, &device)?;
@@ -130,6 +133,7 @@ impl Trainer {
             sampler,
             spec,
             norm: norm.clone(),
+            mask_channel: policy.mask_channel,
         });
         let ddpm = Ddpm::new(cfg.beta_schedule, cfg.ddpm_steps);
         Ok(Trainer {
@@ -184,7 +188,7 @@ impl Trainer {
         let b = hb.items.len();
         let (t, h, w) = (hb.horizon, hb.height, hb.width);
         let chunk = (b, t, ACTION_DIM);
-        let img = |v: &[f32]| Tensor::from_slice(v, (b, 3, h, w), dev);
+        let img = |v: &[f32]| Tensor::from_slice(v, (b, self.policy.image_channels(), h, w), dev);
         let state = |v: &[f32]| -> Result<Option<Tensor>> {
             Ok(match self.policy.state_dim {
                 0 => None,

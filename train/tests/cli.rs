@@ -233,3 +233,45 @@ fn eval_sampler_options_ema_and_diagnose() {
     assert_eq!(code, Some(2), "{err}");
     assert!(err.contains("explodes"), "{err}");
 }
+
+/// Issue #16: `--mask-channel` trains a policy that reads each view's validity mask as a 4th
+/// input channel (conv1 takes 3 + 1 + 2 coordinate channels), and `eval` feeds it the masks.
+#[test]
+fn mask_channel_trains_and_evaluates() {
+    let bank = common::bank();
+    let run = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+    let out = bin()
+        .args(["train", "--bank"])
+        .arg(bank.path())
+        .arg("--out")
+        .arg(run.path())
+        .args(["--steps", "2", "--batch", "2", "--mask-channel"])
+        .output()
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let meta: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run.path().join("step-00000002/checkpoint.json"))
+            .unwrap_or_default(),
+    )
+    .unwrap_or_default();
+    assert_eq!(meta["policy"]["mask_channel"], true);
+    assert_eq!(meta["policy"]["film"], true);
+    assert_eq!(meta["policy"]["coord_channels"], true);
+    let eval = bin()
+        .args(["eval", "--bank"])
+        .arg(bank.path())
+        .arg("--checkpoint")
+        .arg(run.path())
+        .arg("--json")
+        .output()
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert!(
+        eval.status.success(),
+        "{}",
+        String::from_utf8_lossy(&eval.stderr)
+    );
+}

@@ -92,6 +92,15 @@ pub struct TrainArgs {
     /// Image feature pooling: avg (global average) or spatial-softmax (expected x, y per channel).
     #[arg(long, default_value = "avg")]
     pool: Pool,
+    /// FiLM-condition the visual features on (time, state): true or false.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    film: bool,
+    /// Append x, y coordinate channels to the input image: true or false.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    coord_channels: bool,
+    /// Give the policy each view's validity mask as a 4th input channel.
+    #[arg(long)]
+    mask_channel: bool,
     /// Fraction of episodes held out for eval (the last ones by name).
     #[arg(long, default_value_t = 0.2)]
     holdout: f64,
@@ -186,6 +195,9 @@ impl TrainArgs {
         c.eq_weighting = self.eq_weighting.unwrap_or(c.eq_weighting);
         c.eq_gripper_cap = self.eq_gripper_cap;
         c.flow_time = self.flow_time;
+        c.film = self.film;
+        c.coord_channels = self.coord_channels;
+        c.mask_channel = self.mask_channel;
         c.state_frame = match self.state_frame {
             StateFrameArg::Auto => self.variant.frame(),
             StateFrameArg::Camera => TargetFrame::Camera,
