@@ -95,17 +95,55 @@ def red_scene(rng, chunk):
     return scene
 
 
+# The robot, drawn as simple boxes so that every image shows where the camera is relative to
+# the robot (as in every real dataset): a pedestal and a column at the robot frame's origin,
+# and the gripper at the start state (fingertips at the end-effector point, palm and wrist
+# above). Dark greys, never red: the target stays the only red thing in the image.
+ROBOT_BASE = [
+    {"name": "robot-base", "colour": [70, 70, 78], "centre": [0.0, 0.0, 0.06],
+     "size": [0.18, 0.18, 0.12]},
+    {"name": "robot-column", "colour": [95, 95, 105], "centre": [0.0, 0.0, 0.25],
+     "size": [0.07, 0.07, 0.26]},
+]
+
+
+def gripper_boxes(state):
+    """Boxes of the gripper at end-effector position state[:3], opened by state[7] (1 open)."""
+    x, y, z = (float(v) for v in state[:3])
+    half_gap = 0.012 + 0.014 * float(np.clip(state[7], 0.0, 1.0))
+    finger = {"colour": [160, 160, 168], "size": [0.012, 0.012, 0.04]}
+    return [
+        {"name": "gripper-finger-a", "centre": [x - half_gap, y, z + 0.02], **finger},
+        {"name": "gripper-finger-b", "centre": [x + half_gap, y, z + 0.02], **finger},
+        {"name": "gripper-palm", "colour": [40, 40, 46], "centre": [x, y, z + 0.05],
+         "size": [0.07, 0.03, 0.02]},
+        {"name": "gripper-wrist", "colour": [55, 55, 62], "centre": [x, y, z + 0.10],
+         "size": [0.03, 0.03, 0.08]},
+    ]
+
+
+def with_robot(scene):
+    """The scene with the robot's boxes appended after the blocks (block indices, and so the
+    target's label, are unchanged)."""
+    out = dict(scene)
+    out["blocks"] = list(scene["blocks"]) + ROBOT_BASE + gripper_boxes(scene["start_state"])
+    return out
+
+
 def target_pixels(scene, k_mat, cam_from_robot, w, h):
     _, _, lab = mf.render(scene, k_mat, cam_from_robot, w, h, labels=True)
     i = [b["name"] for b in scene["blocks"]].index(TARGET)
     return int((lab == 2 + i).sum())
 
 
-def scenes(seed, split, n, chunk, k_mat, cams, w, h, min_px):
-    """n scenes of `split` whose red block shows >= min_px pixels in every camera of `cams`."""
+def scenes(seed, split, n, chunk, k_mat, cams, w, h, min_px, robot=True):
+    """n scenes of `split` whose red block shows >= min_px pixels in every camera of `cams`
+    (with the robot drawn, which may hide it)."""
     out, s, rejected = [], 0, 0
     while len(out) < n:
         scene = red_scene(np.random.default_rng([seed, SPLITS[split], s]), chunk)
+        if robot:
+            scene = with_robot(scene)
         s += 1
         if min(target_pixels(scene, k_mat, m, w, h) for m in cams) >= min_px:
             out.append(scene)
@@ -152,6 +190,8 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--min-target-px", type=int, default=12,
                     help="red-block pixels required in every camera (at --width x --height)")
+    ap.add_argument("--no-robot", action="store_true",
+                    help="do not draw the robot's base and gripper (the earlier benchmark)")
     a = ap.parse_args()
     w, h = a.width, a.height
     # Square pixels, focal FOCAL_96 per 96 pixels of width, principal point at the centre.
@@ -164,17 +204,18 @@ def main():
         if abs(d - pd) > 0.06 or abs(r - pr) > 0.06:
             sys.exit(f"position {k}'s offset {d:.2f} cm / {r:.2f} deg differs from the paper's")
     cams = [np.linalg.inv(robot_from_cam(k)) for k in range(len(POSITIONS))]
+    robot = not a.no_robot
     train, rej_t = scenes(a.seed, "train", a.train_scenes, a.chunk, k_mat, cams, w, h,
-                          a.min_target_px)
+                          a.min_target_px, robot)
     evals, rej_e = scenes(a.seed, "eval", a.eval_scenes, a.chunk, k_mat, cams, w, h,
-                          a.min_target_px)
+                          a.min_target_px, robot)
     write_dataset(os.path.join(a.out, "train"), train, k_mat, 0, w, h, a.chunk, "train")
     for k in range(len(POSITIONS)):
         write_dataset(os.path.join(a.out, f"eval-pos{k}"), evals, k_mat, k, w, h, a.chunk, "eval")
     info = {"target": TARGET, "width": w, "height": h, "K": k_mat, "chunk": a.chunk,
             "seed": a.seed, "train_scenes": a.train_scenes, "eval_scenes": a.eval_scenes,
             "rejected_scenes": {"train": rej_t, "eval": rej_e},
-            "min_target_px": a.min_target_px,
+            "min_target_px": a.min_target_px, "robot_drawn": robot,
             "positions": [{"robot_from_cam": {"translation": t, "quaternion_xyzw": unit_quat(q)},
                            "offset_cm": round(d, 3), "offset_deg": round(r, 3)}
                           for (t, q), (d, r) in zip(POSITIONS, offs)]}

@@ -58,12 +58,16 @@ def summarize(runs, positions):
             row["pos"][k] = {
                 "success": mean_spread([r["success_rate"] for r in reps]),
                 "translation_cm": mean_spread([r["final_translation_cm"] for r in reps]),
+                # Reports written before eval had a median fall back to the mean.
+                "median_cm": mean_spread([r.get("final_translation_cm_median",
+                                                r["final_translation_cm"]) for r in reps]),
                 "rotation_deg": mean_spread([r["final_rotation_deg"] for r in reps]),
                 "chunks": reps[0]["chunks"],
             }
         rows.append(row)
     order = {"ddpm": 0, "flow": 1}
-    variants = ["robot-frame", "oc-vla", "oc-vla+synth", "oc-vla+equiv", "oc-vla++"]
+    variants = ["robot-frame", "oc-vla", "oc-vla+synth", "oc-vla+equiv", "oc-vla++",
+                "oc-vla++@wide-bounds"]
     rows.sort(key=lambda r: (order.get(r["generator"], 9),
                              variants.index(r["variant"]) if r["variant"] in variants else 9))
     return rows
@@ -197,6 +201,10 @@ def main():
              f"{a.wall_s / 60:.1f} min for the whole command.\n")
     L.append("Camera positions (offset from position 0): " + "; ".join(
         f"{k}: {cm:.1f} cm / {deg:.1f}°" for k, (cm, deg) in enumerate(offsets)) + ".\n")
+    if s.get("wide_bounds"):
+        L.append(f"- Bounds row (`oc-vla++@wide-bounds`): oc-vla++ trained on a bank whose "
+                 f"perturbations reach {s['wide_bounds']} (covering the evaluation offsets), "
+                 "everything else as the `oc-vla++` row.\n")
     L.append("## Success rate (%)\n")
     head = "| generator | variant | seeds | " + " | ".join(f"pos {k}" for k in positions) + " |"
     L.append(head)
@@ -205,7 +213,8 @@ def main():
         L.append(f"| {r['generator']} | {r['variant']} | {len(r['seeds'])} | " + " | ".join(
             fmt(r["pos"][k]["success"], pct=True) for k in positions) + " |")
     L.append("")
-    for key, name in (("translation_cm", "Final-target translation error (cm)"),
+    for key, name in (("translation_cm", "Final-target translation error, mean (cm)"),
+                      ("median_cm", "Final-target translation error, median (cm)"),
                       ("rotation_deg", "Final-target rotation error (degrees)")):
         L.append(f"## {name}\n")
         L.append(head)

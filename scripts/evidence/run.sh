@@ -67,6 +67,9 @@ STEPS=${EVIDENCE_STEPS:-$STEPS} BATCH=${EVIDENCE_BATCH:-$BATCH} LR=${EVIDENCE_LR
 TRAIN_SCENES=${EVIDENCE_TRAIN_SCENES:-$TRAIN_SCENES} EVAL_SCENES=${EVIDENCE_EVAL_SCENES:-$EVAL_SCENES}
 SEEDS=${EVIDENCE_SEEDS:-$SEEDS}
 POOL=spatial-softmax MAX_T=0.15 MAX_R=10 POSITIONS="0 1 2 3"
+# The bounds row: oc-vla++ on a bank whose perturbations cover the evaluation offsets (up to
+# 30.5 cm / 23.4 deg), next to the paper's 15 cm / 10 deg. EVIDENCE_WIDE="" drops it.
+WIDE=${EVIDENCE_WIDE-"ddpm:oc-vla++"} WIDE_T=0.35 WIDE_R=25
 VIEWBANK=${VIEWBANK:-$ROOT/target/release/viewbank}
 VIEWBANK_TRAIN=${VIEWBANK_TRAIN:-$ROOT/target/release/viewbank-train}
 PY=${PYTHON:-$ROOT/.venv/bin/python}
@@ -90,7 +93,8 @@ if [ ! -f "$OUT/data/data.json" ] || [ "$(cat "$OUT/data/.args" 2>/dev/null)" !=
 fi
 [ "$STOP_AFTER" = data ] && exit 0
 
-bank() {  # bank NAME DATASET FLAGS...: generate unless the bank is complete
+bank() {  # bank NAME DATASET FLAGS...: generate unless the bank is complete (FLAGS may
+  # override the bounds: the last --max-translation / --max-rotation wins)
   local name=$1 data=$2; shift 2
   if [ -f "$OUT/banks/$name/index.json" ]; then
     log "reusing bank $name"
@@ -101,6 +105,9 @@ bank() {  # bank NAME DATASET FLAGS...: generate unless the bank is complete
   fi
 }
 bank train "$OUT/data/train" --views "$VIEWS"
+if [ -n "$WIDE" ]; then
+  bank train-wide "$OUT/data/train" --views "$VIEWS" --max-translation "$WIDE_T" --max-rotation "$WIDE_R"
+fi
 for k in $POSITIONS; do
   bank "eval-pos$k" "$OUT/data/eval-pos$k" --views 1 --min-coverage 0
 done
@@ -109,14 +116,15 @@ done
 cat > "$OUT/settings.json" <<EOF
 {"resize": "$RESIZE", "views": $VIEWS, "max_translation_m": $MAX_T, "max_rotation_deg": $MAX_R,
  "pool": "$POOL", "steps": $STEPS, "batch": $BATCH, "lr": $LR,
- "seeds": "$SEEDS for the headline rows${OTHERS:+, 0 for the others}"}
+ "seeds": "$SEEDS for the headline rows${OTHERS:+, 0 for the others}",
+ "wide_bounds": "${WIDE:+$WIDE_T m / $WIDE_R deg}"}
 EOF
 
-train_eval() {  # train_eval GEN VARIANT SEED
-  local gen=$1 variant=$2 seed=$3
-  local run=$OUT/runs/$gen/$variant/seed$seed ev=$OUT/eval/$gen/$variant/seed$seed
-  log "training $gen $variant seed $seed"
-  "$VIEWBANK_TRAIN" train --bank "$OUT/banks/train" --out "$run" --variant "$variant" \
+train_eval() {  # train_eval GEN VARIANT SEED [BANK [LABEL]]
+  local gen=$1 variant=$2 seed=$3 bank=${4:-train} label=${5:-$2}
+  local run=$OUT/runs/$gen/$label/seed$seed ev=$OUT/eval/$gen/$label/seed$seed
+  log "training $gen $label seed $seed"
+  "$VIEWBANK_TRAIN" train --bank "$OUT/banks/$bank" --out "$run" --variant "$variant" \
     --generator "$gen" --steps "$STEPS" --batch "$BATCH" --lr "$LR" --seed "$seed" \
     --pool "$POOL" --holdout 0 --checkpoint-every "$STEPS" --resume
   mkdir -p "$ev"
@@ -130,6 +138,7 @@ for seed in $SEEDS; do
   for gv in $HEADLINE; do train_eval "${gv%%:*}" "${gv#*:}" "$seed"; done
 done
 for gv in $OTHERS; do train_eval "${gv%%:*}" "${gv#*:}" 0; done
+for gv in $WIDE; do train_eval "${gv%%:*}" "${gv#*:}" 0 train-wide "${gv#*:}@wide-bounds"; done
 
 WALL=$(( $(date +%s) - START ))
 SMOKE_FLAG=()

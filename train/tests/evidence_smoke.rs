@@ -54,12 +54,23 @@ fn run_sh(out: &Path, extra: &[&str]) {
 /// --max-translation 0.15 --max-rotation 10`, `--views 2` for training, `--views 1
 /// --min-coverage 0` per eval position.
 fn bank(data: &Path, out: &Path, views: u32, min_coverage: f64) {
+    bank_with_bounds(data, out, views, min_coverage, 0.15, 10.0);
+}
+
+/// [`bank`] with other perturbation bounds (the bounds row's bank: 0.35 m, 25°).
+fn bank_with_bounds(data: &Path, out: &Path, views: u32, min_coverage: f64, t_m: f64, r_deg: f64) {
+    let defaults = viewbank::pipeline::GenerateOptions::new(data, out);
     let opts = viewbank::pipeline::GenerateOptions {
         resize: Some((32, 24)),
         views,
         min_coverage,
         threads: 1,
-        ..viewbank::pipeline::GenerateOptions::new(data, out)
+        bounds: viewbank::perturb::PerturbationBounds {
+            max_translation_m: t_m,
+            max_rotation_deg: r_deg,
+            ..defaults.bounds
+        },
+        ..defaults
     }
     .checked()
     .unwrap_or_else(|e| panic!("bad options: {e}"));
@@ -107,6 +118,14 @@ fn evidence_smoke_run_writes_every_variant_and_position() {
     );
 
     bank(&out.join("data/train"), &out.join("banks/train"), 2, 0.6);
+    bank_with_bounds(
+        &out.join("data/train"),
+        &out.join("banks/train-wide"),
+        2,
+        0.6,
+        0.35,
+        25.0,
+    );
     for k in 0..4 {
         bank(
             &out.join(format!("data/eval-pos{k}")),
@@ -159,4 +178,21 @@ fn evidence_smoke_run_writes_every_variant_and_position() {
     assert_eq!(row.matches('±').count(), 4, "{row}");
     let png = std::fs::read(out.join("evidence.png")).unwrap();
     assert!(png.starts_with(b"\x89PNG\r\n\x1a\n"));
+
+    // Issue #16: the bounds row — oc-vla++ on a bank with perturbations covering the eval
+    // offsets — and the median table; the robot is drawn in every image.
+    let wide = json(&out.join("banks/train-wide/index.json"));
+    assert_eq!(wide["config"]["max_translation_m"], 0.35);
+    assert_eq!(wide["config"]["max_rotation_deg"], 25.0);
+    for k in 0..4 {
+        let r = json(&out.join(format!("eval/ddpm/oc-vla++@wide-bounds/seed0/pos{k}.json")));
+        assert!(
+            r["original"]["final_translation_cm_median"]
+                .as_f64()
+                .is_some()
+        );
+    }
+    assert!(md.contains("| ddpm | oc-vla++@wide-bounds | 1 |"), "{md}");
+    assert!(md.contains("translation error, median (cm)"), "{md}");
+    assert_eq!(data["robot_drawn"], true);
 }
