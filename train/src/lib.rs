@@ -16,6 +16,7 @@ pub mod actions;
 pub mod bank;
 pub mod checkpoint;
 pub mod config;
+pub mod conv;
 pub mod data;
 pub mod error;
 pub mod eval;

@@ -284,7 +284,7 @@ pub fn forward(
         let name = format!("encoder.conv{k}");
         let w = p.get(&format!("{name}.weight"))?;
         let bias = p.get(&format!("{name}.bias"))?.reshape((1, (), 1, 1))?;
-        let h = x.conv2d(w, pad, stride, 1, 1)?.broadcast_add(&bias)?;
+        let h = crate::conv::conv2d(x, w, pad, stride)?.broadcast_add(&bias)?;
         let h = match &cond {
             Some(c) => {
                 let gb = linear(c, &format!("film.conv{k}"))?;

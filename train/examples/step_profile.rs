@@ -1,0 +1,108 @@
+//! Where a training step's time goes (issue #16's profile), at the evidence shapes: batch 32,
+//! 64×48, the reference policy's three convolutions, the MLP head and AdamW. Times each piece
+//! forward and forward + backward, median of `REPS`, on the CPU.
+//!
+//!     cargo run --release -p viewbank-train --example step_profile [BATCH]
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use candle_core::{DType, Device, Tensor, Var};
+use std::time::Instant;
+use viewbank_train::model::{Params, PolicyConfig, Pool, forward};
+
+const REPS: usize = 15;
+
+fn median_ms(mut f: impl FnMut()) -> f64 {
+    f(); // warm-up
+    let mut t: Vec<f64> = (0..REPS)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    t.sort_by(f64::total_cmp);
+    t[REPS / 2]
+}
+
+fn main() {
+    let b: usize = std::env::args()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(32);
+    let dev = Device::Cpu;
+    let (h, w) = (48, 64);
+    // The three convolutions alone: (in, out, kernel, pad, input size).
+    let layers = [
+        ("conv1 5->16 k5", 5, 16, 5, 2, (h, w)),
+        ("conv2 16->32 k3", 16, 32, 3, 1, (h / 2, w / 2)),
+        ("conv3 32->64 k3", 32, 64, 3, 1, (h / 4, w / 4)),
+    ];
+    println!("batch {b}, {w}x{h}, CPU, {} threads", rayon_threads());
+    println!("| piece | forward (ms) | forward + backward (ms) |");
+    println!("|---|---|---|");
+    for (name, cin, cout, k, pad, (ih, iw)) in layers {
+        let x =
+            Var::from_tensor(&Tensor::rand(-1f32, 1f32, (b, cin, ih, iw), &dev).unwrap()).unwrap();
+        let wt = Var::from_tensor(&Tensor::rand(-0.1f32, 0.1f32, (cout, cin, k, k), &dev).unwrap())
+            .unwrap();
+        let fwd = median_ms(|| {
+            x.as_tensor().conv2d(wt.as_tensor(), pad, 2, 1, 1).unwrap();
+        });
+        let both = median_ms(|| {
+            let y = x.as_tensor().conv2d(wt.as_tensor(), pad, 2, 1, 1).unwrap();
+            y.sum_all().unwrap().backward().unwrap();
+        });
+        println!("| {name}, candle conv2d | {fwd:.2} | {both:.2} |");
+        let fwd = median_ms(|| {
+            viewbank_train::conv::conv2d(x.as_tensor(), wt.as_tensor(), pad, 2).unwrap();
+        });
+        let both = median_ms(|| {
+            let y = viewbank_train::conv::conv2d(x.as_tensor(), wt.as_tensor(), pad, 2).unwrap();
+            y.sum_all().unwrap().backward().unwrap();
+        });
+        println!("| {name}, im2col + matmul | {fwd:.2} | {both:.2} |");
+    }
+    // The whole policy (the new defaults: FiLM, coordinate channels, spatial softmax).
+    let cfg = PolicyConfig {
+        pool: Pool::SpatialSoftmax,
+        film: true,
+        coord_channels: true,
+        ..PolicyConfig::new(h, w, 8, 8)
+    };
+    let params = Params::init(&cfg, 0, &dev).unwrap();
+    let image = Tensor::rand(0f32, 1f32, (b, 3, h, w), &dev).unwrap();
+    let state = Tensor::rand(-1f32, 1f32, (b, 8), &dev).unwrap();
+    let time = Tensor::rand(0f32, 1f32, b, &dev).unwrap();
+    let noisy = Tensor::rand(-1f32, 1f32, (b, 8, 8), &dev).unwrap();
+    let fwd = median_ms(|| {
+        forward(&params, &cfg, &image, Some(&state), &time, &noisy).unwrap();
+    });
+    let both = median_ms(|| {
+        let y = forward(&params, &cfg, &image, Some(&state), &time, &noisy).unwrap();
+        y.sqr().unwrap().mean_all().unwrap().backward().unwrap();
+    });
+    println!("| policy (FiLM, coords, spatial softmax) | {fwd:.2} | {both:.2} |");
+    let head = Tensor::rand(-1f32, 1f32, (b, 128 + 64 + 8 + 64), &dev).unwrap();
+    let w1 = Var::from_tensor(&Tensor::rand(-0.1f32, 0.1f32, (256, 264), &dev).unwrap()).unwrap();
+    let mlp = median_ms(|| {
+        let y = head.matmul(&w1.as_tensor().t().unwrap()).unwrap();
+        y.sum_all().unwrap().backward().unwrap();
+    });
+    println!("| head fc1 (one linear) | - | {mlp:.2} |");
+    let n: usize = params.count();
+    let upd = median_ms(|| {
+        for v in params.vars.values() {
+            let t = v.as_tensor();
+            let next = (t.affine(0.999, 0.0).unwrap() + t.affine(0.001, 0.0).unwrap()).unwrap();
+            v.set(&next.to_dtype(DType::F32).unwrap()).unwrap();
+        }
+    });
+    println!("| an AdamW-sized pass over the {n} parameters (2 affines + set) | - | {upd:.2} |");
+}
+
+fn rayon_threads() -> usize {
+    std::env::var("RAYON_NUM_THREADS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
