@@ -93,20 +93,20 @@ if [ ! -f "$OUT/data/data.json" ] || [ "$(cat "$OUT/data/.args" 2>/dev/null)" !=
 fi
 [ "$STOP_AFTER" = data ] && exit 0
 
-bank() {  # bank NAME DATASET FLAGS...: generate unless the bank is complete (FLAGS may
-  # override the bounds: the last --max-translation / --max-rotation wins)
+bank() {  # bank NAME DATASET FLAGS...: generate unless the bank is complete; the bounds are
+  # BANK_T / BANK_R when set, else MAX_T / MAX_R
   local name=$1 data=$2; shift 2
   if [ -f "$OUT/banks/$name/index.json" ]; then
     log "reusing bank $name"
   else
     log "generating bank $name"
     "$VIEWBANK" generate "$data" --out "$OUT/banks/$name" --resize "$RESIZE" --seed 0 \
-      --max-translation "$MAX_T" --max-rotation "$MAX_R" --quiet "$@"
+      --max-translation "${BANK_T:-$MAX_T}" --max-rotation "${BANK_R:-$MAX_R}" --quiet "$@"
   fi
 }
 bank train "$OUT/data/train" --views "$VIEWS"
 if [ -n "$WIDE" ]; then
-  bank train-wide "$OUT/data/train" --views "$VIEWS" --max-translation "$WIDE_T" --max-rotation "$WIDE_R"
+  BANK_T=$WIDE_T BANK_R=$WIDE_R bank train-wide "$OUT/data/train" --views "$VIEWS"
 fi
 for k in $POSITIONS; do
   bank "eval-pos$k" "$OUT/data/eval-pos$k" --views 1 --min-coverage 0

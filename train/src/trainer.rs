@@ -204,25 +204,46 @@ impl Trainer {
         let times = self.sample_times(&mut r, b);
         let noise_c = Tensor::from_vec(normals(&mut r, b * t * ACTION_DIM), chunk, dev)?;
         let noise_s = Tensor::from_vec(normals(&mut r, b * t * ACTION_DIM), chunk, dev)?;
-        let branch = |image: &[f32],
-                      state: Option<&Tensor>,
-                      tgt: &Tensor,
-                      noise: &Tensor|
-         -> Result<(Tensor, Tensor, Tensor)> {
-            let (x, target) = self.noisy(tgt, noise, &times)?;
-            let pred = forward(
+        // Both views' forward passes as one batch of 2B (the same network; fewer, larger
+        // kernels), split afterwards: the same arithmetic as two passes.
+        let paired = self.cfg.uses_synth();
+        let (x_c, target_c) = self.noisy(&tgt_c, &noise_c, &times)?;
+        let (x_s, target_s) = match paired {
+            true => {
+                let (x, t) = self.noisy(&tgt_s, &noise_s, &times)?;
+                (Some(x), Some(t))
+            }
+            false => (None, None),
+        };
+        let model_time = times.model_time(dev)?;
+        let pred = match &x_s {
+            Some(x_s) => {
+                let images = Tensor::cat(&[&img(&hb.image_c)?, &img(&hb.image_s)?], 0)?;
+                let states = match (&state_c, &state_s) {
+                    (Some(a), Some(c)) => Some(Tensor::cat(&[a, c], 0)?),
+                    _ => None,
+                };
+                forward(
+                    &self.params,
+                    &self.policy,
+                    &images,
+                    states.as_ref(),
+                    &Tensor::cat(&[&model_time, &model_time], 0)?,
+                    &Tensor::cat(&[&x_c, x_s], 0)?,
+                )?
+            }
+            None => forward(
                 &self.params,
                 &self.policy,
-                &img(image)?,
-                state,
-                &times.model_time(dev)?,
-                &x,
-            )?;
-            let loss = masked_mse(&pred, &target, &valid)?;
-            let clean = self.recover(&x, &pred, &times)?;
-            Ok((loss, clean, x))
+                &img(&hb.image_c)?,
+                state_c.as_ref(),
+                &model_time,
+                &x_c,
+            )?,
         };
-        let (gen_c, clean_c, _) = branch(&hb.image_c, state_c.as_ref(), &tgt_c, &noise_c)?;
+        let pred_c = pred.narrow(0, 0, b)?;
+        let gen_c = masked_mse(&pred_c, &target_c, &valid)?;
+        let clean_c = self.recover(&x_c, &pred_c, &times)?;
         let mut total = gen_c.clone();
         let mut log = StepLog {
             step: step + 1,
@@ -237,7 +258,14 @@ impl Trainer {
             step_ms: 0.0,
         };
         if self.cfg.uses_synth() {
-            let (gen_s, clean_s, _) = branch(&hb.image_s, state_s.as_ref(), &tgt_s, &noise_s)?;
+            let (Some(x_s), Some(target_s)) = (&x_s, &target_s) else {
+                return Err(crate::TrainError::Config(
+                    "paired step without its view".into(),
+                ));
+            };
+            let pred_s = pred.narrow(0, b, b)?;
+            let gen_s = masked_mse(&pred_s, target_s, &valid)?;
+            let clean_s = self.recover(x_s, &pred_s, &times)?;
             total = (total + (&gen_s * self.cfg.lambda_syn)?)?;
             log.gen_s = Some(scalar(&gen_s)?);
             if self.cfg.lambda_eq != 0.0 {
