@@ -15,7 +15,7 @@ The network is train/src/model.rs's, layer for layer:
   concat [image feature, time embedding, state (S), noisy chunk flattened (T·8)]
   → linear →256, SiLU → linear 256→256, SiLU → linear 256→T·8 → [B, T, 8].
   Init U(±1/√fan_in) for weights and biases (PyTorch's default ranges, as model.rs).
-  Since issue #16 (the defaults here, --film 0 / --coord-channels 0 for the network above):
+  Options of issue #16, off by default as in viewbank-train (--film 1, --coord-channels 1):
   two coordinate channels x, y ∈ [−1, 1] appended to the image before conv1 (3+2 → 16), and
   FiLM after each conv, before its SiLU: h ← (1 + γ)·h + β, [γ, β] = linear(time embedding ⊕
   state) → 2C (model.rs `film.convK`).
@@ -95,7 +95,7 @@ def timestep_embedding(time, dim):
 
 
 class Policy(nn.Module):
-    def __init__(self, height, width, state_dim, horizon, pool, film=True, coords=True):
+    def __init__(self, height, width, state_dim, horizon, pool, film=False, coords=False):
         super().__init__()
         c1, c2, c3 = CHANNELS
         self.horizon, self.pool, self.film, self.coords = horizon, pool, film, coords
@@ -176,10 +176,10 @@ def main():
     ap.add_argument("--paired", action="store_true",
                     help="also the synthesized view (oc-vla+synth's work; no equivariance loss)")
     ap.add_argument("--lambda-syn", type=float, default=0.5)
-    ap.add_argument("--film", type=int, choices=[0, 1], default=1,
-                    help="FiLM-condition the convolutions (viewbank-train's default since #16)")
-    ap.add_argument("--coord-channels", type=int, choices=[0, 1], default=1,
-                    help="x, y coordinate input channels (viewbank-train's default since #16)")
+    ap.add_argument("--film", type=int, choices=[0, 1], default=0,
+                    help="FiLM-condition the convolutions (viewbank-train's --film; off)")
+    ap.add_argument("--coord-channels", type=int, choices=[0, 1], default=0,
+                    help="x, y coordinate input channels (viewbank-train's --coord-channels; off)")
     ap.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (run.sh's 1e-3)")
     ap.add_argument("--steps", type=int, default=50, help="timed steps")
     ap.add_argument("--warmup", type=int, default=10, help="untimed steps first")

@@ -206,8 +206,10 @@ impl TrainConfig {
             eq_weighting: Self::default_eq_weighting(generator),
             eq_gripper_cap: None,
             flow_time: FlowTime::Paper,
-            film: true,
-            coord_channels: true,
+            // Both off by default: in the 1000-step pilot on the evidence bank (docs/EVIDENCE.md)
+            // either one raised oc-vla's final error from 13.0 to 18.4–19.0 cm.
+            film: false,
+            coord_channels: false,
             mask_channel: false,
         }
     }

@@ -149,7 +149,7 @@ pub struct Params {
 }
 
 impl Params {
-    /// Seeded initialisation: U(±1/√fan_in), fan_in = in · kh · kw.
+    /// Seeded initialisation: U(±1/√fan_in), fan_in = in · kh · kw; FiLM layers start at zero.
     pub fn init(cfg: &PolicyConfig, seed: u64, device: &Device) -> Result<Params> {
         let mut vars = BTreeMap::new();
         for (idx, (name, shape)) in cfg.param_shapes().into_iter().enumerate() {
@@ -165,9 +165,14 @@ impl Params {
             let bound = 1.0 / (fan_in as f64).sqrt();
             let mut r = rng_for(seed, rng::INIT, idx as u64);
             let n: usize = shape.iter().product();
-            let data: Vec<f32> = (0..n)
-                .map(|_| r.random_range(-bound..bound) as f32)
-                .collect();
+            // FiLM starts as the identity (γ = β = 0: the plain network), as conditioning
+            // layers usually are; its gradient is not zero, so it learns from the first step.
+            let data: Vec<f32> = match name.starts_with("film.") {
+                true => vec![0.0; n],
+                false => (0..n)
+                    .map(|_| r.random_range(-bound..bound) as f32)
+                    .collect(),
+            };
             vars.insert(
                 name,
                 Var::from_tensor(&Tensor::from_vec(data, shape, device)?)?,
@@ -441,6 +446,12 @@ mod tests {
         assert_eq!(shape(&full, "film.conv3.weight"), Some(vec![128, 64 + 3]));
         assert_eq!(shape(&base, "film.conv1.weight"), None);
         let params = Params::init(&full, 1, &dev)?;
+        // FiLM starts as the identity.
+        for (name, v) in &params.vars {
+            let max = v.as_tensor().abs()?.max_all()?.to_scalar::<f32>()?;
+            let film = name.starts_with("film.");
+            assert!(if film { max == 0.0 } else { max > 0.0 }, "{name}: {max}");
+        }
         let image = Tensor::rand(0f32, 1f32, (2, 4, 8, 12), &dev)?;
         let state = Tensor::rand(-1f32, 1f32, (2, 3), &dev)?;
         let noisy = Tensor::rand(-1f32, 1f32, (2, 2, 8), &dev)?;

@@ -234,8 +234,9 @@ fn eval_sampler_options_ema_and_diagnose() {
     assert!(err.contains("explodes"), "{err}");
 }
 
-/// Issue #16: `--mask-channel` trains a policy that reads each view's validity mask as a 4th
-/// input channel (conv1 takes 3 + 1 + 2 coordinate channels), and `eval` feeds it the masks.
+/// Issue #16: `--mask-channel` (with the other two options, FiLM and coordinate channels) trains
+/// a policy that reads each view's validity mask as a 4th input channel (conv1 takes 3 + 1 + 2),
+/// and `eval` feeds it the masks.
 #[test]
 fn mask_channel_trains_and_evaluates() {
     let bank = common::bank();
@@ -246,6 +247,7 @@ fn mask_channel_trains_and_evaluates() {
         .arg("--out")
         .arg(run.path())
         .args(["--steps", "2", "--batch", "2", "--mask-channel"])
+        .args(["--film", "true", "--coord-channels", "true"])
         .output()
         .unwrap_or_else(|e| panic!("{e}"));
     assert!(

@@ -92,11 +92,13 @@ pub struct TrainArgs {
     /// Image feature pooling: avg (global average) or spatial-softmax (expected x, y per channel).
     #[arg(long, default_value = "avg")]
     pool: Pool,
-    /// FiLM-condition the visual features on (time, state): true or false.
-    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    /// FiLM-condition the visual features on (time, state): true or false (off by default: it
+    /// made the evidence pilot worse, docs/TRAINING.md).
+    #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
     film: bool,
-    /// Append x, y coordinate channels to the input image: true or false.
-    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    /// Append x, y coordinate channels to the input image: true or false (off by default: they
+    /// made the evidence pilot worse, docs/TRAINING.md).
+    #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
     coord_channels: bool,
     /// Give the policy each view's validity mask as a 4th input channel.
     #[arg(long)]
