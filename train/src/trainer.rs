@@ -186,9 +186,8 @@ impl Trainer {
     pub fn losses(&self, hb: &HostBatch, step: u64) -> Result<(Tensor, StepLog)> {
         let dev = &self.device;
         let b = hb.items.len();
-        let (t, h, w) = (hb.horizon, hb.height, hb.width);
+        let t = hb.horizon;
         let chunk = (b, t, ACTION_DIM);
-        let img = |v: &[f32]| Tensor::from_slice(v, (b, self.policy.image_channels(), h, w), dev);
         let state = |v: &[f32]| -> Result<Option<Tensor>> {
             Ok(match self.policy.state_dim {
                 0 => None,
@@ -204,8 +203,6 @@ impl Trainer {
         let times = self.sample_times(&mut r, b);
         let noise_c = Tensor::from_vec(normals(&mut r, b * t * ACTION_DIM), chunk, dev)?;
         let noise_s = Tensor::from_vec(normals(&mut r, b * t * ACTION_DIM), chunk, dev)?;
-        // Both views' forward passes as one batch of 2B (the same network; fewer, larger
-        // kernels), split afterwards: the same arithmetic as two passes.
         let paired = self.cfg.uses_synth();
         let (x_c, target_c) = self.noisy(&tgt_c, &noise_c, &times)?;
         let (x_s, target_s) = match paired {
@@ -215,32 +212,7 @@ impl Trainer {
             }
             false => (None, None),
         };
-        let model_time = times.model_time(dev)?;
-        let pred = match &x_s {
-            Some(x_s) => {
-                let images = Tensor::cat(&[&img(&hb.image_c)?, &img(&hb.image_s)?], 0)?;
-                let states = match (&state_c, &state_s) {
-                    (Some(a), Some(c)) => Some(Tensor::cat(&[a, c], 0)?),
-                    _ => None,
-                };
-                forward(
-                    &self.params,
-                    &self.policy,
-                    &images,
-                    states.as_ref(),
-                    &Tensor::cat(&[&model_time, &model_time], 0)?,
-                    &Tensor::cat(&[&x_c, x_s], 0)?,
-                )?
-            }
-            None => forward(
-                &self.params,
-                &self.policy,
-                &img(&hb.image_c)?,
-                state_c.as_ref(),
-                &model_time,
-                &x_c,
-            )?,
-        };
+        let pred = self.predict(hb, (&x_c, x_s.as_ref()), (&state_c, &state_s), &times)?;
         let pred_c = pred.narrow(0, 0, b)?;
         let gen_c = masked_mse(&pred_c, &target_c, &valid)?;
         let clean_c = self.recover(&x_c, &pred_c, &times)?;
@@ -269,17 +241,7 @@ impl Trainer {
             total = (total + (&gen_s * self.cfg.lambda_syn)?)?;
             log.gen_s = Some(scalar(&gen_s)?);
             if self.cfg.lambda_eq != 0.0 {
-                let robot_c = self.psi(&clean_c, &hb.psi_c)?;
-                let robot_s = self.psi(&clean_s, &hb.psi_s)?;
-                let weights = self.eq_weights(&times, dev)?;
-                let terms = objectives::equivariance_terms_weighted(
-                    &robot_c,
-                    &robot_s,
-                    &valid,
-                    &self.cfg.equivariance,
-                    weights.as_ref(),
-                    self.cfg.eq_gripper_cap,
-                )?;
+                let terms = self.eq_terms(hb, (&clean_c, &clean_s), &valid, &times)?;
                 total = (total + (&terms.total * self.cfg.lambda_eq)?)?;
                 log.eq = Some(scalar(&terms.total)?);
                 log.eq_p = Some(scalar(&terms.p)?);
@@ -289,6 +251,68 @@ impl Trainer {
         }
         log.loss = scalar(&total)?;
         Ok((total, log))
+    }
+
+    /// The network's prediction for the original views (`x_c`) and, when the step is paired,
+    /// the synthesized ones (`x_s`): both as one batch of 2B (the same network; fewer, larger
+    /// kernels), rows 0..B original and B..2B synthesized — the same arithmetic as two passes.
+    fn predict(
+        &self,
+        hb: &HostBatch,
+        (x_c, x_s): (&Tensor, Option<&Tensor>),
+        (state_c, state_s): (&Option<Tensor>, &Option<Tensor>),
+        times: &Times,
+    ) -> Result<Tensor> {
+        let dev = &self.device;
+        let (b, h, w) = (hb.items.len(), hb.height, hb.width);
+        let img = |v: &[f32]| Tensor::from_slice(v, (b, self.policy.image_channels(), h, w), dev);
+        let model_time = times.model_time(dev)?;
+        let Some(x_s) = x_s else {
+            let image = img(&hb.image_c)?;
+            return forward(
+                &self.params,
+                &self.policy,
+                &image,
+                state_c.as_ref(),
+                &model_time,
+                x_c,
+            );
+        };
+        let images = Tensor::cat(&[&img(&hb.image_c)?, &img(&hb.image_s)?], 0)?;
+        let states = match (state_c, state_s) {
+            (Some(a), Some(c)) => Some(Tensor::cat(&[a, c], 0)?),
+            _ => None,
+        };
+        forward(
+            &self.params,
+            &self.policy,
+            &images,
+            states.as_ref(),
+            &Tensor::cat(&[&model_time, &model_time], 0)?,
+            &Tensor::cat(&[x_c, x_s], 0)?,
+        )
+    }
+
+    /// L_eq between the two views' robot-frame recoveries, with `--eq-weighting` and
+    /// `--eq-gripper-cap`.
+    fn eq_terms(
+        &self,
+        hb: &HostBatch,
+        (clean_c, clean_s): (&Tensor, &Tensor),
+        valid: &Tensor,
+        times: &Times,
+    ) -> Result<objectives::EquivarianceTerms> {
+        let robot_c = self.psi(clean_c, &hb.psi_c)?;
+        let robot_s = self.psi(clean_s, &hb.psi_s)?;
+        let weights = self.eq_weights(times, &self.device)?;
+        Ok(objectives::equivariance_terms_weighted(
+            &robot_c,
+            &robot_s,
+            valid,
+            &self.cfg.equivariance,
+            weights.as_ref(),
+            self.cfg.eq_gripper_cap,
+        )?)
     }
 
     fn sample_times(&self, r: &mut impl Rng, b: usize) -> Times {
