@@ -124,7 +124,7 @@ impl EvalReport {
         };
         let sc = &self.sampling;
         let mut out = format!(
-            "checkpoint {} (step {}, {}, {:?}, {} weights), {} {:?} frames, success radius {} cm\nsampler: {} steps, {:?} spacing, clip {}\n{:<12} {:>14} {:>14} {:>9} {:>10} {:>8} {:>9} {:>8} {:>9} {:>8} {:>7}\n{}{}",
+            "checkpoint {} (step {}, {}, {:?}, {} weights), {} {:?} frames, success radius {} cm\nsampler: {} steps, {} spacing, clip {}\n{:<12} {:>14} {:>14} {:>9} {:>10} {:>8} {:>9} {:>8} {:>9} {:>8} {:>7}\n{}{}",
             self.checkpoint,
             self.step,
             serde_json::to_string(&self.variant)
@@ -136,7 +136,7 @@ impl EvalReport {
             self.split,
             self.success_radius_cm,
             sc.inference_steps,
-            sc.ddim_spacing,
+            sc.ddim_spacing.name(),
             if sc.clip_sample {
                 format!("±{}", sc.clip_range)
             } else {

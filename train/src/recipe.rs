@@ -61,6 +61,15 @@ impl std::str::FromStr for DdimSpacing {
 }
 
 impl DdimSpacing {
+    /// The flag's name (`leading`, `trailing`, `linspace`).
+    pub fn name(self) -> &'static str {
+        match self {
+            DdimSpacing::Leading => "leading",
+            DdimSpacing::Trailing => "trailing",
+            DdimSpacing::Linspace => "linspace",
+        }
+    }
+
     /// The `n` DDIM timesteps of a `steps`-step DDPM, descending (n is clamped to 1..=T).
     pub fn timesteps(self, steps: usize, n: usize) -> Vec<usize> {
         let t = steps.max(1);
@@ -154,10 +163,7 @@ impl SamplingConfig {
             return bad(format!(
                 "an unclipped DDIM sampler that starts at t = {} (--ddim-spacing {} with --inference-steps {}) divides by α = {a:.2e} (σ/α = {:.0}): its first clean estimate explodes; keep --clip-sample or use --ddim-spacing leading",
                 t - 1,
-                serde_json::to_value(self.ddim_spacing)
-                    .ok()
-                    .and_then(|v| v.as_str().map(String::from))
-                    .unwrap_or_default(),
+                self.ddim_spacing.name(),
                 self.inference_steps,
                 s / a
             ));
@@ -331,6 +337,14 @@ mod tests {
             (0..100).rev().collect::<Vec<_>>()
         );
         assert_eq!(DdimSpacing::Leading.timesteps(t, 100)[0], 99);
+        for sp in [
+            DdimSpacing::Leading,
+            DdimSpacing::Trailing,
+            DdimSpacing::Linspace,
+        ] {
+            assert_eq!(serde_json::to_value(sp).ok(), Some(sp.name().into()));
+            assert_eq!(sp.name().parse::<DdimSpacing>(), Ok(sp));
+        }
     }
 
     #[test]
