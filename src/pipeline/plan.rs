@@ -92,6 +92,14 @@ pub const SHARDS_AWAITING_SYNC: usize = 2;
 pub const FRAME_HEADROOM: usize = 5;
 
 impl Budget {
+    /// A rayon pool of the run's [`Budget::workers`] threads.
+    pub fn worker_pool(&self) -> Result<rayon::ThreadPool> {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(self.workers)
+            .build()
+            .map_err(|e| Error::Config(format!("cannot start {} threads ({e})", self.workers)))
+    }
+
     /// The budget for `requested` worker threads (0 = from the cores), a geometry source
     /// preferring batches of `geometry_batch`, K = `views`, F = `frames_per_shard`, and output
     /// and largest source images of `out_pixels` and `source_pixels`.

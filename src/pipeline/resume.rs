@@ -169,15 +169,7 @@ fn check_inputs_of(
     candidates: Vec<(usize, Option<ShardFile>)>,
 ) -> Result<Vec<(usize, Kept)>> {
     use rayon::prelude::*;
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(plan.budget.workers)
-        .build()
-        .map_err(|e| {
-            Error::Config(format!(
-                "cannot start {} threads ({e})",
-                plan.budget.workers
-            ))
-        })?;
+    let pool = plan.budget.worker_pool()?;
     pool.install(|| {
         candidates
             .into_par_iter()

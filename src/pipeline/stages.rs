@@ -51,15 +51,7 @@ pub(crate) fn run_stages(
     geometry: &dyn GeometrySource,
     progress: &dyn Progress,
 ) -> Result<StagesOutput> {
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(plan.budget.workers)
-        .build()
-        .map_err(|e| {
-            Error::Config(format!(
-                "cannot start {} threads ({e})",
-                plan.budget.workers
-            ))
-        })?;
+    let pool = plan.budget.worker_pool()?;
     let frames: Vec<&Frame> = todo.iter().flat_map(|&s| plan.shard_frames(s)).collect();
     let geometry_ns = AtomicU64::new(0);
     let (frame_tx, frame_rx) = sync_channel::<FrameOutcome>(plan.budget.writer_queue);

@@ -345,20 +345,22 @@ struct FrameEval<'a> {
 }
 
 impl FrameEval<'_> {
-    /// Samples one chunk per view of frame `i` (original first) and adds their robot-frame
-    /// errors to `orig` and `synth`.
-    fn score(&self, i: usize, seed: u64, orig: &mut Acc, synth: &mut Acc) -> Result<()> {
+    /// The policy's inputs for frame `i`: its original view and, with `synth`, its K
+    /// synthesized views — their `cam_from_robot` / `cam_k_from_robot`, the images `[n, C, H, W]`
+    /// (with the validity-mask plane when the policy takes one) and the normalized state
+    /// `[n, S]`, which each view sees in its own frame when the state is camera-frame.
+    fn inputs(&self, i: usize, synth: bool) -> Result<(Vec<[f64; 16]>, Tensor, Option<Tensor>)> {
         let FrameEval {
             bank,
             meta,
             spec,
-            sampler,
             device,
-            success_radius_cm,
+            ..
         } = *self;
         let (h, w) = bank.image_size();
+        let views = if synth { bank.views() } else { 0 };
         let mut mats = vec![bank.cam_from_robot(i)];
-        mats.extend((0..bank.views()).map(|k| bank.cam_k_from_robot(i, k)));
+        mats.extend((0..views).map(|k| bank.cam_k_from_robot(i, k)));
         let n = mats.len();
         let ch = meta.policy.image_channels();
         let mut images = Vec::with_capacity(n * ch * h * w);
@@ -366,7 +368,7 @@ impl FrameEval<'_> {
         if meta.policy.mask_channel {
             push_mask(None, h, w, &mut images);
         }
-        for k in 0..bank.views() {
+        for k in 0..views {
             push_chw(bank.view(i, k), h, w, &mut images);
             if meta.policy.mask_channel {
                 push_mask(Some(bank.mask(i, k)), h, w, &mut images);
@@ -375,7 +377,6 @@ impl FrameEval<'_> {
         let images = Tensor::from_vec(images, (n, ch, h, w), device)?;
         let state = match bank.state(i) {
             Some(s) if meta.policy.state_dim > 0 => {
-                // Each view sees the state in its own frame (camera-frame states differ per view).
                 let rows: Vec<f32> = mats
                     .iter()
                     .flat_map(|m| meta.normalizer.normalize_state(&spec.view_state(&s, m)))
@@ -384,6 +385,22 @@ impl FrameEval<'_> {
             }
             _ => None,
         };
+        Ok((mats, images, state))
+    }
+
+    /// Samples one chunk per view of frame `i` (original first) and adds their robot-frame
+    /// errors to `orig` and `synth`.
+    fn score(&self, i: usize, seed: u64, orig: &mut Acc, synth: &mut Acc) -> Result<()> {
+        let FrameEval {
+            bank,
+            meta,
+            spec,
+            sampler,
+            success_radius_cm,
+            ..
+        } = *self;
+        let (mats, images, state) = self.inputs(i, true)?;
+        let n = mats.len();
         let mut r = rng_for(seed, rng::EVAL, i as u64);
         let chunk = sampler.sample(&images, state.as_ref(), &mut r)?;
         let psi_mats: Vec<f64> = mats.iter().flat_map(|m| spec.view_matrix(m)).collect();
@@ -565,22 +582,8 @@ impl FrameEval<'_> {
             device,
             ..
         } = *self;
-        let (h, w) = bank.image_size();
-        let m = bank.cam_from_robot(i);
-        let ch = meta.policy.image_channels();
-        let mut image = Vec::with_capacity(ch * h * w);
-        push_chw(bank.source_image(i), h, w, &mut image);
-        if meta.policy.mask_channel {
-            push_mask(None, h, w, &mut image);
-        }
-        let image = Tensor::from_vec(image, (1, ch, h, w), device)?;
-        let state = match bank.state(i) {
-            Some(s) if meta.policy.state_dim > 0 => {
-                let row = meta.normalizer.normalize_state(&spec.view_state(&s, &m));
-                Some(Tensor::from_vec(row, (1, meta.policy.state_dim), device)?)
-            }
-            _ => None,
-        };
+        let (mats, image, state) = self.inputs(i, false)?;
+        let m = mats[0];
         let shape = (1, bank.horizon, ACTION_DIM);
         let mut r = rng_for(seed, rng::DIAGNOSE, i as u64);
         let x = Tensor::from_vec(normals(&mut r, bank.horizon * ACTION_DIM), shape, device)?;
