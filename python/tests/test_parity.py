@@ -1,6 +1,7 @@
 """Parity with viewbank-train (train/examples/parity_reference.rs) on the same bank and seed:
 targets and normalization (float64, ≤ 1e-9 relative), states, pairs, and the equivariance loss
-through Ψ with its gradient (float32: loss ≤ 1e-6 relative, gradients ≤ 1e-5 absolute)."""
+through Ψ with its gradient (float32: Ψ ≤ 1e-6, loss terms ≤ 1e-5 relative, gradients ≤ 1e-5
+absolute)."""
 
 from __future__ import annotations
 
@@ -108,17 +109,25 @@ def test_equivariance_loss_and_gradient_match(parity, which):
     rc_rust = torch.tensor(ref["robot_c"], dtype=dtype)
     rs_rust = torch.tensor(ref["robot_s"], dtype=dtype)
     iso = equivariance_terms(rc_rust, rs_rust, valid)
+    # A loss term is a float32 mean over the masked positions: torch and candle sum in different
+    # orders (and SIMD widths differ between CPUs), so the bound is N·ε (ε = 6e-8, N ≈ 100
+    # terms) ≈ 1e-5, not Ψ's 1e-6; seen: 1.85e-6 on an AMD EPYC. A wrong formula is off by ≫ 1e-3.
+    sum_tol = 1e-5 if dtype == torch.float32 else 1e-12
+    # The rotation term also goes through acos, whose float32 implementations (torch's
+    # vectorized one, Rust's libm) differ by an ulp that θ = 2·acos(dot) amplifies near 0
+    # (below): 1.3e-5 relative seen on the same Ψ outputs.
     for key, value in (("loss", iso.total), ("p", iso.p), ("r", iso.r), ("g", iso.g)):
-        close(value.item(), ref[key], rtol=tol, atol=0, what=key)
+        rtol = 10 * sum_tol if key == "r" else sum_tol
+        close(value.item(), ref[key], rtol=rtol, atol=0, what=key)
     # End to end through Python's Ψ. In float32 θ = 2·acos(dot) is ill-conditioned for small
     # angles (dθ ≈ 2·δ/θ for a one-ulp change δ of the dot product), so the rotation term alone
     # moves by a few 1e-6 relative when Ψ's matmuls round differently from candle's; the total
-    # stays within 1e-6 (5.6e-7 here), the other terms within 1e-6.
+    # stays within the sums' bound above (5.6e-7 seen), the other terms too.
     terms = equivariance_terms(robot_c, robot_s, valid)
     for key in ("p", "g"):
-        close(getattr(terms, key).item(), ref[key], rtol=tol, atol=0, what=key)
-    close(terms.r.item(), ref["r"], rtol=10 * tol, atol=0, what="r")
-    close(terms.total.item(), ref["loss"], rtol=tol, atol=0, what="loss")
+        close(getattr(terms, key).item(), ref[key], rtol=sum_tol, atol=0, what=key)
+    close(terms.r.item(), ref["r"], rtol=10 * sum_tol, atol=0, what="r")
+    close(terms.total.item(), ref["loss"], rtol=sum_tol, atol=0, what="loss")
     assert ref["loss"] > 0.01  # a real value, with capped and uncapped terms
     terms.total.backward()
     assert pred_c.grad is None  # stop-gradient on the original branch
