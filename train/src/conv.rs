@@ -1,13 +1,20 @@
-//! Convolution as im2col + one batched matmul, for the CPU: candle 0.11's CPU `conv2d` runs at
-//! a few GFLOP/s at the reference policy's shapes and its backward (through
-//! `conv_transpose2d`) costs ~5× its forward (`examples/step_profile.rs`, docs/PERFORMANCE.md).
-//! Here [`Im2col`] is a [`CustomOp1`] that unfolds the padded input into columns
-//! `[B·oh·ow, C·k·k]` in one pass, its backward [`Col2im`] folds column gradients back (a
-//! scatter-add), and the arithmetic is candle's matmul (gemm), forward and backward. Both
-//! unfold image by image on rayon's pool. Equal to
-//! `conv2d` within f32 rounding (tested, values and gradients).
+//! Convolution and its bias + activation as CPU custom ops, for the reference policy's shapes:
+//! candle 0.11's CPU `conv2d` runs at a few GFLOP/s there and its backward (through
+//! `conv_transpose2d`) costs ~5× its forward; its broadcast bias add, SiLU and their backward
+//! passes are several single-threaded element-wise passes each (`examples/step_profile.rs`,
+//! docs/PERFORMANCE.md).
+//!
+//! - [`conv2d`]: [`Im2col`] unfolds each image into columns `[C·k·k, oh·ow]` (one pass, image
+//!   by image on rayon's pool), one batched matmul `[O, C·k·k] × [B, C·k·k, oh·ow]` (candle's
+//!   gemm) gives `[B, O, oh·ow]`, already channels-first. Its backward is candle's matmul
+//!   backward and [`Col2im`], the adjoint fold (a scatter-add), only for an input that needs a
+//!   gradient (never the image).
+//! - [`bias_act`]: `act(z + b)` with a per-channel bias, forward in one pass and backward in one
+//!   pass ([`BiasActGrad`]) plus a sum for the bias.
+//!
+//! Both equal candle's own ops within f32 rounding (tested, values and gradients).
 
-use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// Geometry of one convolution's unfolding.
@@ -24,39 +31,78 @@ struct Geometry {
 }
 
 impl Geometry {
-    /// Calls `f(input offset within a [C, H, W] image, column offset within [oh·ow, C·k·k])`
-    /// for every tap that lands inside the (unpadded) image: output pixel by output pixel, its
-    /// C·k·k taps contiguous (the rows of one matmul operand).
-    #[inline]
-    fn for_each_tap(&self, mut f: impl FnMut(usize, usize)) {
-        let Geometry {
-            c,
-            h,
-            w,
-            k,
-            pad,
-            stride,
-            oh,
-            ow,
-        } = *self;
-        let taps = c * k * k;
-        for oy in 0..oh {
-            for ox in 0..ow {
-                let base = (oy * ow + ox) * taps;
-                for ky in 0..k {
-                    let iy = (oy * stride + ky) as isize - pad as isize;
-                    if iy < 0 || iy >= h as isize {
-                        continue;
+    /// Elements of one image `[C, H, W]`.
+    fn image_len(&self) -> usize {
+        self.c * self.h * self.w
+    }
+
+    /// Rows of the columns: one per (channel, tap), `C·k·k`.
+    fn rows(&self) -> usize {
+        self.c * self.k * self.k
+    }
+
+    /// Output pixels of one image, `oh·ow`.
+    fn pixels(&self) -> usize {
+        self.oh * self.ow
+    }
+
+    /// Row `r` as (channel, ky, kx).
+    fn tap(&self, r: usize) -> (usize, usize, usize) {
+        (r / (self.k * self.k), (r / self.k) % self.k, r % self.k)
+    }
+
+    /// The output columns `ox` whose tap `kx` lands inside the image, as a range.
+    fn valid_ox(&self, kx: usize) -> std::ops::Range<usize> {
+        // ix = ox·stride + kx − pad ∈ [0, w)
+        let lo = self.pad.saturating_sub(kx).div_ceil(self.stride);
+        let hi = (self.w + self.pad)
+            .checked_sub(kx)
+            .map_or(0, |v| v.div_ceil(self.stride))
+            .min(self.ow);
+        lo.min(hi)..hi
+    }
+
+    /// Where output row `oy`'s tap row `ky` of channel `ci` starts in an image `[C, H, W]`, or
+    /// `None` when it falls in the padding.
+    fn input_row(&self, ci: usize, ky: usize, oy: usize) -> Option<usize> {
+        let iy = (oy * self.stride + ky).checked_sub(self.pad)?;
+        (iy < self.h).then(|| (ci * self.h + iy) * self.w)
+    }
+
+    /// Row `r` of the columns for every image: `out` `[B, oh·ow]` from the images `x`
+    /// `[B, C, H, W]` (zero where a tap falls in the padding; `out` starts zeroed).
+    fn unfold_row(&self, r: usize, x: &[f32], out: &mut [f32]) {
+        let (ci, ky, kx) = self.tap(r);
+        let (oxs, s, pad) = (self.valid_ox(kx), self.stride, self.pad);
+        for (xb, ob) in x
+            .chunks_exact(self.image_len())
+            .zip(out.chunks_exact_mut(self.pixels()))
+        {
+            for oy in 0..self.oh {
+                if let Some(src) = self.input_row(ci, ky, oy) {
+                    let dst = &mut ob[oy * self.ow..(oy + 1) * self.ow];
+                    for ox in oxs.clone() {
+                        dst[ox] = xb[src + ox * s + kx - pad];
                     }
-                    for kx in 0..k {
-                        let ix = (ox * stride + kx) as isize - pad as isize;
-                        if ix < 0 || ix >= w as isize {
-                            continue;
-                        }
-                        let pix = iy as usize * w + ix as usize;
-                        for ci in 0..c {
-                            f(ci * h * w + pix, base + (ci * k + ky) * k + kx);
-                        }
+                }
+            }
+        }
+    }
+
+    /// The adjoint of [`Geometry::unfold_row`] for image `b` of `batch`: the columns `col`
+    /// `[C·k·k, B·oh·ow]` folded into `x` `[C, H, W]`, summing overlapping taps (`x` starts
+    /// zeroed).
+    fn fold_image(&self, b: usize, batch: usize, col: &[f32], x: &mut [f32]) {
+        let (p, s, pad) = (self.pixels(), self.stride, self.pad);
+        for r in 0..self.rows() {
+            let (ci, ky, kx) = self.tap(r);
+            let oxs = self.valid_ox(kx);
+            let row = &col[(r * batch + b) * p..][..p];
+            for oy in 0..self.oh {
+                if let Some(src) = self.input_row(ci, ky, oy) {
+                    let from = &row[oy * self.ow..(oy + 1) * self.ow];
+                    for ox in oxs.clone() {
+                        x[src + ox * s + kx - pad] += from[ox];
                     }
                 }
             }
@@ -80,7 +126,7 @@ fn f32_contiguous<'a>(
     }
 }
 
-/// `[B, C, H, W]` → columns `[B·oh·ow, C·k·k]` (zero where a tap falls in the padding).
+/// `[B, C, H, W]` → columns `[C·k·k, B·oh·ow]` (row by row on rayon's pool).
 struct Im2col(Geometry);
 
 impl CustomOp1 for Im2col {
@@ -92,23 +138,19 @@ impl CustomOp1 for Im2col {
         let g = self.0;
         let x = f32_contiguous(storage, layout, "im2col")?;
         let b = layout.shape().dims()[0];
-        let (img, col) = (g.c * g.h * g.w, g.c * g.k * g.k * g.oh * g.ow);
-        let mut out = vec![0f32; b * col];
-        x.par_chunks_exact(img)
-            .zip(out.par_chunks_exact_mut(col))
-            .for_each(|(xi, oi)| g.for_each_tap(|i, o| oi[o] = xi[i]));
-        let shape = Shape::from((b * g.oh * g.ow, g.c * g.k * g.k));
-        Ok((CpuStorage::F32(out), shape))
-    }
-
-    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(
-            grad_res.contiguous()?.apply_op1_no_bwd(&Col2im(self.0))?,
+        let mut out = vec![0f32; g.rows() * b * g.pixels()];
+        out.par_chunks_exact_mut(b * g.pixels())
+            .enumerate()
+            .for_each(|(r, row)| g.unfold_row(r, x, row));
+        Ok((
+            CpuStorage::F32(out),
+            Shape::from((g.rows(), b * g.pixels())),
         ))
     }
 }
 
-/// The adjoint of [`Im2col`]: columns `[B·oh·ow, C·k·k]` → `[B, C, H, W]`, summing taps.
+/// The adjoint of [`Im2col`]: columns `[C·k·k, B·oh·ow]` → `[B, C, H, W]`, summing taps
+/// (image by image on rayon's pool).
 struct Col2im(Geometry);
 
 impl CustomOp1 for Col2im {
@@ -119,19 +161,19 @@ impl CustomOp1 for Col2im {
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let g = self.0;
         let cols = f32_contiguous(storage, layout, "col2im")?;
-        let (img, col) = (g.c * g.h * g.w, g.c * g.k * g.k * g.oh * g.ow);
-        let b = layout.shape().elem_count() / col.max(1);
-        let mut out = vec![0f32; b * img];
-        cols.par_chunks_exact(col)
-            .zip(out.par_chunks_exact_mut(img))
-            .for_each(|(ci, oi)| g.for_each_tap(|i, o| oi[i] += ci[o]));
+        let b = layout.shape().elem_count() / (g.rows() * g.pixels()).max(1);
+        let mut out = vec![0f32; b * g.image_len()];
+        out.par_chunks_exact_mut(g.image_len())
+            .enumerate()
+            .for_each(|(i, xi)| g.fold_image(i, b, cols, xi));
         Ok((CpuStorage::F32(out), Shape::from((b, g.c, g.h, g.w))))
     }
 }
 
 /// `x` `[B, C, H, W]` ⊛ `w` `[O, C, k, k]`, zero padding `pad`, stride `stride` (square
 /// kernels, no dilation or groups), as im2col + batched matmul on the CPU (f32), `conv2d`
-/// elsewhere. Differentiable in both arguments.
+/// elsewhere. Differentiable in both arguments; no gradient work is done for an `x` that does
+/// not track one (pass the image detached).
 pub fn conv2d(x: &Tensor, w: &Tensor, pad: usize, stride: usize) -> Result<Tensor> {
     let (b, c, h, wd) = x.dims4()?;
     let (o, wc, k, k2) = w.dims4()?;
@@ -152,19 +194,234 @@ pub fn conv2d(x: &Tensor, w: &Tensor, pad: usize, stride: usize) -> Result<Tenso
         oh,
         ow,
     };
-    // One matmul [B·oh·ow, C·k·k] × [C·k·k, O], then back to channels-first.
-    let col = x.contiguous()?.apply_op1(Im2col(g))?;
-    let w2 = w.reshape((o, c * k * k))?.t()?;
-    col.matmul(&w2)?
-        .reshape((b, oh * ow, o))?
-        .transpose(1, 2)?
-        .reshape((b, o, oh, ow))
+    // Forward on detached tensors, one matmul for the batch: [O, C·k·k] × [C·k·k, B·oh·ow] →
+    // [O, B·oh·ow]; [`Conv`] returns it as [B, O, oh, ow] and attaches the backward.
+    let col = x.detach().contiguous()?.apply_op1_no_bwd(&Im2col(g))?;
+    let y = w.detach().reshape((o, c * k * k))?.matmul(&col)?;
+    x.apply_op2(w, Conv { g, b, col, y })
+}
+
+/// The convolution as one node of the graph: its forward is [`conv2d`]'s product `y`
+/// `[O, B·oh·ow]` permuted to `[B, O, oh, ow]`; its backward `∂w = ∂y · colᵀ` and, only when
+/// `x` tracks a gradient, `∂x = fold(wᵀ · ∂y)` — one matmul each, where candle's generic
+/// matmul backward would also compute (and accumulate) the columns' gradient for the image.
+struct Conv {
+    g: Geometry,
+    b: usize,
+    col: Tensor,
+    y: Tensor,
+}
+
+impl CustomOp2 for Conv {
+    fn name(&self) -> &'static str {
+        "conv2d-im2col"
+    }
+
+    fn cpu_fwd(
+        &self,
+        _xs: &CpuStorage,
+        _xl: &Layout,
+        _ws: &CpuStorage,
+        _wl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, p) = (self.b, self.g.pixels());
+        let o = self.y.dim(0)?;
+        let y = self.y.flatten_all()?.to_vec1::<f32>()?;
+        let mut out = vec![0f32; y.len()];
+        // [O, B, P] → [B, O, P]
+        out.par_chunks_exact_mut(o * p)
+            .enumerate()
+            .for_each(|(bi, ob)| {
+                for (oi, dst) in ob.chunks_exact_mut(p).enumerate() {
+                    dst.copy_from_slice(&y[(oi * b + bi) * p..][..p]);
+                }
+            });
+        let shape = Shape::from((b, o, self.g.oh, self.g.ow));
+        Ok((CpuStorage::F32(out), shape))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let o = grad.dim(1)?;
+        // ∂y as [O, B·P], the layout of the forward product.
+        let grad = grad
+            .reshape((self.b, o, ()))?
+            .transpose(0, 1)?
+            .contiguous()?
+            .reshape((o, ()))?;
+        let gw = grad.matmul(&self.col.t()?)?.reshape(w.shape())?;
+        let gx = match x.track_op() {
+            true => {
+                let gcol = w.detach().reshape((o, ()))?.t()?.matmul(&grad)?;
+                Some(gcol.apply_op1_no_bwd(&Col2im(self.g))?)
+            }
+            false => None,
+        };
+        Ok((gx, Some(gw)))
+    }
+}
+
+/// The activation after a bias.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Act {
+    /// None: `z + b`.
+    Identity,
+    /// SiLU: `u·σ(u)`, `u = z + b`.
+    Silu,
+}
+
+#[inline]
+fn sigmoid(u: f32) -> f32 {
+    1.0 / (1.0 + (-u).exp())
+}
+
+/// `act(z + b[c])` for `z` `[B, C, …]` and a per-channel `b` `[C]` (a linear layer's output
+/// `[B, C]` is the case of no trailing dimensions).
+struct BiasAct(Act);
+
+/// The split of a `[B, C, …]` tensor into images and channel runs: (B, C, elements a channel).
+fn channel_runs(layout: &Layout) -> Result<(usize, usize, usize)> {
+    let dims = layout.shape().dims();
+    if dims.len() < 2 {
+        return Err(candle_core::Error::Msg(format!(
+            "bias_act: [B, C, ...] expected, got {dims:?}"
+        )));
+    }
+    Ok((dims[0], dims[1], dims[2..].iter().product()))
+}
+
+impl CustomOp2 for BiasAct {
+    fn name(&self) -> &'static str {
+        "bias-act"
+    }
+
+    fn cpu_fwd(
+        &self,
+        zs: &CpuStorage,
+        zl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let z = f32_contiguous(zs, zl, "bias_act")?;
+        let bias = f32_contiguous(bs, bl, "bias_act")?;
+        let (_, c, run) = channel_runs(zl)?;
+        if bias.len() != c {
+            return Err(candle_core::Error::Msg(format!(
+                "bias_act: bias of {} for {c} channels",
+                bias.len()
+            )));
+        }
+        let mut out = vec![0f32; z.len()];
+        out.par_chunks_mut(c * run)
+            .zip(z.par_chunks(c * run))
+            .for_each(|(oi, zi)| {
+                for ((o, z), b) in oi.chunks_mut(run).zip(zi.chunks(run)).zip(bias) {
+                    match self.0 {
+                        Act::Identity => o.iter_mut().zip(z).for_each(|(o, z)| *o = z + b),
+                        Act::Silu => o.iter_mut().zip(z).for_each(|(o, z)| {
+                            let u = z + b;
+                            *o = u * sigmoid(u);
+                        }),
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(out), zl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        z: &Tensor,
+        bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let gz = match self.0 {
+            Act::Identity => grad,
+            Act::Silu => z
+                .contiguous()?
+                .apply_op3_no_bwd(bias, &grad, &BiasActGrad(self.0))?,
+        };
+        // Σ over the images and each channel's run.
+        let (b, c) = (gz.dim(0)?, gz.dim(1)?);
+        let gb = gz.reshape((b, c, ()))?.sum(2)?.sum(0)?;
+        Ok((Some(gz), Some(gb)))
+    }
+}
+
+/// `grad · act'(z + b)`, element by element (the backward of [`BiasAct`] for `z`).
+struct BiasActGrad(Act);
+
+impl CustomOp3 for BiasActGrad {
+    fn name(&self) -> &'static str {
+        "bias-act-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        zs: &CpuStorage,
+        zl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let z = f32_contiguous(zs, zl, "bias_act_grad")?;
+        let bias = f32_contiguous(bs, bl, "bias_act_grad")?;
+        let g = f32_contiguous(gs, gl, "bias_act_grad")?;
+        let (_, c, run) = channel_runs(zl)?;
+        let mut out = vec![0f32; z.len()];
+        out.par_chunks_mut(c * run)
+            .zip(z.par_chunks(c * run).zip(g.par_chunks(c * run)))
+            .for_each(|(oi, (zi, gi))| {
+                let runs = oi.chunks_mut(run).zip(zi.chunks(run).zip(gi.chunks(run)));
+                for ((o, (z, g)), b) in runs.zip(bias) {
+                    for ((o, z), g) in o.iter_mut().zip(z).zip(g) {
+                        *o = match self.0 {
+                            Act::Identity => *g,
+                            Act::Silu => {
+                                let u = z + b;
+                                let s = sigmoid(u);
+                                g * s * (1.0 + u * (1.0 - s))
+                            }
+                        };
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(out), zl.shape().clone()))
+    }
+}
+
+/// `act(z + b)` with `b` `[C]` added along `z`'s dimension 1 (`z` `[B, C, …]`, f32 on the CPU;
+/// candle's broadcast add and activation elsewhere). Differentiable in both.
+pub fn bias_act(z: &Tensor, bias: &Tensor, act: Act) -> Result<Tensor> {
+    if !z.device().is_cpu() || z.dtype() != candle_core::DType::F32 || z.rank() < 2 {
+        let mut shape = vec![1; z.rank()];
+        if let Some(c) = shape.get_mut(1) {
+            *c = bias.elem_count();
+        }
+        let u = z.broadcast_add(&bias.reshape(shape)?)?;
+        return match act {
+            Act::Identity => Ok(u),
+            Act::Silu => u.silu(),
+        };
+    }
+    z.contiguous()?.apply_op2(&bias.contiguous()?, BiasAct(act))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle_core::{Device, Var};
+
+    fn close(p: &Tensor, q: &Tensor) -> Result<f32> {
+        (p - q)?.abs()?.max_all()?.to_scalar::<f32>()
+    }
 
     #[test]
     fn equals_candle_conv2d_with_its_gradients() -> Result<()> {
@@ -174,22 +431,95 @@ mod tests {
             (16, 8, 3, 1, 2, 6, 8),
             (3, 4, 3, 1, 2, 7, 9),
             (2, 3, 3, 0, 1, 5, 6),
+            // Odd sizes and a stride of 3. (Sizes with (h + 2·pad − k) not a multiple of the
+            // stride are left out: candle's own conv2d backward returns the wrong input shape
+            // for them, so it cannot be the reference.)
+            (3, 2, 5, 2, 2, 5, 5),
+            (1, 2, 3, 2, 3, 5, 8),
         ] {
             let x = Var::from_tensor(&Tensor::rand(-1f32, 1f32, (2, c, h, w), &dev)?)?;
             let wt = Var::from_tensor(&Tensor::rand(-0.5f32, 0.5f32, (o, c, k, k), &dev)?)?;
             let a = x.as_tensor().conv2d(wt.as_tensor(), pad, stride, 1, 1)?;
             let b = conv2d(x.as_tensor(), wt.as_tensor(), pad, stride)?;
             assert_eq!(a.dims(), b.dims());
-            let close = |p: &Tensor, q: &Tensor| -> Result<f32> {
-                (p - q)?.abs()?.max_all()?.to_scalar::<f32>()
-            };
-            assert!(close(&a, &b)? < 1e-4, "forward {c} {o} {k}");
+            assert!(close(&a, &b)? < 1e-4, "forward {c} {o} {k} {pad} {stride}");
             let r = Tensor::rand(-1f32, 1f32, a.dims(), &dev)?;
             let ga = (a * &r)?.sum_all()?.backward()?;
             let gb = (b * &r)?.sum_all()?.backward()?;
             for v in [&x, &wt] {
                 let (p, q) = (ga.get(v).expect("grad"), gb.get(v).expect("grad"));
-                assert!(close(p, q)? < 1e-3, "gradient {c} {o} {k}");
+                assert!(close(p, q)? < 1e-3, "gradient {c} {o} {k} {pad} {stride}");
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn sizes_the_stride_does_not_divide_have_exact_adjoints() -> Result<()> {
+        // Forward against candle; gradients by linearity: Σ conv(x, w)·r = Σ x·∂x = Σ w·∂w.
+        let dev = Device::Cpu;
+        for (c, o, k, pad, stride, h, w) in [(3, 2, 5, 2, 2, 5, 4), (1, 2, 3, 2, 3, 4, 7)] {
+            let x = Var::from_tensor(&Tensor::rand(-1f32, 1f32, (2, c, h, w), &dev)?)?;
+            let wt = Var::from_tensor(&Tensor::rand(-0.5f32, 0.5f32, (o, c, k, k), &dev)?)?;
+            let a = x.as_tensor().conv2d(wt.as_tensor(), pad, stride, 1, 1)?;
+            let y = conv2d(x.as_tensor(), wt.as_tensor(), pad, stride)?;
+            assert!(close(&a, &y)? < 1e-4, "forward {h}x{w} stride {stride}");
+            let r = Tensor::rand(-1f32, 1f32, y.dims(), &dev)?;
+            let value = (&y * &r)?.sum_all()?;
+            let grads = value.backward()?;
+            let value = value.to_scalar::<f32>()?;
+            for v in [&x, &wt] {
+                let g = grads.get(v).expect("grad");
+                assert_eq!(g.dims(), v.dims());
+                let dot = (v.as_tensor() * g)?.sum_all()?.to_scalar::<f32>()?;
+                assert!((dot - value).abs() < 1e-3, "{dot} vs {value}");
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn the_image_gets_no_gradient_work() -> Result<()> {
+        // A plain tensor input (the image) is not a variable: no col2im runs for it and the
+        // weights still get their gradient.
+        let dev = Device::Cpu;
+        let x = Tensor::rand(-1f32, 1f32, (2, 3, 8, 8), &dev)?;
+        let wt = Var::from_tensor(&Tensor::rand(-0.5f32, 0.5f32, (4, 3, 5, 5), &dev)?)?;
+        let grads = conv2d(&x, wt.as_tensor(), 2, 2)?.sum_all()?.backward()?;
+        assert!(grads.get(&x).is_none());
+        assert_eq!(
+            grads.get(wt.as_tensor()).expect("grad").dims(),
+            &[4, 3, 5, 5]
+        );
+        Ok(())
+    }
+
+    #[test]
+    fn bias_act_equals_candle_ops_with_gradients() -> Result<()> {
+        let dev = Device::Cpu;
+        for dims in [vec![3, 4, 5, 6], vec![5, 7], vec![2, 3, 4]] {
+            let c = dims[1];
+            let z = Var::from_tensor(&Tensor::rand(-4f32, 4f32, dims.as_slice(), &dev)?)?;
+            let bias = Var::from_tensor(&Tensor::rand(-1f32, 1f32, c, &dev)?)?;
+            let mut bshape = vec![1; dims.len()];
+            bshape[1] = c;
+            for act in [Act::Identity, Act::Silu] {
+                let u = z
+                    .as_tensor()
+                    .broadcast_add(&bias.as_tensor().reshape(bshape.as_slice())?)?;
+                let want = match act {
+                    Act::Identity => u,
+                    Act::Silu => u.silu()?,
+                };
+                let got = bias_act(z.as_tensor(), bias.as_tensor(), act)?;
+                assert!(close(&want, &got)? < 1e-5, "{dims:?} {act:?}");
+                let r = Tensor::rand(-1f32, 1f32, dims.as_slice(), &dev)?;
+                let ga = (want * &r)?.sum_all()?.backward()?;
+                let gb = (got * &r)?.sum_all()?.backward()?;
+                for v in [&z, &bias] {
+                    let (p, q) = (ga.get(v).expect("grad"), gb.get(v).expect("grad"));
+                    assert!(close(p, q)? < 1e-4, "gradient {dims:?} {act:?}");
+                }
             }
         }
         Ok(())

@@ -8,6 +8,7 @@
 //! PyTorch modules of the same shape can use them directly.
 
 use crate::actions::ACTION_DIM;
+use crate::conv::{Act, bias_act, conv2d};
 use crate::error::{Result, TrainError};
 use crate::rng::{self, rng_for};
 use candle_core::{D, DType, Device, Tensor, Var};
@@ -274,12 +275,17 @@ pub fn forward(
     noisy: &Tensor,
 ) -> Result<Tensor> {
     let b = noisy.dim(0)?;
-    let linear = |x: &Tensor, name: &str| -> Result<Tensor> {
+    // `act(x·Wᵀ + b)`, the bias and activation fused (crate::conv::bias_act).
+    let linear = |x: &Tensor, name: &str, act: Act| -> Result<Tensor> {
         let w = p.get(&format!("{name}.weight"))?;
         let bias = p.get(&format!("{name}.bias"))?;
-        Ok(x.matmul(&w.t()?)?.broadcast_add(bias)?)
+        Ok(bias_act(&x.matmul(&w.t()?)?, bias, act)?)
     };
-    let temb = linear(&timestep_embedding(time, cfg.time_dim)?, "time.fc")?.silu()?;
+    let temb = linear(
+        &timestep_embedding(time, cfg.time_dim)?,
+        "time.fc",
+        Act::Silu,
+    )?;
     let cond = match state {
         Some(s) if cfg.film => Some(Tensor::cat(&[&temb, s], 1)?),
         _ if cfg.film => Some(temb.clone()),
@@ -288,19 +294,21 @@ pub fn forward(
     let conv = |x: &Tensor, k: usize, stride: usize, pad: usize| -> Result<Tensor> {
         let name = format!("encoder.conv{k}");
         let w = p.get(&format!("{name}.weight"))?;
-        let bias = p.get(&format!("{name}.bias"))?.reshape((1, (), 1, 1))?;
-        let h = crate::conv::conv2d(x, w, pad, stride)?.broadcast_add(&bias)?;
-        let h = match &cond {
+        let bias = p.get(&format!("{name}.bias"))?;
+        let h = conv2d(x, w, pad, stride)?;
+        Ok(match &cond {
             Some(c) => {
-                let gb = linear(c, &format!("film.conv{k}"))?;
+                let h = bias_act(&h, bias, Act::Identity)?;
+                let gb = linear(c, &format!("film.conv{k}"), Act::Identity)?;
                 let ch = h.dim(1)?;
                 let gamma = gb.narrow(1, 0, ch)?.reshape((b, ch, 1, 1))?;
                 let beta = gb.narrow(1, ch, ch)?.reshape((b, ch, 1, 1))?;
-                (h.broadcast_mul(&(gamma + 1.0)?)?).broadcast_add(&beta)?
+                (h.broadcast_mul(&(gamma + 1.0)?)?)
+                    .broadcast_add(&beta)?
+                    .silu()?
             }
-            None => h,
-        };
-        Ok(h.silu()?)
+            None => bias_act(&h, bias, Act::Silu)?,
+        })
     };
     let mut x = image.affine(2.0, -1.0)?;
     if cfg.coord_channels {
@@ -320,9 +328,9 @@ pub fn forward(
     }
     parts.push(noisy.reshape((b, ()))?);
     let h = Tensor::cat(&parts, 1)?;
-    let h = linear(&h, "head.fc1")?.silu()?;
-    let h = linear(&h, "head.fc2")?.silu()?;
-    Ok(linear(&h, "head.fc3")?.reshape((b, cfg.horizon, ACTION_DIM))?)
+    let h = linear(&h, "head.fc1", Act::Silu)?;
+    let h = linear(&h, "head.fc2", Act::Silu)?;
+    Ok(linear(&h, "head.fc3", Act::Identity)?.reshape((b, cfg.horizon, ACTION_DIM))?)
 }
 
 /// The coordinate channels `[B, 2, h, w]`: x then y, each in [−1, 1] at pixel centres
