@@ -64,6 +64,18 @@ def summarize(runs, positions):
                 "rotation_deg": mean_spread([r["final_rotation_deg"] for r in reps]),
                 "chunks": reps[0]["chunks"],
             }
+            diags = [seeds[s][k]["diagnose"] for s in sorted(seeds)
+                     if k in seeds[s] and seeds[s][k].get("diagnose")]
+            if diags:
+                row["pos"][k]["diagnose"] = {
+                    "r_xyz": mean_spread([statistics.fmean(d["correlation"][:3]) for d in diags]),
+                    "probe_time": diags[0]["probes"][0]["time"],
+                    "probe_cm": mean_spread([d["probes"][0]["estimate_cm"] for d in diags]),
+                    "mean_predictor_cm": mean_spread([d["mean_predictor_cm"] for d in diags]),
+                    "spread_ratio": mean_spread([d["sample_spread_cm"] / d["target_spread_cm"]
+                                                 for d in diags if d["target_spread_cm"] > 0]
+                                                or [float("nan")]),
+                }
         rows.append(row)
     order = {"ddpm": 0, "flow": 1}
     variants = ["robot-frame", "oc-vla", "oc-vla+synth", "oc-vla+equiv", "oc-vla++",
@@ -224,6 +236,54 @@ def main():
                 fmt(r["pos"][k][key]) for k in positions) + " |")
         L.append("")
     L.append(f"![success vs camera displacement]({img_rel})\n")
+    diag_pos = [k for k in (0, positions[-1]) if any("diagnose" in r["pos"][k] for r in rows)]
+    if diag_pos:
+        L.append("## Is the policy using the image? (`eval --diagnose`)\n")
+        L.append("Per position: r = Pearson correlation of the sampled and expert final x, y, z "
+                 "(mean of the three); the clean estimate from pure noise at the first probe "
+                 "time vs predicting the mean target (both cm); sample spread / target spread "
+                 "of the final positions. Mean over seeds.\n")
+        L.append("| generator | variant | " + " | ".join(
+            f"pos {k}: r | pos {k}: estimate / mean (cm) | pos {k}: spread ratio"
+            for k in diag_pos) + " |")
+        L.append("|" + "---|" * (2 + 3 * len(diag_pos)))
+        for r in rows:
+            cells = []
+            for k in diag_pos:
+                d = r["pos"][k].get("diagnose")
+                if not d:
+                    cells += ["–"] * 3
+                    continue
+                cells += [f"{d['r_xyz'][0]:.2f}",
+                          f"{d['probe_cm'][0]:.1f} / {d['mean_predictor_cm'][0]:.1f} "
+                          f"({d['probe_time']})",
+                          f"{d['spread_ratio'][0]:.2f}"]
+            L.append(f"| {r['generator']} | {r['variant']} | " + " | ".join(cells) + " |")
+        L.append("")
+    L.append("## The issue's targets, checked\n")
+    L.append("Arithmetic on the median table above (means over seeds), per generator: every "
+             "paired-view variant within 1.2× of oc-vla's median final error at position 0, and "
+             "oc-vla++ below oc-vla at positions 2 and 3.\n")
+    by = {(r["generator"], r["variant"]): r for r in rows}
+    for gen in sorted({r["generator"] for r in rows}):
+        base = by.get((gen, "oc-vla"))
+        if not base:
+            continue
+        b0 = base["pos"][0]["median_cm"][0]
+        for v in ("oc-vla+synth", "oc-vla+equiv", "oc-vla++", "oc-vla++@wide-bounds"):
+            r = by.get((gen, v))
+            if r:
+                m = r["pos"][0]["median_cm"][0]
+                L.append(f"- {gen} {v} at position 0: {m:.1f} cm vs oc-vla {b0:.1f} cm = "
+                         f"{m / b0:.2f}× ({'within' if m <= 1.2 * b0 else 'NOT within'} 1.2×)")
+        for v in ("oc-vla++", "oc-vla++@wide-bounds"):
+            r = by.get((gen, v))
+            for k in (2, 3):
+                if r and k in r["pos"] and k in base["pos"]:
+                    m, o = r["pos"][k]["median_cm"][0], base["pos"][k]["median_cm"][0]
+                    L.append(f"- {gen} {v} at position {k}: {m:.1f} cm vs oc-vla {o:.1f} cm "
+                             f"({'beats' if m < o else 'does NOT beat'} oc-vla)")
+    L.append("")
     L.append("For comparison, the paper's table (success from position 0 to 3): Dita base "
              "61.7 → 31.7 %, OC-VLA 68.3 → 40.8 %, OC-VLA++ 68.3 → 48.3 %.\n")
     L.append("## Reading\n")

@@ -50,15 +50,19 @@ if [ "$SMOKE" = 1 ]; then
   OUT=${OUT:-runs/evidence-smoke}
   TRAIN_SCENES=8 EVAL_SCENES=2 WIDTH=64 HEIGHT=48 RESIZE=32x24 VIEWS=2
   STEPS=2 BATCH=4 LR=1e-3
-  HEADLINE="ddpm:robot-frame ddpm:oc-vla++" OTHERS="" SEEDS="0"
+  HEADLINE="ddpm:robot-frame ddpm:oc-vla ddpm:oc-vla++" OTHERS="" SEEDS="0"
+  WIDE_DEFAULT="ddpm:oc-vla++"
   EVIDENCE=$OUT/EVIDENCE.md IMG=$OUT/evidence.png
 else
   OUT=${OUT:-runs/evidence}
   TRAIN_SCENES=400 EVAL_SCENES=50 WIDTH=128 HEIGHT=96 RESIZE=64x48 VIEWS=4
   STEPS=2000 BATCH=32 LR=1e-3
-  HEADLINE="ddpm:robot-frame ddpm:oc-vla ddpm:oc-vla++"
-  OTHERS="ddpm:oc-vla+synth ddpm:oc-vla+equiv flow:robot-frame flow:oc-vla flow:oc-vla++"
+  # Flow is the headline generator: it did better than DDPM in the last grid and in the
+  # 1000-step pilot of the new recipe (docs/EVIDENCE.md); DDPM gets one seed.
+  HEADLINE="flow:robot-frame flow:oc-vla flow:oc-vla++"
+  OTHERS="flow:oc-vla+synth flow:oc-vla+equiv ddpm:robot-frame ddpm:oc-vla ddpm:oc-vla++"
   SEEDS="0 1 2"
+  WIDE_DEFAULT="flow:oc-vla++"
   EVIDENCE=docs/EVIDENCE.md IMG=docs/img/evidence.png
 fi
 # Global overrides (the same for every variant; never tune per variant): EVIDENCE_STEPS,
@@ -69,7 +73,7 @@ SEEDS=${EVIDENCE_SEEDS:-$SEEDS}
 POOL=spatial-softmax MAX_T=0.15 MAX_R=10 POSITIONS="0 1 2 3"
 # The bounds row: oc-vla++ on a bank whose perturbations cover the evaluation offsets (up to
 # 30.5 cm / 23.4 deg), next to the paper's 15 cm / 10 deg. EVIDENCE_WIDE="" drops it.
-WIDE=${EVIDENCE_WIDE-"ddpm:oc-vla++"} WIDE_T=0.35 WIDE_R=25
+WIDE=${EVIDENCE_WIDE-$WIDE_DEFAULT} WIDE_T=0.35 WIDE_R=25
 VIEWBANK=${VIEWBANK:-$ROOT/target/release/viewbank}
 VIEWBANK_TRAIN=${VIEWBANK_TRAIN:-$ROOT/target/release/viewbank-train}
 PY=${PYTHON:-$ROOT/.venv/bin/python}
@@ -130,7 +134,7 @@ train_eval() {  # train_eval GEN VARIANT SEED [BANK [LABEL]]
   mkdir -p "$ev"
   for k in $POSITIONS; do
     "$VIEWBANK_TRAIN" eval --bank "$OUT/banks/eval-pos$k" --checkpoint "$run" --split all \
-      --seed 0 --json > "$ev/pos$k.json.tmp"
+      --seed 0 --diagnose --json > "$ev/pos$k.json.tmp"
     mv "$ev/pos$k.json.tmp" "$ev/pos$k.json"
   done
 }

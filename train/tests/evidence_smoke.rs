@@ -136,7 +136,7 @@ fn evidence_smoke_run_writes_every_variant_and_position() {
     }
     run_sh(out, &[]);
 
-    let variants = ["robot-frame", "oc-vla++"];
+    let variants = ["robot-frame", "oc-vla", "oc-vla++"];
     for v in variants {
         for k in 0..4 {
             let r = json(&out.join(format!("eval/ddpm/{v}/seed0/pos{k}.json")));
@@ -151,6 +151,8 @@ fn evidence_smoke_run_writes_every_variant_and_position() {
                 assert!(s["final_translation_cm"].as_f64().unwrap().is_finite());
                 assert!(s["final_rotation_deg"].as_f64().unwrap() >= 0.0);
             }
+            // Every evaluation runs --diagnose (the report's "using the image?" table).
+            assert_eq!(r["diagnose"]["correlation"].as_array().unwrap().len(), 4);
         }
         // Camera-frame variants see the state in the camera frame, robot-frame ones do not.
         let ck = json(&out.join(format!("runs/ddpm/{v}/seed0/step-00000002/checkpoint.json")));
@@ -194,5 +196,17 @@ fn evidence_smoke_run_writes_every_variant_and_position() {
     }
     assert!(md.contains("| ddpm | oc-vla++@wide-bounds | 1 |"), "{md}");
     assert!(md.contains("translation error, median (cm)"), "{md}");
+    // The diagnose table and the targets, as arithmetic on the tables.
+    assert!(md.contains("Is the policy using the image?"), "{md}");
+    let check = md
+        .lines()
+        .find(|l| l.starts_with("- ddpm oc-vla++ at position 0:"))
+        .unwrap_or_else(|| panic!("no target line: {md}"));
+    assert!(check.contains("within 1.2×"), "{check}");
+    assert!(
+        md.lines()
+            .any(|l| l.starts_with("- ddpm oc-vla++ at position 3:") && l.contains("oc-vla")),
+        "{md}"
+    );
     assert_eq!(data["robot_drawn"], true);
 }
