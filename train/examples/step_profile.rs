@@ -13,6 +13,10 @@ use viewbank_train::model::{Params, PolicyConfig, Pool, forward};
 
 const REPS: usize = 15;
 
+/// The binary's allocator (train/src/main.rs), so the pieces are timed as they run there.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn median_ms(mut f: impl FnMut()) -> f64 {
     f(); // warm-up
     let mut t: Vec<f64> = (0..REPS)
