@@ -62,6 +62,13 @@ def summarize(runs, positions):
                 "median_cm": mean_spread([r.get("final_translation_cm_median",
                                                 r["final_translation_cm"]) for r in reps]),
                 "rotation_deg": mean_spread([r["final_rotation_deg"] for r in reps]),
+                # The eval bank's synthesized view of each scene (one perturbation within the
+                # training bounds): how the policy does on the kind of image it trained on.
+                "synth_median_cm": mean_spread([
+                    seeds[s][k]["synthesized"].get("final_translation_cm_median",
+                                                   seeds[s][k]["synthesized"]
+                                                   ["final_translation_cm"])
+                    for s in sorted(seeds) if k in seeds[s]]),
                 "chunks": reps[0]["chunks"],
             }
             diags = [seeds[s][k]["diagnose"] for s in sorted(seeds)
@@ -85,17 +92,19 @@ def summarize(runs, positions):
     return rows
 
 
-def plot(rows, offsets, path, title):
-    """Success (%) vs camera displacement (cm), one line per variant, with ±spread bars."""
+def plot(rows, offsets, path, title, key="success", scale=100.0, y_max=100.0, y_step=20,
+         y_label="success %"):
+    """`key` (success, in %, by default) vs camera displacement (cm), one line per variant, with
+    ±spread bars; flow rows dashed."""
     w, h, ml, mr, mt, mb = 900, 560, 70, 230, 40, 60
     img = Image.new("RGB", (w, h), "white")
     d = ImageDraw.Draw(img)
     font = ImageFont.load_default()
     x_max = max(o[0] for o in offsets) * 1.05 or 1.0
     px = lambda x: ml + (w - ml - mr) * x / x_max  # noqa: E731
-    py = lambda y: h - mb - (h - mt - mb) * y / 100.0  # noqa: E731
+    py = lambda y: h - mb - (h - mt - mb) * min(y, y_max) / y_max  # noqa: E731
     d.rectangle([ml, mt, w - mr, h - mb], outline="black")
-    for y in range(0, 101, 20):
+    for y in range(0, int(y_max) + 1, y_step):
         d.line([ml, py(y), w - mr, py(y)], fill=(225, 225, 225))
         d.text((ml - 30, py(y) - 6), f"{y}", fill="black", font=font)
     for k, (cm, deg) in enumerate(offsets):
@@ -104,10 +113,10 @@ def plot(rows, offsets, path, title):
         d.text((px(cm) - 25, h - mb + 20), f"{deg:.1f} deg", fill="black", font=font)
     d.text((ml, 12), title, fill="black", font=font)
     d.text((ml + 180, h - 18), "camera displacement from position 0", fill="black", font=font)
-    d.text((6, mt - 20), "success %", fill="black", font=font)
+    d.text((6, mt - 20), y_label, fill="black", font=font)
     for i, row in enumerate(rows):
         col = COLOURS[i % len(COLOURS)]
-        pts = [(px(offsets[k][0]), py(100 * row["pos"][k]["success"][0]), row["pos"][k])
+        pts = [(px(offsets[k][0]), py(scale * row["pos"][k][key][0]), row["pos"][k])
                for k in sorted(row["pos"])]
         dash = row["generator"] == "flow"
         for (x0, y0, _), (x1, y1, _) in zip(pts, pts[1:]):
@@ -120,7 +129,7 @@ def plot(rows, offsets, path, title):
             else:
                 d.line([x0, y0, x1, y1], fill=col, width=2)
         for x, y, p in pts:
-            s = 100 * p["success"][1]
+            s = scale * p[key][1]
             d.line([x, y - (py(0) - py(s)), x, y + (py(0) - py(s))], fill=col)
             d.ellipse([x - 3, y - 3, x + 3, y + 3], fill=col)
         ly = mt + 10 + 18 * i
@@ -181,6 +190,10 @@ def main():
         raise SystemExit(f"missing evaluations: {missing}")
     label = "SMOKE RUN (tiny sizes; the numbers mean nothing)" if a.smoke else "full run"
     plot(rows, offsets, a.img, f"Success vs camera displacement ({label})")
+    img_median = os.path.splitext(a.img)[0] + "-median.png"
+    plot(rows, offsets, img_median,
+         f"Median final-target error vs camera displacement ({label})", key="median_cm",
+         scale=1.0, y_max=20.0, y_step=5, y_label="median error, cm (lower is better)")
     radius = next(iter(next(iter(runs.values())).values()))[0]["success_radius_cm"]
     img_rel = os.path.relpath(os.path.abspath(a.img), os.path.dirname(os.path.abspath(a.evidence)))
     L = []
@@ -227,8 +240,15 @@ def main():
     L.append("")
     for key, name in (("translation_cm", "Final-target translation error, mean (cm)"),
                       ("median_cm", "Final-target translation error, median (cm)"),
-                      ("rotation_deg", "Final-target rotation error (degrees)")):
+                      ("rotation_deg", "Final-target rotation error (degrees)"),
+                      ("synth_median_cm", "Synthesized views: final-target translation error, "
+                       "median (cm)")):
         L.append(f"## {name}\n")
+        if key == "synth_median_cm":
+            L.append("Not the benchmark: each eval scene's view synthesized by the eval bank "
+                     "(`--views 1`: one perturbation within the training bounds of that "
+                     "position's image, holes black), i.e. the kind of image the paired variants "
+                     "train on.\n")
         L.append(head)
         L.append("|" + "---|" * (3 + len(positions)))
         for r in rows:
@@ -236,6 +256,8 @@ def main():
                 fmt(r["pos"][k][key]) for k in positions) + " |")
         L.append("")
     L.append(f"![success vs camera displacement]({img_rel})\n")
+    median_rel = os.path.splitext(img_rel)[0] + "-median.png"
+    L.append(f"![median final-target error vs camera displacement]({median_rel})\n")
     diag_pos = [k for k in (0, positions[-1]) if any("diagnose" in r["pos"][k] for r in rows)]
     if diag_pos:
         L.append("## Is the policy using the image? (`eval --diagnose`)\n")

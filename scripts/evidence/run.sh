@@ -5,7 +5,7 @@
 # position, and write the report (scripts/evidence/report.py).
 #
 #   bash scripts/evidence/run.sh            # full run: writes docs/EVIDENCE.md, docs/img/evidence.png
-#   bash scripts/evidence/run.sh --smoke    # tiny sizes, 2 variants, 1 seed; writes only under --out
+#   bash scripts/evidence/run.sh --smoke    # tiny sizes, 3 ddpm variants + bounds row, 1 seed; only under --out
 #
 # Flags: --smoke, --out DIR (default runs/evidence, or runs/evidence-smoke), --no-build,
 # --stop-after data|banks. Environment: VIEWBANK, VIEWBANK_TRAIN (binaries; default
@@ -13,20 +13,16 @@
 # banks (index.json present) and runs (train --resume) are reused.
 #
 # Full-run sizing: 400 training scenes rendered 128x96, bank --resize 64x48 with 4 views, eval on
-# 50 held-out scenes x 4 positions, 2000 steps of batch 32 per run, peak lr 1e-3, spatial-softmax
-# pooling. Seeds 0 1 2 for the headline rows (ddpm: robot-frame, oc-vla, oc-vla++), seed 0 for the
-# others (ddpm: oc-vla+synth, oc-vla+equiv; flow: robot-frame, oc-vla, oc-vla++).
-# Pilot (these settings, oc-vla seed 0, evaluated at 500/1000/1500/2000 steps), final-target
-# error at position 0 / success: ddpm 20.1 / 11.6 / 9.6 / 9.4 cm, 0-2 %; flow 11.6 / 4.3 / 3.3 /
-# 3.0 cm, 30 % at 2000 steps (predicting the mean target would give 12.5 cm). A 300-step pilot
-# was at 25-44 cm. 2000 steps is what the 90-minute budget allows for the whole grid:
-# release step times on this 2-core machine, quiet (64x48, batch 32): ~0.105 s for single-view
-# variants (robot-frame, oc-vla), ~0.21 s for oc-vla+synth, ~0.22 s for oc-vla+equiv and
-# oc-vla++. Per step of the grid: 3 x (0.105 + 0.105 + 0.22) + 0.21 + 0.22 + (0.105 + 0.105 +
-# 0.22) = 2.15 s, so 2000 steps ~ 72 min; data + banks ~ 15 s, evals ~ 1 min, warm release build
-# ~ 1 min (a cold one 3-5 min): ~ 75-80 min in all (< 90). Change EVIDENCE_STEPS / _BATCH only
-# for ALL variants (the estimate scales linearly).
-# Measured: the full run of docs/EVIDENCE.md took 65.4 min (warm build) on this machine.
+# 50 held-out scenes x 4 positions (with --diagnose), 2000 steps of batch 32 per run, peak lr
+# 1e-3, spatial-softmax pooling. Seeds 0 1 2 for the headline rows (flow: robot-frame, oc-vla,
+# oc-vla++), seed 0 for the others (flow: oc-vla+synth, oc-vla+equiv; ddpm: robot-frame,
+# oc-vla, oc-vla++) and the bounds row (flow oc-vla++ on a 0.35 m / 25 deg bank): 15 runs.
+# Flow heads the grid because it beat DDPM in the previous grid and in the new recipe's
+# 1000-step pilot (docs/EVIDENCE.md). 2000 steps: the pilot of the defaults reached 5.1 cm at
+# position 0 by then (1000 steps: 13.0 cm).
+# Measured: the whole command took 25.0 min on a 2-CPU AMD EPYC VM (release build warm; ~41 ms
+# a single-view step, ~55-70 ms a paired one with mimalloc), well inside the 90-minute budget;
+# a cold release build adds ~6 min. Change EVIDENCE_STEPS / _BATCH only for ALL variants.
 # report.py writes the reading section as a TODO: after a rerun, rewrite it by hand from the
 # new numbers (docs/EVIDENCE.md's reading belongs to the run it describes).
 set -euo pipefail
