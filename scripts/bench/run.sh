@@ -116,7 +116,7 @@ r_np, q_np = paired("np", "t1")
 r_floor, q_floor = paired("tn", "floor")
 each = lambda q, f: ", ".join(f.format(x) for x in q)
 lines += [f"- viewbank/NumPy speed-up (`--threads 1` vs NumPy, same frames): **{r_np:.1f}×** median of the rounds ({each(q_np, '{:.1f}')}) (target ≥ 30×: {'met' if r_np >= 30 else 'NOT met'}).",
-          f"- viewbank (all cores, default threads) / I/O floor wall time: **{r_floor:.2f}×** median of the rounds ({each(q_floor, '{:.2f}')}) (target ≤ 1.5×: {'met' if r_floor <= 1.5 else 'NOT met'}); the median floor run = decode {sfl['decode_s']:.2f} s + write {sfl['write_s']:.2f} s."]
+          f"- viewbank (all cores, default threads) / I/O floor wall time: **{r_floor:.2f}×** median of the rounds ({each(q_floor, '{:.2f}')}) (target ≤ 1.3×, issue #12: {'met' if r_floor <= 1.3 else 'NOT met'}); the median floor run = decode {sfl['decode_s']:.2f} s + write {sfl['write_s']:.2f} s."]
 if rss1000:
     r = json.loads(rss1000)
     d = abs(r["max_rss_mb"] - gn["max_rss_mb"]) / gn["max_rss_mb"]
