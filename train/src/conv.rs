@@ -74,16 +74,18 @@ impl Geometry {
     fn unfold_row(&self, r: usize, x: &[f32], out: &mut [f32]) {
         let (ci, ky, kx) = self.tap(r);
         let (oxs, s, pad) = (self.valid_ox(kx), self.stride, self.pad);
+        if oxs.is_empty() {
+            return; // every tap of this row falls in the padding: `out` stays zero
+        }
         for (xb, ob) in x
             .chunks_exact(self.image_len())
             .zip(out.chunks_exact_mut(self.pixels()))
         {
             for oy in 0..self.oh {
                 if let Some(src) = self.input_row(ci, ky, oy) {
-                    let dst = &mut ob[oy * self.ow..(oy + 1) * self.ow];
-                    for ox in oxs.clone() {
-                        dst[ox] = xb[src + ox * s + kx - pad];
-                    }
+                    let dst = &mut ob[oy * self.ow..(oy + 1) * self.ow][oxs.clone()];
+                    let from = xb[src + oxs.start * s + kx - pad..].iter().step_by(s);
+                    dst.iter_mut().zip(from).for_each(|(d, v)| *d = *v);
                 }
             }
         }
@@ -97,13 +99,15 @@ impl Geometry {
         for r in 0..self.rows() {
             let (ci, ky, kx) = self.tap(r);
             let oxs = self.valid_ox(kx);
+            if oxs.is_empty() {
+                continue;
+            }
             let row = &col[(r * batch + b) * p..][..p];
             for oy in 0..self.oh {
                 if let Some(src) = self.input_row(ci, ky, oy) {
-                    let from = &row[oy * self.ow..(oy + 1) * self.ow];
-                    for ox in oxs.clone() {
-                        x[src + ox * s + kx - pad] += from[ox];
-                    }
+                    let from = &row[oy * self.ow..(oy + 1) * self.ow][oxs.clone()];
+                    let to = x[src + oxs.start * s + kx - pad..].iter_mut().step_by(s);
+                    to.zip(from).for_each(|(t, v)| *t += v);
                 }
             }
         }
@@ -275,9 +279,39 @@ pub enum Act {
     Silu,
 }
 
+/// `σ(u) = 1 / (1 + e^(−u))` with [`exp_f32`], so that the loops over a tensor vectorize (a
+/// call to libm's `expf` keeps them scalar: it was most of the step's bias + SiLU time).
 #[inline]
 fn sigmoid(u: f32) -> f32 {
-    1.0 / (1.0 + (-u).exp())
+    1.0 / (1.0 + exp_f32(-u))
+}
+
+/// `e^x` for f32 without a libm call or a branch, so that LLVM vectorizes the loops that use
+/// it: `e^x = 2^k · e^r` with `k = round(x / ln 2)`, `r = x − k·ln 2` (ln 2 split in two for
+/// exactness), and `e^r` on `|r| ≤ ln 2 / 2` by the degree-6 Taylor-like minimax polynomial of
+/// Cephes' `expf` (measured relative error ≤ 8e-8 against `f64::exp`, about 1 ulp; the unit
+/// test allows 4e-7 over the whole range). `x` is clamped to `[−87.3, 88]`, where `2^k` stays a normal f32
+/// (so `e^x` saturates at ~1.2e-38 and ~1.7e38 instead of 0 and ∞); NaN stays NaN.
+#[inline]
+fn exp_f32(x: f32) -> f32 {
+    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // 1.5 · 2^23: adding and subtracting it rounds to the nearest integer (no SSE4.1 `round`).
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.clamp(-87.3, 88.0);
+    let k = (x * LOG2_E + ROUND) - ROUND;
+    let r = x - k * LN2_HI - k * LN2_LO;
+    let mut p = 1.987_569_1e-4_f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 0.5; // Cephes: 5.0000001201e-1, which rounds to 0.5 in f32
+    let er = p * r * r + r + 1.0;
+    // 2^k from the exponent bits (k ∈ [−126, 127] after the clamp).
+    let two_k = f32::from_bits(((k as i32 + 127) as u32) << 23);
+    er * two_k
 }
 
 /// `act(z + b[c])` for `z` `[B, C, …]` and a per-channel `b` `[C]` (a linear layer's output
@@ -380,16 +414,15 @@ impl CustomOp3 for BiasActGrad {
             .zip(z.par_chunks(c * run).zip(g.par_chunks(c * run)))
             .for_each(|(oi, (zi, gi))| {
                 let runs = oi.chunks_mut(run).zip(zi.chunks(run).zip(gi.chunks(run)));
+                // The activation is chosen per run, not per element, so the loop vectorizes.
                 for ((o, (z, g)), b) in runs.zip(bias) {
-                    for ((o, z), g) in o.iter_mut().zip(z).zip(g) {
-                        *o = match self.0 {
-                            Act::Identity => *g,
-                            Act::Silu => {
-                                let u = z + b;
-                                let s = sigmoid(u);
-                                g * s * (1.0 + u * (1.0 - s))
-                            }
-                        };
+                    match self.0 {
+                        Act::Identity => o.copy_from_slice(g),
+                        Act::Silu => o.iter_mut().zip(z).zip(g).for_each(|((o, z), g)| {
+                            let u = z + b;
+                            let s = sigmoid(u);
+                            *o = g * s * (1.0 + u * (1.0 - s));
+                        }),
                     }
                 }
             });
@@ -436,6 +469,9 @@ mod tests {
             // for them, so it cannot be the reference.)
             (3, 2, 5, 2, 2, 5, 5),
             (1, 2, 3, 2, 3, 5, 8),
+            // Images narrower and shorter than the padding: whole tap rows fall in it.
+            (2, 3, 5, 2, 1, 3, 1),
+            (2, 3, 5, 2, 1, 1, 2),
         ] {
             let x = Var::from_tensor(&Tensor::rand(-1f32, 1f32, (2, c, h, w), &dev)?)?;
             let wt = Var::from_tensor(&Tensor::rand(-0.5f32, 0.5f32, (o, c, k, k), &dev)?)?;
@@ -492,6 +528,25 @@ mod tests {
             &[4, 3, 5, 5]
         );
         Ok(())
+    }
+
+    #[test]
+    fn exp_f32_matches_std_exp_over_its_range() {
+        let mut worst = 0f64;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let (got, want) = (exp_f32(x) as f64, (x as f64).exp());
+            worst = worst.max(((got - want) / want).abs());
+            x += 0.000_731;
+        }
+        assert!(worst < 4e-7, "relative error {worst}");
+        assert_eq!(exp_f32(0.0), 1.0);
+        assert!(exp_f32(-1000.0) > 0.0 && exp_f32(-1000.0) < 2e-38);
+        assert!(exp_f32(1000.0).is_finite() && exp_f32(1000.0) > 1e38);
+        assert!(exp_f32(f32::NAN).is_nan());
+        // The sigmoid it feeds stays in [0, 1] at the ends.
+        assert_eq!(sigmoid(200.0), 1.0);
+        assert!(sigmoid(-200.0) >= 0.0 && sigmoid(-200.0) < 1e-37);
     }
 
     #[test]
