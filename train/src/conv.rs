@@ -4,11 +4,11 @@
 //! passes are several single-threaded element-wise passes each (`examples/step_profile.rs`,
 //! docs/PERFORMANCE.md).
 //!
-//! - [`conv2d`]: [`Im2col`] unfolds each image into columns `[C·k·k, oh·ow]` (one pass, image
-//!   by image on rayon's pool), one batched matmul `[O, C·k·k] × [B, C·k·k, oh·ow]` (candle's
-//!   gemm) gives `[B, O, oh·ow]`, already channels-first. Its backward is candle's matmul
-//!   backward and [`Col2im`], the adjoint fold (a scatter-add), only for an input that needs a
-//!   gradient (never the image).
+//! - [`conv2d`]: [`Im2col`] unfolds the batch into columns `[C·k·k, B·oh·ow]` (row by row on
+//!   rayon's pool), one matmul `[O, C·k·k] × [C·k·k, B·oh·ow]` (candle's gemm) gives the output,
+//!   and [`Conv`], one node of the graph, returns it as `[B, O, oh, ow]` with a hand-written
+//!   backward: one matmul for the weights and, only for an input that needs a gradient (never
+//!   the image), one for the columns and [`Col2im`], the adjoint fold (a scatter-add).
 //! - [`bias_act`]: `act(z + b)` with a per-channel bias, forward in one pass and backward in one
 //!   pass ([`BiasActGrad`]) plus a sum for the bias.
 //!
@@ -230,7 +230,11 @@ impl CustomOp2 for Conv {
     ) -> Result<(CpuStorage, Shape)> {
         let (b, p) = (self.b, self.g.pixels());
         let o = self.y.dim(0)?;
-        let y = self.y.flatten_all()?.to_vec1::<f32>()?;
+        let (storage, layout) = self.y.storage_and_layout();
+        let candle_core::Storage::Cpu(storage) = &*storage else {
+            return Err(candle_core::Error::Msg("conv2d-im2col: CPU only".into()));
+        };
+        let y = f32_contiguous(storage, layout, "conv2d-im2col")?;
         let mut out = vec![0f32; y.len()];
         // [O, B, P] → [B, O, P]
         out.par_chunks_exact_mut(o * p)
@@ -329,6 +333,39 @@ fn channel_runs(layout: &Layout) -> Result<(usize, usize, usize)> {
     Ok((dims[0], dims[1], dims[2..].iter().product()))
 }
 
+/// A new `[B, C, …]` tensor from `z` and `g` (same shape as `z`; pass `z` again when there is
+/// no second input), one channel run at a time on rayon's pool: `f(out, z, g, bias[c])` over
+/// each run of `z`'s dimension-1 channel `c`. The activation is chosen per run, not per
+/// element, so `f`'s loop vectorizes.
+fn per_channel_run(
+    zl: &Layout,
+    z: &[f32],
+    g: &[f32],
+    bias: &[f32],
+    op: &'static str,
+    f: impl Fn(&mut [f32], &[f32], &[f32], f32) + Sync,
+) -> Result<Vec<f32>> {
+    let (_, c, run) = channel_runs(zl)?;
+    if bias.len() != c || g.len() != z.len() {
+        return Err(candle_core::Error::Msg(format!(
+            "{op}: bias of {} for {c} channels, {} gradient values for {}",
+            bias.len(),
+            g.len(),
+            z.len()
+        )));
+    }
+    let mut out = vec![0f32; z.len()];
+    out.par_chunks_mut(c * run)
+        .zip(z.par_chunks(c * run).zip(g.par_chunks(c * run)))
+        .for_each(|(oi, (zi, gi))| {
+            let runs = oi.chunks_mut(run).zip(zi.chunks(run).zip(gi.chunks(run)));
+            for ((o, (z, g)), &b) in runs.zip(bias) {
+                f(o, z, g, b);
+            }
+        });
+    Ok(out)
+}
+
 impl CustomOp2 for BiasAct {
     fn name(&self) -> &'static str {
         "bias-act"
@@ -343,27 +380,13 @@ impl CustomOp2 for BiasAct {
     ) -> Result<(CpuStorage, Shape)> {
         let z = f32_contiguous(zs, zl, "bias_act")?;
         let bias = f32_contiguous(bs, bl, "bias_act")?;
-        let (_, c, run) = channel_runs(zl)?;
-        if bias.len() != c {
-            return Err(candle_core::Error::Msg(format!(
-                "bias_act: bias of {} for {c} channels",
-                bias.len()
-            )));
-        }
-        let mut out = vec![0f32; z.len()];
-        out.par_chunks_mut(c * run)
-            .zip(z.par_chunks(c * run))
-            .for_each(|(oi, zi)| {
-                for ((o, z), b) in oi.chunks_mut(run).zip(zi.chunks(run)).zip(bias) {
-                    match self.0 {
-                        Act::Identity => o.iter_mut().zip(z).for_each(|(o, z)| *o = z + b),
-                        Act::Silu => o.iter_mut().zip(z).for_each(|(o, z)| {
-                            let u = z + b;
-                            *o = u * sigmoid(u);
-                        }),
-                    }
-                }
-            });
+        let out = per_channel_run(zl, z, z, bias, "bias_act", |o, z, _, b| match self.0 {
+            Act::Identity => o.iter_mut().zip(z).for_each(|(o, z)| *o = z + b),
+            Act::Silu => o.iter_mut().zip(z).for_each(|(o, z)| {
+                let u = z + b;
+                *o = u * sigmoid(u);
+            }),
+        })?;
         Ok((CpuStorage::F32(out), zl.shape().clone()))
     }
 
@@ -408,24 +431,14 @@ impl CustomOp3 for BiasActGrad {
         let z = f32_contiguous(zs, zl, "bias_act_grad")?;
         let bias = f32_contiguous(bs, bl, "bias_act_grad")?;
         let g = f32_contiguous(gs, gl, "bias_act_grad")?;
-        let (_, c, run) = channel_runs(zl)?;
-        let mut out = vec![0f32; z.len()];
-        out.par_chunks_mut(c * run)
-            .zip(z.par_chunks(c * run).zip(g.par_chunks(c * run)))
-            .for_each(|(oi, (zi, gi))| {
-                let runs = oi.chunks_mut(run).zip(zi.chunks(run).zip(gi.chunks(run)));
-                // The activation is chosen per run, not per element, so the loop vectorizes.
-                for ((o, (z, g)), b) in runs.zip(bias) {
-                    match self.0 {
-                        Act::Identity => o.copy_from_slice(g),
-                        Act::Silu => o.iter_mut().zip(z).zip(g).for_each(|((o, z), g)| {
-                            let u = z + b;
-                            let s = sigmoid(u);
-                            *o = g * s * (1.0 + u * (1.0 - s));
-                        }),
-                    }
-                }
-            });
+        let out = per_channel_run(zl, z, g, bias, "bias_act_grad", |o, z, g, b| match self.0 {
+            Act::Identity => o.copy_from_slice(g),
+            Act::Silu => o.iter_mut().zip(z).zip(g).for_each(|((o, z), g)| {
+                let u = z + b;
+                let s = sigmoid(u);
+                *o = g * s * (1.0 + u * (1.0 - s));
+            }),
+        })?;
         Ok((CpuStorage::F32(out), zl.shape().clone()))
     }
 }
