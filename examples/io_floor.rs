@@ -8,7 +8,7 @@
 use rayon::prelude::*;
 use std::io::Write;
 use std::time::Instant;
-use viewbank::dataset::{Dataset, LoadOptions};
+use viewbank::input::{Dataset, dir::LoadOptions};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();

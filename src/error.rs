@@ -74,7 +74,7 @@ pub enum Error {
     /// A shard's tensors do not follow the schema.
     #[error("{violation}: {}", path.display())]
     Schema {
-        violation: crate::bank::reader::SchemaViolation,
+        violation: crate::schema::SchemaViolation,
         path: PathBuf,
     },
     /// The shards of one bank disagree with each other or with the manifest (config, missing or

@@ -6,9 +6,18 @@
 //! source image's colours resampled to that size when it differs, and splats into the output
 //! camera as usual. Depth files come at the source size; a model may return its own inference size.
 
-use crate::dataset::Frame;
 use crate::error::{Error, Result};
 use crate::imageio::{DepthMap, Rgb8};
+use crate::input::Frame;
+
+/// Where a frame's metric depth comes from (`--geometry`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum GeometryKind {
+    /// The frame's `depth` file (16-bit PNG × depth_scale, or .npy metres).
+    Depth,
+    /// A MoGe-2 ONNX model (--model), with the calibrated K.
+    Moge,
+}
 
 /// A source of metric depth for frames.
 pub trait GeometrySource: Send + Sync {

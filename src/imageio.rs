@@ -26,33 +26,7 @@ pub struct DepthMap {
     pub depth_m: Vec<f32>,
 }
 
-/// Opens `path` for reading only if it is a regular file: the check is on the opened file
-/// (`fstat`), not on the path, so a swap between check and read cannot slip a FIFO, a device or
-/// a directory in; on Linux the open itself does not block on a FIFO (`O_NONBLOCK`, which has no
-/// effect on regular files).
-pub fn open_regular(path: &Path) -> Result<std::fs::File, String> {
-    let mut opts = std::fs::OpenOptions::new();
-    opts.read(true);
-    #[cfg(target_os = "linux")]
-    {
-        use std::os::unix::fs::OpenOptionsExt;
-        opts.custom_flags(0o4000); // O_NONBLOCK
-    }
-    let file = opts.open(path).map_err(|e| format!("cannot open ({e})"))?;
-    let meta = file.metadata().map_err(|e| format!("cannot stat ({e})"))?;
-    if !meta.is_file() {
-        let ft = meta.file_type();
-        let what = if ft.is_dir() {
-            "a directory"
-        } else if ft.is_symlink() {
-            "a symbolic link"
-        } else {
-            "a FIFO, socket or device"
-        };
-        return Err(format!("not a regular file ({what})"));
-    }
-    Ok(file)
-}
+pub use crate::fsio::open_regular;
 
 fn image_reader(path: &Path) -> Result<ImageReader<std::io::BufReader<std::fs::File>>, String> {
     let file = open_regular(path)?;

@@ -17,12 +17,13 @@
 pub mod bank;
 pub mod camera;
 pub mod config;
-pub mod dataset;
+pub mod digest;
 pub mod error;
+pub mod fsio;
 pub mod geometry;
 pub mod imageio;
+pub mod input;
 pub mod inspect;
-pub mod lerobot;
 pub mod moge;
 pub mod npy;
 pub mod perturb;
@@ -33,9 +34,10 @@ pub mod schema;
 pub mod splat;
 pub mod transform;
 pub mod verify;
-pub mod video;
 
 pub use error::{Error, Result};
+/// LeRobot input (kept at the crate root for existing callers).
+pub use input::lerobot;
 
 /// The tool version written into `index.json`.
 pub const TOOL_VERSION: &str = env!("CARGO_PKG_VERSION");

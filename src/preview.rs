@@ -9,10 +9,9 @@
 //! 8×8 `font8x8` glyphs.
 
 use crate::bank::index::BankIndex;
-use crate::bank::reader::{ShardData, read_index};
+use crate::bank::reader::read_index;
 use crate::error::{Error, Result};
 use crate::imageio::Rgb8;
-use crate::schema::tensor;
 use crate::transform::{rotation_angle_deg, rotation_of, translation_of};
 use nalgebra::Matrix4;
 use std::path::Path;
@@ -134,7 +133,7 @@ pub fn render_sheet(bank: &Path, opts: &PreviewOptions) -> Result<(Rgb8, SheetLa
         data: BACKGROUND_RGB.repeat(layout.width() as usize * layout.height() as usize),
     };
     for f in 0..count {
-        let tiles = read_frame(bank, &index, first + f)?;
+        let tiles = read_frame(bank, first + f)?;
         draw_frame(&mut sheet, &layout, f as u32, &tiles, (w, h), scale);
     }
     Ok((sheet, layout))
@@ -224,18 +223,6 @@ fn draw_text(sheet: &mut Rgb8, x: u32, y: u32, text: &str) {
     }
 }
 
-/// The shard holding written frame `i`, and `i`'s position in it.
-fn locate(index: &BankIndex, i: usize) -> Option<(usize, usize)> {
-    let mut before = 0;
-    for (s, e) in index.shards.iter().enumerate() {
-        if i < before + e.frames {
-            return Some((s, i - before));
-        }
-        before += e.frames;
-    }
-    None
-}
-
 fn find_frame(bank: &Path, index: &BankIndex, id: &str) -> Result<usize> {
     let mut before = 0;
     for e in &index.shards {
@@ -251,31 +238,19 @@ fn find_frame(bank: &Path, index: &BankIndex, id: &str) -> Result<usize> {
     )))
 }
 
-fn read_frame(bank: &Path, index: &BankIndex, i: usize) -> Result<FrameTiles> {
-    let (s, j) =
-        locate(index, i).ok_or_else(|| Error::Internal(format!("frame {i} has no shard")))?;
-    let path = bank.join(&index.shards[s].file);
-    let bytes = std::fs::read(&path).map_err(|e| Error::io("reading shard", &path, e))?;
-    let data = ShardData::from_bytes(&path, bytes)?;
-    let need = |name: &'static str| {
-        data.tensor(name).ok_or_else(|| Error::Schema {
-            violation: crate::bank::reader::SchemaViolation::Missing { tensor: name },
-            path: path.clone(),
-        })
-    };
-    let k = index.views as usize;
-    let split = |bytes: &[u8]| -> Vec<Vec<u8>> {
-        let per = bytes.len() / k.max(1);
-        bytes.chunks(per.max(1)).map(<[u8]>::to_vec).collect()
-    };
-    let poses = crate::bank::reader::read_f64s(need(tensor::CAM_K_FROM_CAM)?.frame(j));
+fn read_frame(bank: &Path, i: usize) -> Result<FrameTiles> {
+    let mut frames = crate::bank::BankFrames::open(bank)?;
+    frames.skip_to(i);
+    let f = frames
+        .next()
+        .ok_or_else(|| Error::Internal(format!("frame {i} has no shard")))??;
     Ok(FrameTiles {
-        id: data.file.frame_ids()?.get(j).cloned().unwrap_or_default(),
-        source: need(tensor::SOURCE_IMAGE)?.frame(j).to_vec(),
-        views: split(need(tensor::VIEWS)?.frame(j)),
-        masks: split(need(tensor::MASKS)?.frame(j)),
-        coverage: crate::bank::reader::read_f32s(need(tensor::COVERAGE)?.frame(j)),
-        cam_k_from_cam: poses.chunks(16).map(Matrix4::from_row_slice).collect(),
+        id: f.id,
+        source: f.record.source_image,
+        views: f.record.views,
+        masks: f.record.masks,
+        coverage: f.record.coverage,
+        cam_k_from_cam: f.record.cam_k_from_cam,
     })
 }
 

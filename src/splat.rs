@@ -1,7 +1,7 @@
 //! Unprojection of a metric depth map into a point cloud, and z-buffer splatting of that cloud
 //! into a perturbed camera.
 //!
-//! Splatting rule (CONVENTIONS.md): a point p (source camera frame) is mapped by
+//! Splatting rule (docs/FORMAT.md, "Conventions"): a point p (source camera frame) is mapped by
 //! `cam_k_from_cam`, projected with the output K, and lands in pixel
 //! `(floor(u + 0.5), floor(v + 0.5))` when that pixel is inside the image and `z > 0`. Per pixel
 //! the smallest z wins (on an exact tie, the point that comes first in row-major source order).

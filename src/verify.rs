@@ -13,7 +13,7 @@ use crate::bank::index::coverage_summary;
 use crate::bank::reader::{ShardData, ShardFile, read_f32s, read_f64s, read_i64s, read_index};
 use crate::bank::{BankIndex, ShardEntry};
 use crate::error::{Error, Result};
-use crate::pipeline::ShardLayout;
+use crate::schema::ShardLayout;
 use crate::schema::{self, meta, tensor};
 use crate::splat::coverage;
 use crate::transform::{
@@ -119,7 +119,7 @@ fn verify_shard(
     (coverage_all, indices_all): (&mut Vec<f32>, &mut Vec<i64>),
 ) -> Result<Option<usize>> {
     let path = bank.join(&entry.file);
-    let read = crate::imageio::open_regular(&path).and_then(|mut f| {
+    let read = crate::fsio::open_regular(&path).and_then(|mut f| {
         let mut b = Vec::new();
         std::io::Read::read_to_end(&mut f, &mut b)
             .map(|_| b)
@@ -150,7 +150,7 @@ fn verify_shard(
                 }
             }
             if let Some(want) = sha {
-                let got = crate::dataset::hex(&Sha256::digest(&bytes));
+                let got = crate::digest::hex(&Sha256::digest(&bytes));
                 if &got != want {
                     problems.push(format!("sha256 {got} does not match the index ({want})"));
                 }

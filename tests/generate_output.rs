@@ -373,7 +373,7 @@ fn resize_renders_at_the_new_size_with_scaled_intrinsics() {
         assert_eq!(shard.shape("source_image"), vec![6, h2, w2, 3]);
         assert_eq!(shard.shape("views"), vec![6, 3, h2, w2, 3]);
         assert_eq!(shard.shape("masks"), vec![6, 3, h2, w2]);
-        // CONVENTIONS.md: sx = W'/W, fx' = fx·sx, s' = s·sx, cx' = (cx + 0.5)·sx − 0.5; same in y.
+        // docs/FORMAT.md ("Conventions"): sx = W'/W, fx' = fx·sx, s' = s·sx, cx' = (cx + 0.5)·sx − 0.5; same in y.
         let intr = shard.f64s("intrinsics");
         for (i, fr) in frames.iter().enumerate() {
             let cam = &cameras[fr["camera"].as_str().unwrap()];

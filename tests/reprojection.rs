@@ -1,4 +1,4 @@
-//! The stored views are the splatting of CONVENTIONS.md: every view of a bank of the fixtures is
+//! The stored views are the splatting of docs/FORMAT.md ("Conventions"): every view of a bank of the fixtures is
 //! re-rendered here from the input files alone (depth PNG × the camera's `depth_scale`, or `.npy`
 //! metres; the frame's K; the stored `cam_k_from_cam` and `intrinsics`), by an independent f64
 //! implementation of the rule — unproject `p = d · K⁻¹ · [col, row, 1]ᵀ`, map by ΔT, project,

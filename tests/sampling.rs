@@ -1,4 +1,4 @@
-//! The perturbation distribution of CONVENTIONS.md, beyond the inline tests of src/perturb.rs
+//! The perturbation distribution of docs/FORMAT.md ("Conventions"), beyond the inline tests of src/perturb.rs
 //! (which check the bounds and the default set, min = 0): with minimum bounds the translation is
 //! uniform in the shell's volume and the angle has density ∝ 1 − cos θ on [θmin, θmax]; the
 //! translation direction and the rotation axis are uniform on the sphere (z uniform on [−1, 1],

@@ -5,12 +5,10 @@
 use super::reader::{SchemaViolation, ShardFile, read_f32s, read_tensor};
 use crate::config::BankConfig;
 use crate::error::{Error, Result};
-use crate::pipeline::ShardLayout;
+use crate::schema::ShardLayout;
 use crate::schema::{self, meta, tensor};
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
-use std::io::Read;
 use std::path::Path;
 
 /// A frame that was recorded as failed and skipped.
@@ -106,56 +104,16 @@ impl BankIndex {
     }
 }
 
-/// Shard numbers present in `bank` (sorted).
-pub fn shards_present(bank: &Path) -> Result<Vec<usize>> {
-    let mut found = Vec::new();
-    let rd = std::fs::read_dir(bank).map_err(|e| Error::io("listing bank", bank, e))?;
-    for entry in rd {
-        let entry = entry.map_err(|e| Error::io("listing bank", bank, e))?;
-        if let Some(s) = entry
-            .file_name()
-            .to_str()
-            .and_then(schema::parse_shard_file_name)
-        {
-            found.push(s);
-        }
-    }
-    found.sort_unstable();
-    Ok(found)
-}
+pub use super::dir::shards_present;
 
-/// BLAKE3 of a file, hex (read in 1 MiB chunks).
+/// BLAKE3 of a shard file, hex.
 pub fn file_blake3(path: &Path) -> Result<String> {
-    let mut h = blake3::Hasher::new();
-    for_each_chunk(path, |c| {
-        h.update(c);
-    })?;
-    Ok(h.finalize().to_hex().to_string())
+    crate::digest::file_blake3_hex(path).map_err(|msg| Error::shard_file(path, msg))
 }
 
-/// sha256 of a file, hex (for banks written before BLAKE3).
+/// sha256 of a shard file, hex (for banks written before BLAKE3).
 pub fn file_sha256(path: &Path) -> Result<String> {
-    let mut h = Sha256::new();
-    for_each_chunk(path, |c| h.update(c))?;
-    Ok(crate::dataset::hex(&h.finalize()))
-}
-
-/// Feeds a regular file to `each` in 1 MiB chunks.
-fn for_each_chunk(path: &Path, mut each: impl FnMut(&[u8])) -> Result<()> {
-    let mut f = crate::imageio::open_regular(path).map_err(|msg| Error::ShardFile {
-        msg,
-        path: path.to_path_buf(),
-    })?;
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = f
-            .read(&mut buf)
-            .map_err(|e| Error::io("reading", path, e))?;
-        if n == 0 {
-            return Ok(());
-        }
-        each(&buf[..n]);
-    }
+    crate::digest::file_sha256_hex(path).map_err(|msg| Error::shard_file(path, msg))
 }
 
 /// Builds the index from the shards in `bank`. All shards the config implies must be present

@@ -13,7 +13,7 @@ use super::index::{BankIndex, FailedFrame};
 use super::shard::{ShardHeader, TensorInfo, parse_header_bytes, read_shard_header};
 use crate::config::BankConfig;
 use crate::error::{Error, Result};
-use crate::schema::{self, DType, ShardDims, meta, tensor};
+use crate::schema::{self, ShardDims, meta, tensor};
 use std::path::{Path, PathBuf};
 
 /// Fails unless `found` is the format this tool reads; `path` is the file that said it.
@@ -36,7 +36,7 @@ fn read_index_value(root: &Path) -> Result<(serde_json::Value, PathBuf)> {
     std::fs::metadata(&path).map_err(|e| Error::io("reading index", &path, e))?;
     let mut text = String::new();
     std::io::Read::read_to_string(
-        &mut crate::imageio::open_regular(&path).map_err(|m| Error::BankIndex {
+        &mut crate::fsio::open_regular(&path).map_err(|m| Error::BankIndex {
             msg: m,
             path: path.clone(),
         })?,
@@ -118,25 +118,7 @@ pub fn read_index_config(root: &Path) -> Result<BankConfig> {
     })
 }
 
-/// A way a shard's tensors depart from the schema.
-#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
-pub enum SchemaViolation {
-    /// A tensor the schema requires is absent.
-    #[error("missing tensor `{tensor}`")]
-    Missing { tensor: &'static str },
-    /// A tensor has another dtype or shape than the schema's.
-    #[error("tensor `{tensor}` is {} {actual_shape:?}, expected {} {expected_shape:?}", actual_dtype.name(), expected_dtype.name())]
-    Mismatch {
-        tensor: &'static str,
-        expected_dtype: DType,
-        expected_shape: Vec<usize>,
-        actual_dtype: DType,
-        actual_shape: Vec<usize>,
-    },
-    /// A tensor the schema does not know.
-    #[error("unexpected tensor `{tensor}`")]
-    Unexpected { tensor: String },
-}
+pub use crate::schema::SchemaViolation;
 
 /// A shard's checked header and typed metadata.
 #[derive(Clone, Debug)]
@@ -418,7 +400,7 @@ pub fn read_tensor(shard: &ShardFile, name: &'static str) -> Result<Vec<u8>> {
             path: shard.path.clone(),
         })?;
     let path = &shard.path;
-    let mut f = crate::imageio::open_regular(path).map_err(|m| Error::shard_file(path, m))?;
+    let mut f = crate::fsio::open_regular(path).map_err(|m| Error::shard_file(path, m))?;
     f.seek(std::io::SeekFrom::Start(
         shard.header.data_start + t.data_offsets.0 as u64,
     ))

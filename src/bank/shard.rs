@@ -333,7 +333,7 @@ impl ShardHeader {
 /// and the file must have exactly the size the header implies (so a truncated file is caught).
 pub fn read_shard_header(path: &Path) -> Result<ShardHeader> {
     // A regular file only: a FIFO or device under a shard's name is an error, not a hang.
-    let mut f = crate::imageio::open_regular(path).map_err(|m| Error::shard_file(path, m))?;
+    let mut f = crate::fsio::open_regular(path).map_err(|m| Error::shard_file(path, m))?;
     let file_bytes = f
         .metadata()
         .map_err(|e| Error::io("reading shard", path, e))?

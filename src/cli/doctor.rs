@@ -119,7 +119,7 @@ impl DoctorArgs {
             None => None,
         };
         let info = &rt.info;
-        let ffmpeg = viewbank::video::ffmpeg_version();
+        let ffmpeg = viewbank::input::video::ffmpeg_version();
         if self.json {
             print_json(&Report {
                 runtime: info,

@@ -7,7 +7,7 @@ use clap::Args;
 use std::path::PathBuf;
 use viewbank::geometry::{DepthFiles, GeometrySource};
 use viewbank::perturb::PerturbationBounds;
-use viewbank::pipeline::{self, GenerateOptions, Partition, generate};
+use viewbank::pipeline::{self, GenerateOptions, GeometryRequest, Partition, generate};
 
 /// Build a view bank from a dataset directory.
 ///
@@ -67,7 +67,7 @@ pub struct GenerateArgs {
     #[arg(long, default_value_t = pipeline::DEFAULT_FRAMES_PER_SHARD)]
     pub frames_per_shard: u32,
     /// Render views (and store the source image) at WxH pixels, e.g. 128x128; K is scaled.
-    #[arg(long, value_name = "WxH", value_parser = parse_resize)]
+    #[arg(long, value_name = "WxH", value_parser = super::values::parse_resize)]
     pub resize: Option<(u32, u32)>,
     /// Make only the I-th of N contiguous shard ranges ("I/N"); "slurm" reads I from
     /// SLURM_ARRAY_TASK_ID (minus SLURM_ARRAY_TASK_MIN) and N from SLURM_ARRAY_TASK_COUNT;
@@ -104,62 +104,7 @@ pub struct GenerateArgs {
     pub json: bool,
 }
 
-/// Parses `--resize WxH` (pixels, each side 1..=MAX_RESIZE_SIDE).
-pub fn parse_resize(s: &str) -> Result<(u32, u32), String> {
-    let (w, h) = s
-        .split_once(['x', 'X'])
-        .ok_or_else(|| format!("expected WxH (e.g. 128x96), got `{s}`"))?;
-    let w: u32 = w.parse().map_err(|_| format!("bad width in `{s}`"))?;
-    let h: u32 = h.parse().map_err(|_| format!("bad height in `{s}`"))?;
-    let max = pipeline::MAX_RESIZE_SIDE;
-    if w == 0 || h == 0 || w > max || h > max {
-        return Err(format!("--resize sizes must be 1..{max}, got `{s}`"));
-    }
-    Ok((w, h))
-}
-
 impl GenerateArgs {
-    /// The geometry source the flags select, refusing flags that would be ignored.
-    fn geometry_kind(&self) -> anyhow::Result<GeometryKind> {
-        let kind = match (self.geometry, &self.model.model) {
-            (Some(GeometryKind::Depth), Some(_)) => {
-                return Err(viewbank::Error::Config(
-                    "--geometry depth conflicts with --model (which selects MoGe geometry)".into(),
-                )
-                .into());
-            }
-            (Some(GeometryKind::Moge), None) => {
-                return Err(viewbank::Error::Config(
-                    "--geometry moge needs --model PATH.onnx".into(),
-                )
-                .into());
-            }
-            (_, Some(_)) => GeometryKind::Moge,
-            (_, None) if viewbank::lerobot::is_lerobot(&self.dataset) => {
-                return Err(viewbank::Error::Config(format!(
-                    "{} is a LeRobot dataset, which has no depth files: give a geometry model with --model MODEL.onnx (MoGe-2; docs/GEOMETRY.md)",
-                    self.dataset.display()
-                ))
-                .into());
-            }
-            (_, None) => GeometryKind::Depth,
-        };
-        if kind == GeometryKind::Depth {
-            let model_only = [
-                (self.model.edge_rtol.is_some(), "--edge-rtol"),
-                (self.model.model_max_side.is_some(), "--model-max-side"),
-                (self.model.num_tokens.is_some(), "--num-tokens"),
-            ];
-            if let Some((_, flag)) = model_only.iter().find(|(given, _)| *given) {
-                return Err(viewbank::Error::Config(format!(
-                    "{flag} applies to MoGe geometry (--model), not to depth files"
-                ))
-                .into());
-            }
-        }
-        Ok(kind)
-    }
-
     /// Runs the subcommand.
     pub fn run(self) -> anyhow::Result<u8> {
         let partition = match self.partition.as_deref() {
@@ -185,10 +130,15 @@ impl GenerateArgs {
             fail_fast: self.fail_fast,
             strict_manifest: self.strict_manifest,
             lerobot: self.lerobot.options(),
+            geometry: Some(GeometryRequest {
+                kind: self.geometry,
+                model: self.model.model.is_some(),
+                model_flags: self.model.model_only_flags(),
+            }),
             ..GenerateOptions::new(&self.dataset, &self.out)
         }
         .checked()?;
-        let kind = self.geometry_kind()?;
+        let kind = opts.geometry_kind().unwrap_or(GeometryKind::Depth);
         let moge;
         let geometry: &dyn GeometrySource = match kind {
             GeometryKind::Depth => &DepthFiles,

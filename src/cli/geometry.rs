@@ -7,8 +7,8 @@ use clap::Args;
 use rayon::prelude::*;
 use serde::Serialize;
 use std::path::PathBuf;
-use viewbank::dataset::{Dataset, Frame, LoadOptions};
 use viewbank::imageio::{Rgb8, read_rgb, resize_rgb};
+use viewbank::input::{Dataset, Frame, dir::LoadOptions};
 
 /// Run the MoGe-2 model on every frame and write what it saw: metric depth (.npy, metres,
 /// 0 = invalid), the validity mask (PNG, 255 = valid) and a colour-mapped depth PNG (near =
@@ -26,7 +26,7 @@ pub struct GeometryArgs {
     pub out: PathBuf,
     /// Resize each frame to WxH first (K scaled) and treat that as its size; the inference size
     /// rule then applies to it.
-    #[arg(long, value_name = "WxH", value_parser = super::generate::parse_resize)]
+    #[arg(long, value_name = "WxH", value_parser = super::values::parse_resize)]
     pub resize: Option<(u32, u32)>,
     /// The MoGe-2 model options (`--model` etc.; clap ignores this comment on a flattened field).
     #[command(flatten)]

@@ -2,7 +2,7 @@
 
 use clap::Args;
 use std::path::PathBuf;
-use viewbank::lerobot::{
+use viewbank::input::lerobot::{
     CameraColumn, DEFAULT_CHUNK, EpisodeRange, LeRobotOptions, PoseConvention,
 };
 
@@ -20,7 +20,7 @@ pub struct LeRobotArgs {
     pub calibration: Option<PathBuf>,
     /// The image size the calibration's K was made at, when it is not the video's: K is
     /// rescaled per axis to the video size (docs/FORMAT.md's rule).
-    #[arg(long, value_name = "WxH", value_parser = super::generate::parse_resize)]
+    #[arg(long, value_name = "WxH", value_parser = super::values::parse_resize)]
     pub calibration_size: Option<(u32, u32)>,
     /// Per-frame 3×3 intrinsics column, [CAMERA=]COLUMN (CAMERA= is needed with several
     /// cameras).

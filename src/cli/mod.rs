@@ -12,6 +12,7 @@ mod lerobot_args;
 mod model_args;
 mod preview;
 mod progress;
+mod values;
 mod verify;
 
 use clap::{Parser, Subcommand};

@@ -1,17 +1,10 @@
 //! MoGe-2 model flags shared by `generate` and `geometry`.
 
-use clap::{Args, ValueEnum};
+use clap::Args;
 use std::path::PathBuf;
 use viewbank::moge::{Device, MogeOptions, MogeSource, tokens_for_level};
 
-/// Where a frame's metric depth comes from.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum GeometryKind {
-    /// The frame's `depth` file (16-bit PNG × depth_scale, or .npy metres).
-    Depth,
-    /// A MoGe-2 ONNX model (--model), with the calibrated K.
-    Moge,
-}
+pub use viewbank::geometry::GeometryKind;
 
 /// MoGe-2 geometry options.
 #[derive(Args, Debug, Clone)]
@@ -57,6 +50,18 @@ pub struct ModelArgs {
 }
 
 impl ModelArgs {
+    /// The model-only flags given (refused with depth-file geometry).
+    pub fn model_only_flags(&self) -> Vec<&'static str> {
+        [
+            (self.edge_rtol.is_some(), "--edge-rtol"),
+            (self.model_max_side.is_some(), "--model-max-side"),
+            (self.num_tokens.is_some(), "--num-tokens"),
+        ]
+        .into_iter()
+        .filter_map(|(given, flag)| given.then_some(flag))
+        .collect()
+    }
+
     /// The MoGe options when a model is selected.
     pub fn options(&self, model: PathBuf) -> MogeOptions {
         MogeOptions {

@@ -57,21 +57,14 @@ impl PreviewArgs {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
-        let tmp = self
-            .out
-            .with_file_name(format!(".{name}.tmp-{}", std::process::id()));
-        let written = img
-            .save_with_format(&tmp, image::ImageFormat::Png)
-            .with_context(|| format!("writing {}", tmp.display()))
-            .and_then(|()| {
-                std::fs::rename(&tmp, &self.out).with_context(|| {
-                    format!("renaming {} to {}", tmp.display(), self.out.display())
-                })
-            });
-        if written.is_err() {
-            let _ = std::fs::remove_file(&tmp);
-        }
-        written?;
+        let dir = match self.out.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => std::path::PathBuf::from("."),
+        };
+        let mut png = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+            .context("encoding the sheet as PNG")?;
+        viewbank::fsio::write_atomic(&dir, &name, &png)?;
         if !self.quiet {
             eprintln!(
                 "viewbank: wrote {} ({}x{} px: {} frame(s) × {} tiles)",

@@ -13,15 +13,12 @@
 //! once per run; a per-frame image or depth file is hashed each time it is needed, so the
 //! cache stays small however many frames the dataset has.
 
-use crate::dataset::{Frame, ImageAt};
+use crate::digest::file_blake3;
 use crate::error::{Error, Result};
+use crate::input::{Frame, ImageAt};
 use std::collections::HashMap;
-use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
-
-/// Buffers at least this large are hashed with BLAKE3's rayon-parallel update.
-const PARALLEL_HASH_BYTES: usize = 1 << 22;
 
 /// File digests of one run, with the shared files' digests cached.
 #[derive(Default)]
@@ -120,37 +117,6 @@ impl InputDigests {
     }
 }
 
-/// BLAKE3 of a regular file's bytes, in 4 MiB reads; a read that fills the buffer is hashed
-/// with the rayon-parallel update (on the calling rayon pool).
-pub(crate) fn file_blake3(path: &Path) -> std::result::Result<[u8; 32], String> {
-    let mut f = crate::imageio::open_regular(path)?;
-    let mut h = blake3::Hasher::new();
-    let mut buf = vec![0u8; PARALLEL_HASH_BYTES];
-    loop {
-        let n = read_full(&mut f, &mut buf).map_err(|e| format!("cannot read ({e})"))?;
-        if n == PARALLEL_HASH_BYTES {
-            h.update_rayon(&buf);
-        } else {
-            h.update(&buf[..n]);
-            return Ok(*h.finalize().as_bytes());
-        }
-    }
-}
-
-/// Reads until `buf` is full or the file ends; the bytes read.
-fn read_full(f: &mut std::fs::File, buf: &mut [u8]) -> std::io::Result<usize> {
-    let mut n = 0;
-    while n < buf.len() {
-        match f.read(&mut buf[n..]) {
-            Ok(0) => break,
-            Ok(k) => n += k,
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-            Err(e) => return Err(e),
-        }
-    }
-    Ok(n)
-}
-
 /// A path relative to the dataset directory (so that moving the dataset keeps its digests).
 fn relative(root: &Path, path: &Path) -> String {
     path.strip_prefix(root)
@@ -185,17 +151,6 @@ mod tests {
     use super::*;
 
     #[test]
-    fn file_digest_equals_blake3_of_the_bytes_across_the_parallel_threshold() {
-        let dir = tempfile::tempdir().unwrap();
-        for len in [0, 17, PARALLEL_HASH_BYTES, PARALLEL_HASH_BYTES + 5] {
-            let bytes: Vec<u8> = (0..len).map(|i| (i * 31 % 251) as u8).collect();
-            let p = dir.path().join(format!("f{len}"));
-            std::fs::write(&p, &bytes).unwrap();
-            assert_eq!(file_blake3(&p).unwrap(), *blake3::hash(&bytes).as_bytes());
-        }
-    }
-
-    #[test]
     fn fields_are_length_prefixed() {
         let digest = |parts: &[&[u8]]| {
             let mut h = blake3::Hasher::new();
@@ -205,17 +160,5 @@ mod tests {
             h.finalize()
         };
         assert_ne!(digest(&[b"ab", b"c"]), digest(&[b"a", b"bc"]));
-    }
-
-    #[test]
-    fn a_fifo_is_refused_not_waited_on() {
-        let dir = tempfile::tempdir().unwrap();
-        let p = dir.path().join("fifo");
-        let ok = std::process::Command::new("mkfifo")
-            .arg(&p)
-            .status()
-            .unwrap();
-        assert!(ok.success());
-        assert!(file_blake3(&p).unwrap_err().contains("not a regular file"));
     }
 }

@@ -35,7 +35,7 @@ mod writer;
 pub use options::{
     CheckedOptions, DEFAULT_FRAMES_PER_SHARD, DEFAULT_MAX_ATTEMPTS, DEFAULT_MAX_ROTATION_DEG,
     DEFAULT_MAX_TRANSLATION_M, DEFAULT_MIN_COVERAGE, DEFAULT_SEED, DEFAULT_VIEWS, GenerateOptions,
-    MAX_RESIZE_SIDE,
+    GeometryRequest, MAX_RESIZE_SIDE,
 };
 pub use partition::Partition;
 pub use plan::{Budget, ShardLayout, available_cores, worker_threads};

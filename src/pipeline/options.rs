@@ -3,7 +3,8 @@
 
 use super::partition::Partition;
 use crate::error::{Error, Result};
-use crate::lerobot::{LeRobotOptions, is_lerobot};
+use crate::geometry::GeometryKind;
+use crate::input::{InputFormat, InputOptions, dir::LoadOptions, lerobot::LeRobotOptions};
 use crate::perturb::PerturbationBounds;
 use std::path::PathBuf;
 
@@ -59,6 +60,21 @@ pub struct GenerateOptions {
     pub strict_manifest: bool,
     /// How to read a LeRobot dataset (cameras, calibration, frames, chunk).
     pub lerobot: LeRobotOptions,
+    /// The geometry flags as given (the CLI's); [`GenerateOptions::checked`] settles them into
+    /// [`CheckedOptions::geometry_kind`], from which the caller builds the source. `None`: the
+    /// caller picks the source itself (library use).
+    pub geometry: Option<GeometryRequest>,
+}
+
+/// The geometry flags as given.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct GeometryRequest {
+    /// `--geometry`, when given.
+    pub kind: Option<GeometryKind>,
+    /// Whether a model was given (`--model`).
+    pub model: bool,
+    /// The model-only flags that were given (`--edge-rtol`, `--model-max-side`, ...).
+    pub model_flags: Vec<&'static str>,
 }
 
 impl GenerateOptions {
@@ -80,6 +96,7 @@ impl GenerateOptions {
             fail_fast: false,
             strict_manifest: false,
             lerobot: LeRobotOptions::default(),
+            geometry: None,
         }
     }
 
@@ -120,29 +137,108 @@ impl GenerateOptions {
                 "--resize must be WxH with W, H ≥ 1, got {w}x{h}"
             )));
         }
+        let format = InputFormat::detect(&self.dataset);
+        self.check_input_flags(format)?;
+        let geometry_kind = self.check_geometry(format)?;
+        Ok(CheckedOptions {
+            opts: self,
+            format,
+            geometry_kind,
+        })
+    }
+
+    /// The input format's own flags: only for that format, and in range.
+    fn check_input_flags(&self, format: InputFormat) -> Result<()> {
         let flags = self.lerobot.given_flags();
-        if !flags.is_empty() && !is_lerobot(&self.dataset) {
+        if !flags.is_empty() && format != InputFormat::LeRobot {
             return Err(Error::Config(format!(
                 "{} only apply to LeRobot datasets (a directory with meta/info.json); {} is not one",
                 flags.join(", "),
                 self.dataset.display()
             )));
         }
-        Ok(CheckedOptions(self))
+        if self.lerobot.every == 0 {
+            return Err(Error::Config("--every must be at least 1".into()));
+        }
+        if self.lerobot.chunk == 0 {
+            return Err(Error::Config("--chunk must be at least 1".into()));
+        }
+        Ok(())
+    }
+
+    /// The geometry source the flags select, refusing flags that would be ignored.
+    fn check_geometry(&self, format: InputFormat) -> Result<Option<GeometryKind>> {
+        let Some(g) = &self.geometry else {
+            return Ok(None);
+        };
+        let kind = match (g.kind, g.model) {
+            (Some(GeometryKind::Depth), true) => {
+                return Err(Error::Config(
+                    "--geometry depth conflicts with --model (which selects MoGe geometry)".into(),
+                ));
+            }
+            (Some(GeometryKind::Moge), false) => {
+                return Err(Error::Config(
+                    "--geometry moge needs --model PATH.onnx".into(),
+                ));
+            }
+            (_, true) => GeometryKind::Moge,
+            (_, false) if format == InputFormat::LeRobot => {
+                return Err(Error::Config(format!(
+                    "{} is a LeRobot dataset, which has no depth files: give a geometry model with --model MODEL.onnx (MoGe-2; docs/GEOMETRY.md)",
+                    self.dataset.display()
+                )));
+            }
+            (_, false) => GeometryKind::Depth,
+        };
+        if kind == GeometryKind::Depth
+            && let Some(flag) = g.model_flags.first()
+        {
+            return Err(Error::Config(format!(
+                "{flag} applies to MoGe geometry (--model), not to depth files"
+            )));
+        }
+        Ok(Some(kind))
     }
 }
 
-/// [`GenerateOptions`] that passed [`GenerateOptions::checked`]; read them through `Deref`.
+/// [`GenerateOptions`] that passed [`GenerateOptions::checked`], with what the check settled
+/// (the input format, the geometry source); read the options through `Deref`.
 #[derive(Clone, Debug)]
-pub struct CheckedOptions(GenerateOptions);
+pub struct CheckedOptions {
+    opts: GenerateOptions,
+    format: InputFormat,
+    geometry_kind: Option<GeometryKind>,
+}
+
+impl CheckedOptions {
+    /// The dataset's format.
+    pub fn format(&self) -> InputFormat {
+        self.format
+    }
+
+    /// The geometry source the flags select (`None` when no flags were given).
+    pub fn geometry_kind(&self) -> Option<GeometryKind> {
+        self.geometry_kind
+    }
+
+    /// The settings of the input formats.
+    pub fn input_options(&self) -> InputOptions {
+        InputOptions {
+            dir: LoadOptions {
+                strict: self.opts.strict_manifest,
+            },
+            lerobot: self.opts.lerobot.clone(),
+        }
+    }
+}
 
 impl std::ops::Deref for CheckedOptions {
     type Target = GenerateOptions;
     fn deref(&self) -> &GenerateOptions {
-        &self.0
+        &self.opts
     }
 }
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -7,49 +7,13 @@ use super::options::CheckedOptions;
 use super::pool::Buffers;
 use crate::bank::shard::MAX_HEADER_BYTES;
 use crate::config::BankConfig;
-use crate::dataset::{Dataset, Frame, LoadOptions};
 use crate::error::{Error, Result};
 use crate::geometry::GeometrySource;
+use crate::input::{Dataset, Frame};
+pub use crate::schema::ShardLayout;
 use crate::schema::{self, ShardDims};
 use std::collections::HashSet;
-use std::ops::Range;
 use std::path::Path;
-
-/// Which manifest frames each shard holds: shard s covers `[s·F, (s+1)·F)`, cut at the
-/// manifest's end. Every part of the pipeline (and `index`, `verify`) uses this one formula.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct ShardLayout {
-    /// Frames per shard F (≥ 1).
-    pub frames_per_shard: usize,
-    /// Frames in the manifest.
-    pub manifest_frames: usize,
-}
-
-impl ShardLayout {
-    /// The layout of a `manifest_frames`-frame manifest cut into shards of `frames_per_shard`.
-    pub fn new(frames_per_shard: usize, manifest_frames: usize) -> Self {
-        ShardLayout {
-            frames_per_shard: frames_per_shard.max(1),
-            manifest_frames,
-        }
-    }
-
-    /// Number of shards of the bank.
-    pub fn shards(&self) -> usize {
-        self.manifest_frames.div_ceil(self.frames_per_shard)
-    }
-
-    /// The manifest frame indices of shard `s` (empty past the last shard).
-    pub fn frames(&self, s: usize) -> Range<usize> {
-        let start = s
-            .saturating_mul(self.frames_per_shard)
-            .min(self.manifest_frames);
-        let end = start
-            .saturating_add(self.frames_per_shard)
-            .min(self.manifest_frames);
-        start..end
-    }
-}
 
 /// Threads, queue bounds and pool sizes of a run. Memory is bounded by these, not by the
 /// dataset (docs/SCALING.md has the resulting memory model).
@@ -369,30 +333,19 @@ fn preflight_memory(
     Ok(())
 }
 
-/// Loads the frames this partition's shards hold: a LeRobot dataset reads only those rows,
-/// viewbank's directory format parses only those manifest lines.
+/// Loads the frames this partition's shards hold, from whatever format the dataset is in (a
+/// LeRobot dataset reads only those rows, viewbank's directory format parses only those
+/// manifest lines).
 pub fn load_window(opts: &CheckedOptions) -> Result<Dataset> {
-    let window = |total: usize| {
-        let layout = ShardLayout::new(opts.frames_per_shard as usize, total);
-        let shards = opts.partition.shards(layout.shards());
-        if shards.is_empty() {
-            0..0
-        } else {
-            layout.frames(shards.start).start..layout.frames(shards.end - 1).end
-        }
+    let input = crate::input::open_input(&opts.dataset, &opts.input_options())?;
+    let layout = ShardLayout::new(opts.frames_per_shard as usize, input.total_frames());
+    let shards = opts.partition.shards(layout.shards());
+    let window = if shards.is_empty() {
+        0..0
+    } else {
+        layout.frames(shards.start).start..layout.frames(shards.end - 1).end
     };
-    if crate::lerobot::is_lerobot(&opts.dataset) {
-        let opened = crate::lerobot::open(&opts.dataset, &opts.lerobot)?;
-        let w = window(opened.total_frames());
-        return opened.load(w);
-    }
-    Dataset::load_window(
-        &opts.dataset,
-        LoadOptions {
-            strict: opts.strict_manifest,
-        },
-        window,
-    )
+    input.load(window)
 }
 
 /// The bank's image size: `--resize`, or the one size all frames share.

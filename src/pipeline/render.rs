@@ -9,9 +9,9 @@
 use super::plan::Plan;
 use super::pool::ViewBuffers;
 use crate::bank::FailedFrame;
-use crate::dataset::Frame;
 use crate::error::{Error, Result};
 use crate::imageio::{DepthMap, Rgb8, resize_rgb};
+use crate::input::Frame;
 use crate::perturb::frame_rng;
 use crate::schema::FrameRecord;
 use crate::splat::{SplatScratch, coverage, splat_view};

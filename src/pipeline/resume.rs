@@ -5,7 +5,7 @@
 use super::plan::Plan;
 use crate::bank::lock::{BankLock, partition_lock_name};
 use crate::bank::reader::{self, ShardFile};
-use crate::bank::{FailedFrame, index::shards_present};
+use crate::bank::{FailedFrame, dir};
 use crate::config::BankConfig;
 use crate::error::{Error, Result};
 use crate::schema;
@@ -98,38 +98,19 @@ fn prepare_out_dir(plan: &Plan<'_>, mine: &[usize]) -> Result<()> {
                 diff: plan.config.diff(&cfg),
             });
         }
-        for s in shards_present(out)? {
-            remove(&out.join(schema::shard_file_name(s)))?;
+        for s in dir::shards_present(out)? {
+            dir::remove(&out.join(schema::shard_file_name(s)))?;
         }
         let index = out.join(schema::INDEX_FILE);
         if index.exists() {
-            remove(&index)?;
+            dir::remove(&index)?;
         }
     }
-    let rd = std::fs::read_dir(out).map_err(|e| Error::io("listing output directory", out, e))?;
-    for entry in rd.flatten() {
-        let name = entry.file_name().to_string_lossy().into_owned();
-        if !schema::is_temp_file_name(&name) {
-            continue;
-        }
-        let target = name
-            .trim_start_matches('.')
-            .split(".tmp-")
-            .next()
-            .unwrap_or("");
-        let ours = match schema::parse_shard_file_name(target) {
-            Some(s) => mine.contains(&s),
-            None => target == schema::INDEX_FILE && plan.opts.partition.count == 1,
-        };
-        if ours {
-            remove(&entry.path())?;
-        }
-    }
-    Ok(())
-}
-
-fn remove(path: &Path) -> Result<()> {
-    std::fs::remove_file(path).map_err(|e| Error::io("removing", path, e))
+    let single = plan.opts.partition.count == 1;
+    dir::remove_temps(out, |t| match t.shard {
+        Some(s) => mine.contains(&s),
+        None => t.is_index() && single,
+    })
 }
 
 /// The config of a bank already in `out` (from `index.json`, else from its first shard with a
@@ -139,7 +120,7 @@ fn existing_config(out: &Path) -> Result<Option<(BankConfig, PathBuf)>> {
     if index.exists() {
         return Ok(Some((reader::read_index_config(out)?, index)));
     }
-    for s in shards_present(out)? {
+    for s in dir::shards_present(out)? {
         let path = out.join(schema::shard_file_name(s));
         if let Ok(shard) = ShardFile::open_header(&path)
             && let Ok(c) = shard.config()

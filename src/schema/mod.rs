@@ -7,6 +7,14 @@ use crate::camera::Intrinsics;
 use nalgebra::Matrix4;
 use std::borrow::Cow;
 
+mod layout;
+mod source;
+mod violation;
+
+pub use layout::{ShardLayout, parse_shard_file_name, shard_file_name};
+pub use source::LeRobotRow;
+pub use violation::SchemaViolation;
+
 /// The format tag in every shard's `__metadata__` and in `index.json`.
 pub const FORMAT: &str = "viewbank/1";
 /// The bank's index file.
@@ -190,7 +198,7 @@ pub struct FrameRecord {
     /// `T` validity flags of the action chunk (all true when the input has none).
     pub action_valid: Option<Vec<bool>>,
     /// The LeRobot row of the frame (LeRobot inputs).
-    pub lerobot: Option<crate::dataset::LeRobotRow>,
+    pub lerobot: Option<LeRobotRow>,
 }
 
 /// Byte chunks of a tensor's data, concatenated in order.
@@ -415,25 +423,6 @@ pub fn encode_tensor(name: &str, records: &mut [FrameRecord]) -> Option<Chunks> 
 /// Whether a shard of these dimensions stores its images first (see [`shard_tensors`]).
 pub fn views_first(d: &ShardDims) -> bool {
     (d.height * d.width).is_multiple_of(8)
-}
-
-/// File name of shard s: `shard-NNNNN.safetensors`.
-pub fn shard_file_name(shard: usize) -> String {
-    format!("shard-{shard:05}.safetensors")
-}
-
-/// Parses a shard file name back to its number.
-pub fn parse_shard_file_name(name: &str) -> Option<usize> {
-    let digits = name.strip_prefix("shard-")?.strip_suffix(".safetensors")?;
-    if digits.len() != 5 || !digits.bytes().all(|b| b.is_ascii_digit()) {
-        return None;
-    }
-    digits.parse().ok()
-}
-
-/// Whether a file name is a temporary file of this tool (left by a killed run).
-pub fn is_temp_file_name(name: &str) -> bool {
-    name.starts_with('.') && name.contains(".tmp-")
 }
 
 #[cfg(test)]

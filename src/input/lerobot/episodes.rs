@@ -2,8 +2,8 @@
 //! `index` range) and which data / video files each episode has, and the task strings.
 
 use super::info::{Info, Version, fill_template};
-use super::table::{Table, as_f64, as_i64, as_str, get};
 use crate::error::{Error, Result};
+use crate::input::parquet::{Table, as_f64, as_i64, as_str, get};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

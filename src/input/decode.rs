@@ -2,14 +2,16 @@
 //! camera, reading forward, never a seek per frame) and PNG bytes inside a data parquet.
 //! Used by the pipeline's geometry stage, which asks for frames in manifest order.
 
-use super::table::{Table, as_i64, get, image_bytes};
-use crate::dataset::{Frame, ImageAt};
+use super::parquet::{Table, as_i64, get, image_bytes};
 use crate::error::{Error, Result};
 use crate::imageio::{Rgb8, decode_rgb, read_rgb_at_most};
-use crate::video::VideoDecoder;
+use crate::input::video::VideoDecoder;
+use crate::input::{Frame, ImageAt};
 use std::collections::HashMap;
 use std::path::PathBuf;
 
+/// LeRobot's timestamp tolerance, seconds (a video frame matches a row within it).
+pub const TOLERANCE_S: f64 = 1e-4;
 /// A later frame more than this far ahead of a decoder's position restarts it with one seek
 /// instead of decoding the gap, seconds.
 pub const SEEK_GAP_S: f64 = 5.0;
@@ -71,9 +73,8 @@ impl FrameDecoder {
     fn video_frame(&mut self, frame: &Frame, time_s: f64) -> std::result::Result<Vec<u8>, String> {
         let reuse = self.videos.get(&frame.camera).is_some_and(|d| {
             d.path() == frame.image
-                && d.last_time_s().is_none_or(|last| {
-                    time_s > last - super::TOLERANCE_S && time_s - last < SEEK_GAP_S
-                })
+                && d.last_time_s()
+                    .is_none_or(|last| time_s > last - TOLERANCE_S && time_s - last < SEEK_GAP_S)
         });
         if !reuse {
             let start = (time_s - SEEK_MARGIN_S).max(0.0);
@@ -81,7 +82,7 @@ impl FrameDecoder {
             self.videos.insert(frame.camera.clone(), d);
         }
         let d = self.videos.get_mut(&frame.camera).ok_or("no decoder")?;
-        d.frame_at(time_s, super::TOLERANCE_S)
+        d.frame_at(time_s, TOLERANCE_S)
     }
 
     fn image_row(&mut self, frame: &Frame, column: &str, index: u64) -> Result<Vec<u8>> {

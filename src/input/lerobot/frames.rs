@@ -1,0 +1,136 @@
+//! One bank frame from a selected row and camera: id, where its pixels are (a video time or
+//! an image column), calibration, task, action chunk with its validity, and the source row.
+
+use super::Opened;
+use super::camera_plan::CameraPlan;
+use super::episodes::Episode;
+use super::rows::RowData;
+use crate::error::{Error, Result};
+use crate::input::frame::{Actions, Frame, ImageAt, LeRobotRow};
+use std::collections::HashMap;
+use std::path::Path;
+
+impl Opened {
+    pub(super) fn frame(
+        &self,
+        pos: usize,
+        e: &Episode,
+        j: u64,
+        cam: &CameraPlan,
+        data: &HashMap<u64, RowData>,
+    ) -> Result<Frame> {
+        let id = format!("{}/ep{:06}/{:06}", cam.key, e.index, j);
+        let index = e.from_index + j;
+        let err = |msg: String, path: &Path| Error::Frame {
+            frame_id: id.clone(),
+            msg: format!("episode {}, frame {j}: {msg}", e.index),
+            path: path.to_path_buf(),
+        };
+        let row = data
+            .get(&index)
+            .ok_or_else(|| err(format!("no data row with index {index}"), &e.data_file))?;
+        if row.episode_index != e.index as i64 || row.frame_index != j as i64 {
+            return Err(err(
+                format!(
+                    "the row with index {index} is episode {} frame {}; the episode metadata puts episode {} frame {j} there",
+                    row.episode_index, row.frame_index, e.index
+                ),
+                &e.data_file,
+            ));
+        }
+        let (k, cam_from_robot) = self
+            .calibration(cam, row)
+            .map_err(|m| err(m, &e.data_file))?;
+        let (image, image_at) = match e.videos.get(&cam.key) {
+            Some(v) => (
+                v.file.clone(),
+                ImageAt::VideoTime(v.from_timestamp_s + f64::from(row.timestamp)),
+            ),
+            None => (
+                e.data_file.clone(),
+                ImageAt::ParquetRow {
+                    column: cam.key.clone(),
+                    index,
+                },
+            ),
+        };
+        let instruction = self
+            .meta
+            .tasks
+            .get(&row.task_index)
+            .cloned()
+            .ok_or_else(|| {
+                err(
+                    format!(
+                        "task_index {} is not in the dataset's tasks",
+                        row.task_index
+                    ),
+                    &self.info.path,
+                )
+            })?;
+        let (actions, action_valid) = match self.has_action {
+            None => (None, None),
+            Some(d) => {
+                let (a, v) = self
+                    .action_chunk(e, j, d, data)
+                    .map_err(|m| err(m, &e.data_file))?;
+                (Some(a), Some(v))
+            }
+        };
+        Ok(Frame {
+            index: pos,
+            line: 0,
+            id,
+            camera: cam.key.clone(),
+            image,
+            image_at,
+            depth: None,
+            width: cam.width,
+            height: cam.height,
+            k,
+            cam_from_robot,
+            depth_scale: crate::input::DEFAULT_DEPTH_SCALE,
+            episode: Some(format!("ep{:06}", e.index)),
+            instruction: Some(instruction),
+            actions,
+            action_valid,
+            state: row.state.clone(),
+            lerobot: Some(LeRobotRow {
+                index: index as i64,
+                episode_index: row.episode_index,
+                frame_index: row.frame_index,
+                timestamp: row.timestamp,
+                task_index: row.task_index,
+            }),
+        })
+    }
+
+    /// The `--chunk` actions of episode `e` from its frame `j` on (the last one repeated past
+    /// the episode's end) and which positions are real.
+    fn action_chunk(
+        &self,
+        e: &Episode,
+        j: u64,
+        dims: usize,
+        data: &HashMap<u64, RowData>,
+    ) -> std::result::Result<(Actions, Vec<bool>), String> {
+        let t = self.opts.chunk;
+        let (mut values, mut valid) = (Vec::with_capacity(t * dims), Vec::with_capacity(t));
+        for step in 0..t as u64 {
+            let index = e.from_index + (j + step).min(e.length - 1);
+            let r = data
+                .get(&index)
+                .ok_or_else(|| format!("no data row with index {index}"))?;
+            values.extend(r.action.clone().unwrap_or_default());
+            valid.push(j + step < e.length);
+        }
+        Ok((
+            Actions {
+                steps: t,
+                dims,
+                data: values,
+            },
+            valid,
+        ))
+    }
+}

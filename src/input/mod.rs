@@ -1,0 +1,110 @@
+//! Input formats, as siblings behind one interface. [`open_input`] detects the format of a
+//! dataset path and opens it (metadata only); the [`Input`] it returns counts the frames and
+//! loads any window of them as a [`Dataset`] of [`Frame`]s, the one frame model everything
+//! after `Plan::new` sees.
+//!
+//! | format | detected by | module |
+//! |---|---|---|
+//! | viewbank's directory format | `frames.jsonl` + `cameras.json` (the default) | [`dir`] |
+//! | LeRobot v2.1 / v3.0 | `meta/info.json` | [`lerobot`] |
+//!
+//! Shared pieces: the frame model ([`frame`]), `cameras.json` ([`cameras`]), calibration
+//! columns ([`calibration`]), path confinement ([`confine`]), parquet reading ([`parquet`]) and
+//! the decoding of every format's images and videos ([`decode`], [`video`]).
+//! docs/ARCHITECTURE.md says how to add a format.
+
+pub mod calibration;
+pub mod cameras;
+pub mod confine;
+pub mod decode;
+pub mod dir;
+pub mod frame;
+pub mod lerobot;
+pub mod parquet;
+pub mod video;
+
+pub use frame::{Actions, Camera, DEFAULT_DEPTH_SCALE, Dataset, Frame, ImageAt, LeRobotRow};
+
+use crate::error::Result;
+use std::ops::Range;
+use std::path::Path;
+
+/// The formats [`open_input`] knows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum InputFormat {
+    /// viewbank's directory format (`cameras.json` + `frames.jsonl`).
+    Directory,
+    /// A LeRobot dataset (`meta/info.json`).
+    LeRobot,
+}
+
+impl InputFormat {
+    /// The format of the dataset at `path`.
+    pub fn detect(path: &Path) -> InputFormat {
+        if lerobot::is_lerobot(path) {
+            InputFormat::LeRobot
+        } else {
+            InputFormat::Directory
+        }
+    }
+
+    /// The format's name in messages.
+    pub fn name(self) -> &'static str {
+        match self {
+            InputFormat::Directory => "viewbank directory",
+            InputFormat::LeRobot => "LeRobot",
+        }
+    }
+}
+
+/// The settings of every input format (each format reads its own; the options check refuses
+/// flags of another format than the dataset's).
+#[derive(Clone, Debug, Default)]
+pub struct InputOptions {
+    /// The directory format's settings.
+    pub dir: dir::LoadOptions,
+    /// LeRobot's settings.
+    pub lerobot: lerobot::LeRobotOptions,
+}
+
+/// A dataset opened for a run: its metadata read, no frame parsed yet.
+pub trait Input {
+    /// Its format.
+    fn format(&self) -> InputFormat;
+    /// Frames in the whole dataset (all partitions).
+    fn total_frames(&self) -> usize;
+    /// The frames `window` (positions `0..total_frames()`), checked, as a [`Dataset`].
+    fn load(&self, window: Range<usize>) -> Result<Dataset>;
+}
+
+impl Input for dir::Opened {
+    fn format(&self) -> InputFormat {
+        InputFormat::Directory
+    }
+    fn total_frames(&self) -> usize {
+        dir::Opened::total_frames(self)
+    }
+    fn load(&self, window: Range<usize>) -> Result<Dataset> {
+        dir::Opened::load(self, window)
+    }
+}
+
+impl Input for lerobot::Opened {
+    fn format(&self) -> InputFormat {
+        InputFormat::LeRobot
+    }
+    fn total_frames(&self) -> usize {
+        lerobot::Opened::total_frames(self)
+    }
+    fn load(&self, window: Range<usize>) -> Result<Dataset> {
+        lerobot::Opened::load(self, window)
+    }
+}
+
+/// Detects the format of the dataset at `path` and opens it.
+pub fn open_input(path: &Path, opts: &InputOptions) -> Result<Box<dyn Input>> {
+    Ok(match InputFormat::detect(path) {
+        InputFormat::Directory => Box::new(dir::open(path, opts.dir)?),
+        InputFormat::LeRobot => Box::new(lerobot::open(path, &opts.lerobot)?),
+    })
+}
