@@ -30,18 +30,7 @@ pub enum ActionRepr {
     Delta,
 }
 
-impl std::str::FromStr for ActionRepr {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "absolute" => Ok(ActionRepr::Absolute),
-            "delta" => Ok(ActionRepr::Delta),
-            _ => Err(format!(
-                "unknown action representation `{s}` (absolute, delta)"
-            )),
-        }
-    }
-}
+crate::named_by_serde!(ActionRepr => "action representation");
 
 /// `p ↦ pos · p + offset`, `q ↦ quat · q` (then canonicalized), gripper unchanged.
 #[derive(Clone, Copy, Debug, PartialEq)]

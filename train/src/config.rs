@@ -32,15 +32,6 @@ pub enum Variant {
 }
 
 impl Variant {
-    /// The variants' names, as `--variant` takes them.
-    pub const ALL: [&'static str; 5] = [
-        "robot-frame",
-        "oc-vla",
-        "oc-vla+synth",
-        "oc-vla+equiv",
-        "oc-vla++",
-    ];
-
     /// The frame the targets are in.
     pub fn frame(self) -> TargetFrame {
         match self {
@@ -60,13 +51,7 @@ impl Variant {
     }
 }
 
-impl std::str::FromStr for Variant {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        serde_json::from_value(serde_json::Value::String(s.to_string()))
-            .map_err(|_| format!("unknown variant `{s}` ({})", Variant::ALL.join(", ")))
-    }
-}
+crate::named_by_serde!(Variant => "variant");
 
 /// The generative model family.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -78,16 +63,7 @@ pub enum Generator {
     Flow,
 }
 
-impl std::str::FromStr for Generator {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "ddpm" => Ok(Generator::Ddpm),
-            "flow" => Ok(Generator::Flow),
-            _ => Err(format!("unknown generator `{s}` (ddpm, flow)")),
-        }
-    }
-}
+crate::named_by_serde!(Generator => "generator");
 
 /// Everything that determines a training run's numbers (saved in every checkpoint; a resumed
 /// run must have the same).

@@ -23,11 +23,11 @@ use crate::rng::{self, normals, rng_for};
 use crate::schedule::{Ddpm, flow};
 use crate::trainer::psi;
 use candle_core::{Device, Tensor};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 /// Which frames to evaluate.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum EvalSplit {
     /// The frames held out from training (the default).
@@ -36,17 +36,7 @@ pub enum EvalSplit {
     All,
 }
 
-impl std::str::FromStr for EvalSplit {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "heldout" => Ok(EvalSplit::Heldout),
-            "train" => Ok(EvalSplit::Train),
-            "all" => Ok(EvalSplit::All),
-            _ => Err(format!("unknown split `{s}` (heldout, train, all)")),
-        }
-    }
-}
+crate::named_by_serde!(EvalSplit => "split");
 
 /// Mean errors over valid positions, and the final position's errors and success rate.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]

@@ -22,6 +22,7 @@ pub mod error;
 pub mod eval;
 pub mod loader;
 pub mod model;
+pub mod names;
 pub mod objectives;
 pub mod optim;
 pub mod pose;

@@ -66,16 +66,7 @@ pub enum Pool {
     SpatialSoftmax,
 }
 
-impl std::str::FromStr for Pool {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "avg" => Ok(Pool::Avg),
-            "spatial-softmax" => Ok(Pool::SpatialSoftmax),
-            _ => Err(format!("unknown pool `{s}` (avg, spatial-softmax)")),
-        }
-    }
-}
+crate::named_by_serde!(Pool => "pool");
 
 impl Pool {
     /// Image features per channel.

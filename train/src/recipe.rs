@@ -21,16 +21,7 @@ pub enum Normalization {
     Zscore,
 }
 
-impl std::str::FromStr for Normalization {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "minmax" => Ok(Normalization::Minmax),
-            "zscore" => Ok(Normalization::Zscore),
-            _ => Err(format!("unknown normalization `{s}` (minmax, zscore)")),
-        }
-    }
-}
+crate::named_by_serde!(Normalization => "normalization");
 
 /// DDIM timestep spacing, as diffusers' `timestep_spacing`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -46,28 +37,12 @@ pub enum DdimSpacing {
     Linspace,
 }
 
-impl std::str::FromStr for DdimSpacing {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "leading" => Ok(DdimSpacing::Leading),
-            "trailing" => Ok(DdimSpacing::Trailing),
-            "linspace" => Ok(DdimSpacing::Linspace),
-            _ => Err(format!(
-                "unknown DDIM spacing `{s}` (leading, trailing, linspace)"
-            )),
-        }
-    }
-}
+crate::named_by_serde!(DdimSpacing => "DDIM spacing");
 
 impl DdimSpacing {
     /// The flag's name (`leading`, `trailing`, `linspace`).
     pub fn name(self) -> &'static str {
-        match self {
-            DdimSpacing::Leading => "leading",
-            DdimSpacing::Trailing => "trailing",
-            DdimSpacing::Linspace => "linspace",
-        }
+        crate::names::name(&self)
     }
 
     /// The `n` DDIM timesteps of a `steps`-step DDPM, descending (n is clamped to 1..=T).
@@ -244,19 +219,7 @@ pub enum EqWeighting {
 /// γ of [`EqWeighting::SnrCap`] (Min-SNR's default).
 pub const SNR_CAP_GAMMA: f64 = 5.0;
 
-impl std::str::FromStr for EqWeighting {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "none" => Ok(EqWeighting::None),
-            "alpha-bar" => Ok(EqWeighting::AlphaBar),
-            "snr-cap" => Ok(EqWeighting::SnrCap),
-            _ => Err(format!(
-                "unknown L_eq weighting `{s}` (none, alpha-bar, snr-cap)"
-            )),
-        }
-    }
-}
+crate::named_by_serde!(EqWeighting => "L_eq weighting");
 
 impl EqWeighting {
     /// The weight of a sample at DDPM timestep `t`.
@@ -285,16 +248,7 @@ pub enum FlowTime {
     Pi0,
 }
 
-impl std::str::FromStr for FlowTime {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "paper" => Ok(FlowTime::Paper),
-            "pi0" => Ok(FlowTime::Pi0),
-            _ => Err(format!("unknown flow time `{s}` (paper, pi0)")),
-        }
-    }
-}
+crate::named_by_serde!(FlowTime => "flow time");
 
 impl FlowTime {
     /// τ (our convention: 0 noise, 1 data) from u ~ U[0, 1).

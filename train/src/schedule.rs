@@ -15,16 +15,7 @@ pub enum BetaSchedule {
     Linear,
 }
 
-impl std::str::FromStr for BetaSchedule {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "cosine" => Ok(BetaSchedule::Cosine),
-            "linear" => Ok(BetaSchedule::Linear),
-            _ => Err(format!("unknown beta schedule `{s}` (cosine, linear)")),
-        }
-    }
-}
+crate::named_by_serde!(BetaSchedule => "beta schedule");
 
 /// A discrete DDPM: timesteps `t = 0..T−1`, `x_t = α_t A + σ_t ε` with `α_t = √ᾱ_t`,
 /// `σ_t = √(1 − ᾱ_t)`, `ᾱ_t = Π_{i≤t} (1 − β_i)`.

@@ -157,24 +157,15 @@ pub struct TrainArgs {
 }
 
 /// `--state-frame`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 enum StateFrameArg {
     Auto,
     Camera,
     Robot,
 }
 
-impl std::str::FromStr for StateFrameArg {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "auto" => Ok(StateFrameArg::Auto),
-            "camera" => Ok(StateFrameArg::Camera),
-            "robot" => Ok(StateFrameArg::Robot),
-            _ => Err(format!("unknown state frame `{s}` (auto, camera, robot)")),
-        }
-    }
-}
+viewbank_train::named_by_serde!(StateFrameArg => "state frame");
 
 impl TrainArgs {
     fn config(&self) -> TrainConfig {
@@ -285,5 +276,21 @@ impl TrainArgs {
             println!("{j}");
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::StateFrameArg;
+
+    #[test]
+    fn state_frames_parse_by_their_serde_names() {
+        assert_eq!("auto".parse(), Ok(StateFrameArg::Auto));
+        assert_eq!("camera".parse(), Ok(StateFrameArg::Camera));
+        assert_eq!("robot".parse(), Ok(StateFrameArg::Robot));
+        assert_eq!(
+            "x".parse::<StateFrameArg>(),
+            Err("unknown state frame `x` (auto, camera, robot)".to_string())
+        );
     }
 }
