@@ -20,6 +20,7 @@ pub mod conv;
 pub mod data;
 pub mod error;
 pub mod eval;
+pub mod inference;
 pub mod loader;
 pub mod model;
 pub mod names;
