@@ -58,23 +58,23 @@ impl FrameChange {
     pub fn identity() -> FrameChange {
         Self::from_rigid(
             &Rigid {
-                r: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
-                t: [0.0; 3],
+                rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+                translation: [0.0; 3],
             },
             ActionRepr::Absolute,
         )
     }
 
     fn from_rigid(b_from_a: &Rigid, repr: ActionRepr) -> FrameChange {
-        let q: Quat = pose::quat_from_rot(&b_from_a.r);
+        let q: Quat = pose::quat_from_rot(&b_from_a.rotation);
         match repr {
             ActionRepr::Absolute => FrameChange {
-                pos: b_from_a.r,
-                offset: b_from_a.t,
+                pos: b_from_a.rotation,
+                offset: b_from_a.translation,
                 quat: pose::quat_left_matrix(&q),
             },
             ActionRepr::Delta => FrameChange {
-                pos: b_from_a.r,
+                pos: b_from_a.rotation,
                 offset: [0.0; 3],
                 quat: pose::quat_conjugation_matrix(&q),
             },

@@ -20,25 +20,32 @@ use rayon::prelude::*;
 /// Geometry of one convolution's unfolding.
 #[derive(Clone, Copy, Debug)]
 struct Geometry {
-    c: usize,
-    h: usize,
-    w: usize,
-    k: usize,
+    /// Input channels C.
+    channels: usize,
+    /// Input height H.
+    height: usize,
+    /// Input width W.
+    width: usize,
+    /// Kernel side k (square kernels).
+    kernel: usize,
+    /// Zero padding on every side.
     pad: usize,
     stride: usize,
+    /// Output height oh.
     oh: usize,
+    /// Output width ow.
     ow: usize,
 }
 
 impl Geometry {
     /// Elements of one image `[C, H, W]`.
     fn image_len(&self) -> usize {
-        self.c * self.h * self.w
+        self.channels * self.height * self.width
     }
 
     /// Rows of the columns: one per (channel, tap), `C·k·k`.
     fn rows(&self) -> usize {
-        self.c * self.k * self.k
+        self.channels * self.kernel * self.kernel
     }
 
     /// Output pixels of one image, `oh·ow`.
@@ -48,14 +55,18 @@ impl Geometry {
 
     /// Row `r` as (channel, ky, kx).
     fn tap(&self, r: usize) -> (usize, usize, usize) {
-        (r / (self.k * self.k), (r / self.k) % self.k, r % self.k)
+        (
+            r / (self.kernel * self.kernel),
+            (r / self.kernel) % self.kernel,
+            r % self.kernel,
+        )
     }
 
     /// The output columns `ox` whose tap `kx` lands inside the image, as a range.
     fn valid_ox(&self, kx: usize) -> std::ops::Range<usize> {
         // ix = ox·stride + kx − pad ∈ [0, w)
         let lo = self.pad.saturating_sub(kx).div_ceil(self.stride);
-        let hi = (self.w + self.pad)
+        let hi = (self.width + self.pad)
             .checked_sub(kx)
             .map_or(0, |v| v.div_ceil(self.stride))
             .min(self.ow);
@@ -66,7 +77,7 @@ impl Geometry {
     /// `None` when it falls in the padding.
     fn input_row(&self, ci: usize, ky: usize, oy: usize) -> Option<usize> {
         let iy = (oy * self.stride + ky).checked_sub(self.pad)?;
-        (iy < self.h).then(|| (ci * self.h + iy) * self.w)
+        (iy < self.height).then(|| (ci * self.height + iy) * self.width)
     }
 
     /// Row `r` of the columns for every image: `out` `[B, oh·ow]` from the images `x`
@@ -170,7 +181,10 @@ impl CustomOp1 for Col2im {
         out.par_chunks_exact_mut(g.image_len())
             .enumerate()
             .for_each(|(i, xi)| g.fold_image(i, b, cols, xi));
-        Ok((CpuStorage::F32(out), Shape::from((b, g.c, g.h, g.w))))
+        Ok((
+            CpuStorage::F32(out),
+            Shape::from((b, g.channels, g.height, g.width)),
+        ))
     }
 }
 
@@ -189,10 +203,10 @@ pub fn conv2d(x: &Tensor, w: &Tensor, pad: usize, stride: usize) -> Result<Tenso
         (wd + 2 * pad - k) / stride + 1,
     );
     let g = Geometry {
-        c,
-        h,
-        w: wd,
-        k,
+        channels: c,
+        height: h,
+        width: wd,
+        kernel: k,
         pad,
         stride,
         oh,
@@ -202,7 +216,15 @@ pub fn conv2d(x: &Tensor, w: &Tensor, pad: usize, stride: usize) -> Result<Tenso
     // [O, B·oh·ow]; [`Conv`] returns it as [B, O, oh, ow] and attaches the backward.
     let col = x.detach().contiguous()?.apply_op1_no_bwd(&Im2col(g))?;
     let y = w.detach().reshape((o, c * k * k))?.matmul(&col)?;
-    x.apply_op2(w, Conv { g, b, col, y })
+    x.apply_op2(
+        w,
+        Conv {
+            geometry: g,
+            batch: b,
+            col,
+            product: y,
+        },
+    )
 }
 
 /// The convolution as one node of the graph: its forward is [`conv2d`]'s product `y`
@@ -210,10 +232,14 @@ pub fn conv2d(x: &Tensor, w: &Tensor, pad: usize, stride: usize) -> Result<Tenso
 /// `x` tracks a gradient, `∂x = fold(wᵀ · ∂y)` — one matmul each, where candle's generic
 /// matmul backward would also compute (and accumulate) the columns' gradient for the image.
 struct Conv {
-    g: Geometry,
-    b: usize,
+    /// The unfolding.
+    geometry: Geometry,
+    /// Images in the batch, B.
+    batch: usize,
+    /// The columns `[C·k·k, B·oh·ow]` of the (detached) images.
     col: Tensor,
-    y: Tensor,
+    /// The forward product `y` `[O, B·oh·ow]`.
+    product: Tensor,
 }
 
 impl CustomOp2 for Conv {
@@ -228,9 +254,9 @@ impl CustomOp2 for Conv {
         _ws: &CpuStorage,
         _wl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (b, p) = (self.b, self.g.pixels());
-        let o = self.y.dim(0)?;
-        let (storage, layout) = self.y.storage_and_layout();
+        let (b, p) = (self.batch, self.geometry.pixels());
+        let o = self.product.dim(0)?;
+        let (storage, layout) = self.product.storage_and_layout();
         let candle_core::Storage::Cpu(storage) = &*storage else {
             return Err(candle_core::Error::Msg("conv2d-im2col: CPU only".into()));
         };
@@ -244,7 +270,7 @@ impl CustomOp2 for Conv {
                     dst.copy_from_slice(&y[(oi * b + bi) * p..][..p]);
                 }
             });
-        let shape = Shape::from((b, o, self.g.oh, self.g.ow));
+        let shape = Shape::from((b, o, self.geometry.oh, self.geometry.ow));
         Ok((CpuStorage::F32(out), shape))
     }
 
@@ -258,7 +284,7 @@ impl CustomOp2 for Conv {
         let o = grad.dim(1)?;
         // ∂y as [O, B·P], the layout of the forward product.
         let grad = grad
-            .reshape((self.b, o, ()))?
+            .reshape((self.batch, o, ()))?
             .transpose(0, 1)?
             .contiguous()?
             .reshape((o, ()))?;
@@ -266,7 +292,7 @@ impl CustomOp2 for Conv {
         let gx = match x.track_op() {
             true => {
                 let gcol = w.detach().reshape((o, ()))?.t()?.matmul(&grad)?;
-                Some(gcol.apply_op1_no_bwd(&Col2im(self.g))?)
+                Some(gcol.apply_op1_no_bwd(&Col2im(self.geometry))?)
             }
             false => None,
         };

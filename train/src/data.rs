@@ -220,28 +220,33 @@ impl Normalizer {
 
 /// Running moments and range of each dimension.
 struct Stats {
-    n: f64,
+    /// Samples added.
+    count: f64,
+    /// Sum of the values, per dimension.
     sum: Vec<f64>,
-    sq: Vec<f64>,
+    /// Sum of their squares, per dimension.
+    sum_sq: Vec<f64>,
+    /// Smallest value, per dimension.
     min: Vec<f64>,
+    /// Largest value, per dimension.
     max: Vec<f64>,
 }
 
 impl Stats {
     fn new(d: usize) -> Stats {
         Stats {
-            n: 0.0,
+            count: 0.0,
             sum: vec![0.0; d],
-            sq: vec![0.0; d],
+            sum_sq: vec![0.0; d],
             min: vec![f64::INFINITY; d],
             max: vec![f64::NEG_INFINITY; d],
         }
     }
     fn add(&mut self, x: impl Iterator<Item = f64>) {
-        self.n += 1.0;
+        self.count += 1.0;
         for (j, v) in x.enumerate().take(self.sum.len()) {
             self.sum[j] += v;
-            self.sq[j] += v * v;
+            self.sum_sq[j] += v * v;
             self.min[j] = self.min[j].min(v);
             self.max[j] = self.max[j].max(v);
         }
@@ -250,17 +255,17 @@ impl Stats {
     /// population std; min-max: centre and half-range.
     fn finish(&self, kind: Normalization) -> (Vec<f64>, Vec<f64>) {
         let d = self.sum.len();
-        if self.n == 0.0 {
+        if self.count == 0.0 {
             return (vec![0.0; d], vec![1.0; d]);
         }
         match kind {
             Normalization::Zscore => {
-                let mean: Vec<f64> = self.sum.iter().map(|s| s / self.n).collect();
+                let mean: Vec<f64> = self.sum.iter().map(|s| s / self.count).collect();
                 let std = self
-                    .sq
+                    .sum_sq
                     .iter()
                     .zip(&mean)
-                    .map(|(q, m)| (q / self.n - m * m).max(0.0).sqrt().max(STD_FLOOR))
+                    .map(|(q, m)| (q / self.count - m * m).max(0.0).sqrt().max(STD_FLOOR))
                     .collect();
                 (mean, std)
             }

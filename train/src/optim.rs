@@ -41,9 +41,11 @@ pub struct AdamW {
     /// The optimizer's settings.
     pub cfg: AdamWConfig,
     /// Updates taken so far (t of the bias correction).
-    pub t: u64,
-    m: BTreeMap<String, Tensor>,
-    v: BTreeMap<String, Tensor>,
+    pub updates: u64,
+    /// The first moments m, by parameter name.
+    first_moments: BTreeMap<String, Tensor>,
+    /// The second moments v, by parameter name.
+    second_moments: BTreeMap<String, Tensor>,
 }
 
 impl AdamW {
@@ -55,23 +57,26 @@ impl AdamW {
         }
         Ok(AdamW {
             cfg,
-            t: 0,
-            v: m.clone(),
-            m,
+            updates: 0,
+            second_moments: m.clone(),
+            first_moments: m,
         })
     }
 
     /// One update with learning rate `lr`; parameters without a gradient are left alone.
     pub fn step(&mut self, params: &Params, grads: &GradStore, lr: f64) -> Result<()> {
-        self.t += 1;
+        self.updates += 1;
         let c = self.cfg;
-        let bc1 = 1.0 - c.beta1.powi(self.t as i32);
-        let bc2 = 1.0 - c.beta2.powi(self.t as i32);
+        let bc1 = 1.0 - c.beta1.powi(self.updates as i32);
+        let bc2 = 1.0 - c.beta2.powi(self.updates as i32);
         for (name, var) in &params.vars {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            let (Some(m), Some(v)) = (self.m.get_mut(name), self.v.get_mut(name)) else {
+            let (Some(m), Some(v)) = (
+                self.first_moments.get_mut(name),
+                self.second_moments.get_mut(name),
+            ) else {
                 continue;
             };
             // Gradients computed by `backward` carry their own op graph (which holds the step's
@@ -90,10 +95,10 @@ impl AdamW {
     /// Writes the moments (`m.NAME`, `v.NAME`) to `path`.
     pub fn save(&self, path: &Path) -> Result<()> {
         let mut map = HashMap::new();
-        for (k, t) in &self.m {
+        for (k, t) in &self.first_moments {
             map.insert(format!("m.{k}"), t.clone());
         }
-        for (k, t) in &self.v {
+        for (k, t) in &self.second_moments {
             map.insert(format!("v.{k}"), t.clone());
         }
         candle_core::safetensors::save(&map, path)?;
@@ -104,7 +109,7 @@ impl AdamW {
     pub fn load(
         path: &Path,
         cfg: AdamWConfig,
-        t: u64,
+        updates: u64,
         params: &Params,
         device: &Device,
     ) -> Result<AdamW> {
@@ -115,12 +120,15 @@ impl AdamW {
             })?;
         let mut opt = AdamW {
             cfg,
-            t,
-            m: BTreeMap::new(),
-            v: BTreeMap::new(),
+            updates,
+            first_moments: BTreeMap::new(),
+            second_moments: BTreeMap::new(),
         };
         for (k, var) in &params.vars {
-            for (prefix, dst) in [("m", &mut opt.m), ("v", &mut opt.v)] {
+            for (prefix, dst) in [
+                ("m", &mut opt.first_moments),
+                ("v", &mut opt.second_moments),
+            ] {
                 let key = format!("{prefix}.{k}");
                 let t = map
                     .remove(&key)

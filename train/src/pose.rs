@@ -133,31 +133,34 @@ fn columns(f: impl Fn(&Quat) -> Quat) -> [[f64; 4]; 4] {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Rigid {
     /// Rotation R, row-major.
-    pub r: Mat3,
+    pub rotation: Mat3,
     /// Translation t (metres for poses).
-    pub t: [f64; 3],
+    pub translation: [f64; 3],
 }
 
 impl Rigid {
     /// From a row-major 4×4 matrix (the bottom row is ignored).
     pub fn from_matrix(m: &[f64; 16]) -> Rigid {
         Rigid {
-            r: [0, 1, 2].map(|i| [m[4 * i], m[4 * i + 1], m[4 * i + 2]]),
-            t: [m[3], m[7], m[11]],
+            rotation: [0, 1, 2].map(|i| [m[4 * i], m[4 * i + 1], m[4 * i + 2]]),
+            translation: [m[3], m[7], m[11]],
         }
     }
 
     /// The inverse `[Rᵀ | −Rᵀ t]`.
     pub fn inverse(&self) -> Rigid {
-        let rt = transpose(&self.r);
-        let t = mat_vec(&rt, &self.t).map(|v| -v);
-        Rigid { r: rt, t }
+        let rt = transpose(&self.rotation);
+        let translation = mat_vec(&rt, &self.translation).map(|v| -v);
+        Rigid {
+            rotation: rt,
+            translation,
+        }
     }
 
     /// `R p + t`.
     pub fn apply(&self, p: &[f64; 3]) -> [f64; 3] {
-        let rp = mat_vec(&self.r, p);
-        [0, 1, 2].map(|i| rp[i] + self.t[i])
+        let rp = mat_vec(&self.rotation, p);
+        [0, 1, 2].map(|i| rp[i] + self.translation[i])
     }
 }
 
