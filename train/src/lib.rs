@@ -5,11 +5,16 @@
 //! equivariance loss) and [`actions`] (robot ↔ camera frame changes of chunks). A small
 //! reference policy makes the whole loop run on CPU.
 //!
-//! # Conventions (the project's, see viewbank's docs)
+//! # Conventions
+//! The geometry conventions are the project's, in docs/FORMAT.md ("Conventions"):
 //! - Camera frame: OpenCV (x right, y down, z forward). `a_from_b` maps frame-b coordinates into
 //!   frame a; `cam_from_robot` maps robot-frame points into the camera.
-//! - An action position is `[x, y, z, qx, qy, qz, qw, gripper]`: metres, unit quaternion `xyzw`
-//!   (scalar last, sign-canonicalized to w ≥ 0), gripper scalar.
+//! - Quaternions are `xyzw` (scalar last) and unit.
+//!
+//! This crate adds its action layout: a chunk position is `[x, y, z, qx, qy, qz, qw, gripper]`
+//! (metres, a unit quaternion, a scalar gripper command). The bank's `actions` are robot-frame;
+//! [`actions`] moves chunks into a camera's frame and back, sign-canonicalizing the quaternion
+//! to w ≥ 0 after every change (`q` and `−q` are the same rotation).
 
 pub mod acos;
 pub mod actions;
