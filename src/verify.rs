@@ -10,7 +10,9 @@
 //! invalid pixels are black. Then the index's totals and coverage summary are recomputed.
 
 use crate::bank::index::coverage_summary;
-use crate::bank::reader::{ShardData, ShardFile, read_f32s, read_f64s, read_i64s, read_index};
+use crate::bank::reader::{
+    ShardData, ShardFile, read_f32s, read_f64s, read_i64s, read_index_entries,
+};
 use crate::bank::{BankIndex, ShardEntry};
 use crate::error::{Error, Result};
 use crate::schema::ShardLayout;
@@ -54,7 +56,7 @@ impl VerifyReport {
 /// Verifies the bank in `bank`. I/O errors and an unreadable index are errors; format
 /// violations are collected in the report. Each shard is read once.
 pub fn verify_bank(bank: &Path) -> Result<VerifyReport> {
-    let index = read_index(bank)?;
+    let index = read_index_entries(bank)?;
     let mut report = VerifyReport::default();
     let mut coverage_all = Vec::new();
     let mut indices_all: Vec<i64> = Vec::new();

@@ -160,6 +160,10 @@ fn index_shard(
         .filter(|t| t.shape.len() == 4)
         .map(|t| (t.shape[2] as u32, t.shape[1] as u32));
     let config = shard.config()?;
+    let (w, h) = config
+        .resize
+        .map_or(size.unwrap_or((0, 0)), |[w, h]| (w, h));
+    shard.check_schema(&shard.dims(config.views as usize, h as usize, w as usize))?;
     let first_frame_index = shard.first_frame_index()?;
     check_frame_range(&shard, s, &config, first_frame_index)?;
     let bytes = shard.header.file_bytes;
@@ -276,6 +280,7 @@ pub fn build_index_with_hashes(
             "no shard-NNNNN.safetensors files: not a bank (or nothing generated yet)",
         ));
     }
+    let recorded = recorded_digests(bank);
     let mut shards: Vec<IndexedShard> = Vec::with_capacity(present.len());
     let mut ids: std::collections::HashMap<String, usize> = std::collections::HashMap::new();
     for &s in &present {
@@ -310,6 +315,10 @@ pub fn build_index_with_hashes(
         .ok_or_else(|| Error::bank_layout(bank, "no shards"))?;
     let (config, manifest_frames) = (last.config.clone(), last.manifest_frames);
     check_shard_set(bank, &present, &config, manifest_frames, allow_partial)?;
+    // Last, so that a more specific problem of a shard is the one reported.
+    for one in shards.iter().filter(|s| !known.contains_key(&s.entry.file)) {
+        check_recorded(bank, &one.entry, recorded.get(&one.entry.file))?;
+    }
     let (width, height) = match config.resize {
         Some([w, h]) => (w, h),
         None => last.size.unwrap_or((0, 0)),
@@ -334,6 +343,44 @@ pub fn build_index_with_hashes(
         coverage: coverage_summary(&coverage),
         shards: shards.into_iter().map(|s| s.entry).collect(),
     })
+}
+
+/// The shard entries of the `index.json` already in `bank`, by file name (none when there is
+/// none, or it cannot be parsed at all).
+fn recorded_digests(bank: &Path) -> BTreeMap<String, ShardEntry> {
+    let Ok(text) = std::fs::read_to_string(bank.join(schema::INDEX_FILE)) else {
+        return BTreeMap::new();
+    };
+    #[derive(Deserialize)]
+    struct Entries {
+        shards: Vec<ShardEntry>,
+    }
+    serde_json::from_str::<Entries>(&text)
+        .map(|e| e.shards.into_iter().map(|e| (e.file.clone(), e)).collect())
+        .unwrap_or_default()
+}
+
+/// A shard the index already records must still have the recorded bytes: `index` never
+/// re-hashes a changed shard into trust (regenerate it instead).
+fn check_recorded(bank: &Path, now: &ShardEntry, recorded: Option<&ShardEntry>) -> Result<()> {
+    let Some(r) = recorded else {
+        return Ok(());
+    };
+    let path = bank.join(&now.file);
+    let (what, was, is) = match (&r.blake3, &r.sha256) {
+        (Some(b3), _) => ("BLAKE3", b3.clone(), now.blake3.clone().unwrap_or_default()),
+        (None, Some(sha)) => ("SHA-256", sha.clone(), file_sha256(&path)?),
+        (None, None) => return Ok(()),
+    };
+    if was != is {
+        return Err(Error::shard_file(
+            &path,
+            format!(
+                "{what} is {is} but index.json recorded {was}: the shard changed after it was written; regenerate it (`viewbank generate` with the same flags rebuilds it) instead of indexing it"
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// Refuses missing shards (unless `allow_partial`) and shards beyond the manifest.

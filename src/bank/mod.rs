@@ -16,6 +16,8 @@ pub mod lock;
 pub mod reader;
 /// Shard files: writing and header parsing.
 pub mod shard;
+/// `--overwrite` through a staging directory, swapped in when complete.
+pub mod staging;
 
 pub use frames::{BankFrame, BankFrames, read_frames};
 pub use index::{BankIndex, CoverageSummary, FailedFrame, ShardEntry};

@@ -50,9 +50,19 @@ fn read_index_value(root: &Path) -> Result<(serde_json::Value, PathBuf)> {
     Ok((value, path))
 }
 
-/// Reads `ROOT/index.json`: its `format` first (so another version says so, not a parse
-/// error), then the whole index.
+/// Reads `ROOT/index.json` for a reader of the bank: [`read_index_entries`], then its totals
+/// against its entries and its entries against the shards present, so that a removed or
+/// edited entry is refused rather than read as a smaller bank.
 pub fn read_index(root: &Path) -> Result<BankIndex> {
+    let index = read_index_entries(root)?;
+    check_totals(&index, root, &root.join(schema::INDEX_FILE))?;
+    Ok(index)
+}
+
+/// Reads `ROOT/index.json`: its `format` first (so another version says so, not a parse
+/// error), then the whole index with its shard names checked — not its totals (`verify`
+/// reports those among its problems).
+pub fn read_index_entries(root: &Path) -> Result<BankIndex> {
     let (value, path) = read_index_value(root)?;
     let found = value.get("format").and_then(|f| f.as_str()).unwrap_or("");
     check_format(found, &path)?;
@@ -63,6 +73,62 @@ pub fn read_index(root: &Path) -> Result<BankIndex> {
     })?;
     check_shard_names(&index, &path)?;
     Ok(index)
+}
+
+/// The index's totals agree with its entries, and its entries with the shards present: a
+/// removed or edited entry is refused, not read as a smaller bank. (A partial index, `index
+/// --allow-partial`, lists every shard present and no others.)
+fn check_totals(index: &BankIndex, root: &Path, path: &Path) -> Result<()> {
+    let bad = |msg: String| {
+        Err(Error::BankIndex {
+            msg,
+            path: path.to_path_buf(),
+        })
+    };
+    let in_entries: usize = index.shards.iter().map(|e| e.frames).sum();
+    if in_entries != index.frames_written {
+        return bad(format!(
+            "frames_written is {} but its shard entries hold {in_entries} frames",
+            index.frames_written
+        ));
+    }
+    let accounted = index.frames_written.saturating_add(index.failed.len());
+    if accounted > index.manifest_frames {
+        return bad(format!(
+            "{} frames written and {} failed, more than the manifest's {}",
+            index.frames_written,
+            index.failed.len(),
+            index.manifest_frames
+        ));
+    }
+    let layout = schema::ShardLayout::new(
+        index.config.frames_per_shard as usize,
+        index.manifest_frames,
+    );
+    if let Some(e) = index
+        .shards
+        .iter()
+        .find(|e| schema::parse_shard_file_name(&e.file).is_none_or(|s| s >= layout.shards()))
+    {
+        return bad(format!(
+            "{} is beyond the {} shards of a {}-frame manifest",
+            e.file,
+            layout.shards(),
+            index.manifest_frames
+        ));
+    }
+    if let Ok(present) = super::dir::shards_present(root)
+        && let Some(s) = present.iter().find(|&&s| {
+            let name = schema::shard_file_name(s);
+            !index.shards.iter().any(|e| e.file == name)
+        })
+    {
+        return bad(format!(
+            "{} is in the bank but not in index.json (an entry was removed? run `viewbank index` to rebuild it)",
+            schema::shard_file_name(*s)
+        ));
+    }
+    Ok(())
 }
 
 /// `coverage` is null (no views) or holds finite numbers: JSON has no NaN, so a writer that

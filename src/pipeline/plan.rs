@@ -133,6 +133,11 @@ pub fn available_cores() -> usize {
 pub(crate) struct Plan<'a> {
     /// The run's settings.
     pub opts: &'a CheckedOptions,
+    /// Where shards are written: the bank, or its staging directory (`bank::staging`) when
+    /// `--overwrite` replaces a bank.
+    pub write_dir: std::path::PathBuf,
+    /// Whether `write_dir` is the staging directory (swapped in when complete).
+    pub staging: bool,
     /// The loaded dataset (manifest and cameras).
     pub dataset: Dataset,
     /// The bank config (stored in every shard).
@@ -252,8 +257,11 @@ impl<'a> Plan<'a> {
             source_pixels,
         );
         preflight_memory(&budget, opts.views as usize, out_w, out_h, source_pixels)?;
+        let write_dir = crate::bank::staging::write_dir(&opts.out, &config, opts.overwrite)?;
         Ok(Plan {
             opts,
+            staging: write_dir != opts.out,
+            write_dir,
             layout: ShardLayout::new(frames_per_shard, dataset.total_frames),
             dataset,
             config,
@@ -266,9 +274,9 @@ impl<'a> Plan<'a> {
         })
     }
 
-    /// The bank directory.
+    /// The directory shards are written to (the bank, or its staging directory).
     pub fn out(&self) -> &Path {
-        &self.opts.out
+        &self.write_dir
     }
 
     /// The manifest frames of shard `s`.

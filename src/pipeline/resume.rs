@@ -1,15 +1,18 @@
-//! Resume: prepares the output directory, refuses (or with `--overwrite` replaces) a bank of
-//! another config, removes this partition's temporary files left by killed runs, and splits
-//! this partition's shards into those kept from an earlier run and those still to do.
+//! Resume: prepares the output directory (the bank, or its staging directory under
+//! `--overwrite`, `bank::staging`), removes this partition's temporary files left by killed
+//! runs, and splits this partition's shards into those kept from an earlier run and those
+//! still to do. A shard is kept only when it is complete with this config, follows the schema,
+//! still has the bytes `index.json` recorded (when there is one) and its inputs are unchanged;
+//! anything else is rebuilt, never re-hashed into trust.
 
 use super::plan::Plan;
+use crate::bank::index::{file_blake3, file_sha256};
 use crate::bank::lock::{BankLock, partition_lock_name};
 use crate::bank::reader::{self, ShardFile};
-use crate::bank::{FailedFrame, dir};
-use crate::config::BankConfig;
+use crate::bank::{FailedFrame, ShardEntry, dir, staging};
 use crate::error::{Error, Result};
 use crate::schema;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// This partition's shards, split by what an earlier run left.
 pub(crate) struct ResumeState {
@@ -36,7 +39,8 @@ impl ResumeState {
     }
 }
 
-/// Prepares `plan.out()` and finds what is left to do for this partition.
+/// Prepares `plan.out()` (the bank, or its staging directory for `--overwrite`) and finds
+/// what is left to do for this partition.
 pub(crate) fn resume(plan: &Plan<'_>) -> Result<ResumeState> {
     let mine: Vec<usize> = plan.opts.partition.shards(plan.layout.shards()).collect();
     let out = plan.out();
@@ -48,18 +52,24 @@ pub(crate) fn resume(plan: &Plan<'_>) -> Result<ResumeState> {
         &format!("partition {}/{}", p.index, p.count),
     )?;
     prepare_out_dir(plan, &mine)?;
-    let (mut kept, mut todo, mut rebuilt) = (Vec::new(), Vec::new(), Vec::new());
-    let (mut kept_frames, mut kept_failures) = (0usize, Vec::new());
-    let candidates: Vec<(usize, Option<ShardFile>)> = mine
+    // `--overwrite` rebuilds every shard of a bank; shards already staged by an interrupted
+    // overwrite with this config are its own, and kept.
+    let keep_complete = !plan.opts.overwrite || plan.staging;
+    let recorded = RecordedDigests::read(out);
+    let candidates: Vec<(usize, Candidate)> = mine
         .iter()
         .map(|&s| {
-            let complete = (!plan.opts.overwrite)
-                .then(|| complete_shard(plan.out(), s, &plan.config))
-                .flatten();
-            (s, complete)
+            let found = if keep_complete {
+                complete_shard(plan, s)
+            } else {
+                Candidate::Absent
+            };
+            (s, found)
         })
         .collect();
-    for (s, check) in check_inputs_of(plan, candidates)? {
+    let (mut kept, mut todo, mut rebuilt) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut kept_frames, mut kept_failures) = (0usize, Vec::new());
+    for (s, check) in check_candidates(plan, candidates, &recorded)? {
         match check {
             Kept::Yes(shard) => {
                 kept_frames += shard.frames();
@@ -73,6 +83,9 @@ pub(crate) fn resume(plan: &Plan<'_>) -> Result<ResumeState> {
             Kept::No(None) => todo.push(s),
         }
     }
+    if !todo.is_empty() {
+        drop_stale_index(out)?;
+    }
     Ok(ResumeState {
         mine,
         kept,
@@ -84,15 +97,30 @@ pub(crate) fn resume(plan: &Plan<'_>) -> Result<ResumeState> {
     })
 }
 
-/// Creates the output directory, refuses a bank of another config (unless `--overwrite`, which
-/// removes it), and removes temporary files of this partition's shards left by killed runs.
+/// Removes `index.json` before shards it records are replaced: from then on it would vouch
+/// for bytes that are no longer there. It is written again when the bank is complete (or by
+/// `viewbank index` after the partitions).
+fn drop_stale_index(out: &Path) -> Result<()> {
+    let index = out.join(schema::INDEX_FILE);
+    if !index.exists() {
+        return Ok(());
+    }
+    let _lock = BankLock::acquire(out, crate::bank::lock::INDEX_LOCK, "index.json")?;
+    if index.exists() {
+        dir::remove(&index)?;
+    }
+    Ok(())
+}
+
+/// Clears a staging directory that holds another config (an abandoned overwrite: nothing the
+/// user has), and removes temporary files of this partition's shards left by killed runs.
 fn prepare_out_dir(plan: &Plan<'_>, mine: &[usize]) -> Result<()> {
     let out = plan.out();
-    std::fs::create_dir_all(out).map_err(|e| Error::io("creating output directory", out, e))?;
-    if let Some((cfg, path)) = existing_config(out)?
+    if let Some((cfg, path)) = staging::existing_config(out)?
         && cfg != plan.config
     {
-        if !plan.opts.overwrite {
+        if !plan.staging {
+            // `staging::write_dir` refused or redirected this already.
             return Err(Error::ConfigMismatch {
                 path,
                 diff: plan.config.diff(&cfg),
@@ -113,22 +141,30 @@ fn prepare_out_dir(plan: &Plan<'_>, mine: &[usize]) -> Result<()> {
     })
 }
 
-/// The config of a bank already in `out` (from `index.json`, else from its first shard with a
-/// readable header), with the file it came from.
-fn existing_config(out: &Path) -> Result<Option<(BankConfig, PathBuf)>> {
-    let index = out.join(schema::INDEX_FILE);
-    if index.exists() {
-        return Ok(Some((reader::read_index_config(out)?, index)));
+/// The shard digests an `index.json` in the directory records (none when it is absent or
+/// unreadable: then the schema check is what a kept shard must pass).
+struct RecordedDigests(std::collections::BTreeMap<String, ShardEntry>);
+
+impl RecordedDigests {
+    fn read(out: &Path) -> RecordedDigests {
+        let entries = reader::read_index(out)
+            .map(|i| i.shards.into_iter().map(|e| (e.file.clone(), e)).collect())
+            .unwrap_or_default();
+        RecordedDigests(entries)
     }
-    for s in dir::shards_present(out)? {
-        let path = out.join(schema::shard_file_name(s));
-        if let Ok(shard) = ShardFile::open_header(&path)
-            && let Ok(c) = shard.config()
-        {
-            return Ok(Some((c, path)));
-        }
+
+    /// Whether shard `file` still has the bytes the index recorded (true when none is).
+    fn matches(&self, dir: &Path, file: &str) -> Result<bool> {
+        let Some(e) = self.0.get(file) else {
+            return Ok(true);
+        };
+        let path = dir.join(file);
+        Ok(match (&e.blake3, &e.sha256) {
+            (Some(b3), _) => *b3 == file_blake3(&path)?,
+            (None, Some(sha)) => *sha == file_sha256(&path)?,
+            (None, None) => true,
+        })
     }
-    Ok(None)
 }
 
 /// Whether a shard already present is kept; when not, why it is rebuilt (`None`: it was
@@ -143,27 +179,50 @@ pub(crate) const REBUILT_INPUTS_CHANGED: &str = "inputs changed";
 /// Why a complete shard written before input digests were recorded is rebuilt.
 pub(crate) const REBUILT_INPUTS_UNKNOWN: &str = "inputs not recorded (an older viewbank wrote it)";
 
-/// Hashes the inputs of each complete shard (in parallel, on the run's thread count) and
-/// keeps those whose recorded `inputs_blake3` still matches.
-fn check_inputs_of(
+/// Why a complete shard whose bytes differ from what `index.json` recorded is rebuilt.
+pub(crate) const REBUILT_CHANGED: &str =
+    "its bytes differ from the digest index.json recorded (changed after it was written)";
+/// Why a shard whose header departs from the schema is rebuilt.
+pub(crate) const REBUILT_SCHEMA: &str = "its tensors do not follow the schema";
+
+/// A shard found in the directory.
+enum Candidate {
+    /// Missing, incomplete, or of another config.
+    Absent,
+    /// Complete with this config, its header following the schema.
+    Complete(Box<ShardFile>),
+    /// Complete with this config but its header departs from the schema.
+    BadSchema,
+}
+
+/// Checks each complete shard (in parallel, on the run's thread count): that it records its
+/// inputs' digest, that its bytes are those `index.json` recorded, and that its inputs are
+/// unchanged (the first that fails is the reason it is rebuilt).
+fn check_candidates(
     plan: &Plan<'_>,
-    candidates: Vec<(usize, Option<ShardFile>)>,
+    candidates: Vec<(usize, Candidate)>,
+    recorded: &RecordedDigests,
 ) -> Result<Vec<(usize, Kept)>> {
     use rayon::prelude::*;
     let pool = plan.budget.worker_pool()?;
     pool.install(|| {
         candidates
             .into_par_iter()
-            .map(|(s, shard)| {
-                let Some(shard) = shard else {
-                    return Ok((s, Kept::No(None)));
+            .map(|(s, found)| {
+                let shard = match found {
+                    Candidate::Absent => return Ok((s, Kept::No(None))),
+                    Candidate::BadSchema => return Ok((s, Kept::No(Some(REBUILT_SCHEMA)))),
+                    Candidate::Complete(shard) => shard,
                 };
-                let Some(recorded) = shard.header.metadata.get(schema::meta::INPUTS_BLAKE3) else {
+                let Some(inputs) = shard.header.metadata.get(schema::meta::INPUTS_BLAKE3) else {
                     return Ok((s, Kept::No(Some(REBUILT_INPUTS_UNKNOWN))));
                 };
+                if !recorded.matches(plan.out(), &schema::shard_file_name(s))? {
+                    return Ok((s, Kept::No(Some(REBUILT_CHANGED))));
+                }
                 let now = plan.shard_inputs(s)?;
-                Ok(if *recorded == now {
-                    (s, Kept::Yes(Box::new(shard)))
+                Ok(if *inputs == now {
+                    (s, Kept::Yes(shard))
                 } else {
                     (s, Kept::No(Some(REBUILT_INPUTS_CHANGED)))
                 })
@@ -172,8 +231,21 @@ fn check_inputs_of(
     })
 }
 
-/// A shard already present is kept when its header is intact and its config matches.
-fn complete_shard(out: &Path, s: usize, config: &BankConfig) -> Option<ShardFile> {
-    let shard = ShardFile::open_header(&out.join(schema::shard_file_name(s))).ok()?;
-    (shard.config().ok().as_ref() == Some(config)).then_some(shard)
+/// A shard already present is a candidate to keep when its header is intact and its config
+/// matches; it is kept only if its tensors also follow the schema for this run's dimensions.
+fn complete_shard(plan: &Plan<'_>, s: usize) -> Candidate {
+    let path = plan.out().join(schema::shard_file_name(s));
+    let Ok(shard) = ShardFile::open_header(&path) else {
+        return Candidate::Absent;
+    };
+    if shard.config().ok().as_ref() != Some(&plan.config) {
+        return Candidate::Absent;
+    }
+    if !shard
+        .schema_violations(&plan.shard_dims(shard.frames()))
+        .is_empty()
+    {
+        return Candidate::BadSchema;
+    }
+    Candidate::Complete(Box::new(shard))
 }

@@ -87,6 +87,10 @@ pub(crate) fn write_index_if_complete(plan: &Plan<'_>, stages: &StagesOutput) ->
         "index.json",
     )?;
     build_index_with_hashes(plan.out(), false, &known)?.write(plan.out())?;
+    drop(_lock);
+    if plan.staging {
+        crate::bank::staging::swap_in(&plan.opts.out)?;
+    }
     Ok(true)
 }
 
