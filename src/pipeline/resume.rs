@@ -6,13 +6,11 @@
 //! anything else is rebuilt, never re-hashed into trust.
 
 use super::plan::Plan;
-use crate::bank::index::{file_blake3, file_sha256};
 use crate::bank::lock::{BankLock, partition_lock_name};
-use crate::bank::reader::{self, ShardFile};
-use crate::bank::{FailedFrame, ShardEntry, dir, staging};
+use crate::bank::reader::ShardFile;
+use crate::bank::{FailedFrame, dir};
 use crate::error::{Error, Result};
 use crate::schema;
-use std::path::Path;
 
 /// This partition's shards, split by what an earlier run left.
 pub(crate) struct ResumeState {
@@ -51,11 +49,17 @@ pub(crate) fn resume(plan: &Plan<'_>) -> Result<ResumeState> {
         &partition_lock_name(p.index, p.count),
         &format!("partition {}/{}", p.index, p.count),
     )?;
-    prepare_out_dir(plan, &mine)?;
+    dir::prepare(
+        out,
+        &plan.config,
+        plan.staging,
+        |s| mine.contains(&s),
+        plan.opts.partition.count == 1,
+    )?;
     // `--overwrite` rebuilds every shard of a bank; shards already staged by an interrupted
     // overwrite with this config are its own, and kept.
     let keep_complete = !plan.opts.overwrite || plan.staging;
-    let recorded = RecordedDigests::read(out);
+    let recorded = dir::RecordedDigests::read(out);
     let candidates: Vec<(usize, Candidate)> = mine
         .iter()
         .map(|&s| {
@@ -84,7 +88,7 @@ pub(crate) fn resume(plan: &Plan<'_>) -> Result<ResumeState> {
         }
     }
     if !todo.is_empty() {
-        drop_stale_index(out)?;
+        dir::drop_stale_index(out)?;
     }
     Ok(ResumeState {
         mine,
@@ -95,76 +99,6 @@ pub(crate) fn resume(plan: &Plan<'_>) -> Result<ResumeState> {
         rebuilt,
         _lock: lock,
     })
-}
-
-/// Removes `index.json` before shards it records are replaced: from then on it would vouch
-/// for bytes that are no longer there. It is written again when the bank is complete (or by
-/// `viewbank index` after the partitions).
-fn drop_stale_index(out: &Path) -> Result<()> {
-    let index = out.join(schema::INDEX_FILE);
-    if !index.exists() {
-        return Ok(());
-    }
-    let _lock = BankLock::acquire(out, crate::bank::lock::INDEX_LOCK, "index.json")?;
-    if index.exists() {
-        dir::remove(&index)?;
-    }
-    Ok(())
-}
-
-/// Clears a staging directory that holds another config (an abandoned overwrite: nothing the
-/// user has), and removes temporary files of this partition's shards left by killed runs.
-fn prepare_out_dir(plan: &Plan<'_>, mine: &[usize]) -> Result<()> {
-    let out = plan.out();
-    if let Some((cfg, path)) = staging::existing_config(out)?
-        && cfg != plan.config
-    {
-        if !plan.staging {
-            // `staging::write_dir` refused or redirected this already.
-            return Err(Error::ConfigMismatch {
-                path,
-                diff: plan.config.diff(&cfg),
-            });
-        }
-        for s in dir::shards_present(out)? {
-            dir::remove(&out.join(schema::shard_file_name(s)))?;
-        }
-        let index = out.join(schema::INDEX_FILE);
-        if index.exists() {
-            dir::remove(&index)?;
-        }
-    }
-    let single = plan.opts.partition.count == 1;
-    dir::remove_temps(out, |t| match t.shard {
-        Some(s) => mine.contains(&s),
-        None => t.is_index() && single,
-    })
-}
-
-/// The shard digests an `index.json` in the directory records (none when it is absent or
-/// unreadable: then the schema check is what a kept shard must pass).
-struct RecordedDigests(std::collections::BTreeMap<String, ShardEntry>);
-
-impl RecordedDigests {
-    fn read(out: &Path) -> RecordedDigests {
-        let entries = reader::read_index(out)
-            .map(|i| i.shards.into_iter().map(|e| (e.file.clone(), e)).collect())
-            .unwrap_or_default();
-        RecordedDigests(entries)
-    }
-
-    /// Whether shard `file` still has the bytes the index recorded (true when none is).
-    fn matches(&self, dir: &Path, file: &str) -> Result<bool> {
-        let Some(e) = self.0.get(file) else {
-            return Ok(true);
-        };
-        let path = dir.join(file);
-        Ok(match (&e.blake3, &e.sha256) {
-            (Some(b3), _) => *b3 == file_blake3(&path)?,
-            (None, Some(sha)) => *sha == file_sha256(&path)?,
-            (None, None) => true,
-        })
-    }
 }
 
 /// Whether a shard already present is kept; when not, why it is rebuilt (`None`: it was
@@ -201,7 +135,7 @@ enum Candidate {
 fn check_candidates(
     plan: &Plan<'_>,
     candidates: Vec<(usize, Candidate)>,
-    recorded: &RecordedDigests,
+    recorded: &dir::RecordedDigests,
 ) -> Result<Vec<(usize, Kept)>> {
     use rayon::prelude::*;
     let pool = plan.budget.worker_pool()?;
