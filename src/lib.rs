@@ -23,6 +23,7 @@ pub mod geometry;
 pub mod imageio;
 pub mod inspect;
 pub mod lerobot;
+pub mod mesh;
 pub mod moge;
 pub mod npy;
 pub mod perturb;

@@ -1,0 +1,567 @@
+//! Crack-free reprojection of an RGB-D frame into a perturbed camera through a triangle mesh:
+//! the alternative to the point splat of [`crate::splat`], which leaves one-pixel cracks
+//! wherever the moved camera magnifies the surface.
+//!
+//! # Conventions (docs/GEOMETRY.md)
+//! - Camera frame OpenCV: x right, y down, z forward; depth is z, not ray length.
+//! - A transform `a_from_b` maps points in frame b into frame a; `cam_k_from_cam` maps the
+//!   source camera's points into view k's camera.
+//! - Pixel (col, row) has its centre at integer coordinates; the image spans
+//!   `[-0.5, W-0.5] × [-0.5, H-0.5]`. `K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]]`,
+//!   `u = (fx·x + s·y)/z + cx`, `v = fy·y/z + cy`; unprojection `p = d · K⁻¹ · [col, row, 1]ᵀ`.
+//! - Invalid depth: not finite or ≤ 0 (also a pixel whose unprojected x or y overflows f32).
+//! - Output: RGB u8 row-major, mask u8 (1 valid, 0 empty), empty pixels black; the return value
+//!   is the number of valid pixels (coverage: [`crate::splat::coverage`]).
+//!
+//! # The mesh
+//! Vertices are the unprojected valid pixels (source camera frame, [`MeshSurface`]). Each 2×2
+//! quad of pixels `a b / c d` is split on the diagonal with the smaller depth difference (a
+//! diagonal with an invalid end counts as infinitely different; on a tie, `a–d`) into two
+//! triangles; a triangle with an invalid vertex is dropped, and so is one that spans a depth
+//! discontinuity: `z_max − z_min > z_min · max(τ, k / f)` over its three source depths, with
+//! `τ` = [`MeshParams::depth_rtol`], `k` = [`MeshParams::footprint_k`] and `f = √(fx·fy)` the
+//! source focal length in pixels (so `k / f` is k pixel footprints, relative). Foreground
+//! therefore never smears onto background.
+//!
+//! **Boundary cells.** A mesh through pixel centres stops half a pixel short of what the
+//! source saw: at the image border, around invalid pixels and on both sides of every cut. Each
+//! quad is divided into four cells (the quarter nearest each corner, each split into two
+//! half-cells by the line from the corner to the quad centre). A half-cell of a valid corner
+//! that no emitted triangle covers is drawn as a *patch* triangle (corner, edge midpoint, quad
+//! centre) in the corner's flat colour, so every valid pixel covers its whole footprint, as a
+//! splatted point does at 1×, and the surface ends at the midline between a foreground and a
+//! background pixel. Patch points on an edge to a connected neighbour (pairwise test as above)
+//! are the 3D midpoint of the edge (so patches meet the neighbouring quad's triangles and each
+//! other without a gap); otherwise they are the pixel position unprojected at the corner's
+//! own depth. The quad-centre point is shared by the corners of one connected component (the
+//! 3D midpoint of the diagonal when the component holds both connected diagonal ends, else the
+//! quad centre unprojected at the component's mean depth). The quads around the image (one
+//! ring outside it) count their outside corners as invalid.
+//!
+//! # Rasterization
+//! Vertices are projected in f64 into fixed point with 8 sub-pixel bits (round to nearest) and
+//! rasterized with integer edge functions and the top-left fill rule ([`raster`]): triangles
+//! that share an edge cover every sample exactly once. Depth (1/z) and colour (c/z) are
+//! interpolated perspective-correctly; the nearest sample wins, and on an exact depth tie the
+//! triangle drawn first (quads in row-major order from the ring's top-left, in a quad its
+//! triangles before its patches). Culling: a triangle with a vertex at view depth ≤
+//! [`NEAR_PLANE_M`] or projecting beyond ±[`raster::GUARD_PX`] pixels (no fixed-point
+//! overflow) is dropped, and so is a triangle whose winding flipped in the view (it is seen
+//! edge-on or from behind: the source saw its front, so in a view near the source only a
+//! surface seen at grazing angles flips, and what lies behind it is what the view should see).
+//! Each view is rendered on one thread; the result is a pure function of the inputs.
+//!
+//! # Filtering
+//! When the output is smaller than the source, colour is area-averaged: the view is rendered
+//! at an integer supersampling factor per axis, `s = clamp(ceil(source / output), 1, 4)`
+//! ([`supersampling`]), with K scaled by [`Intrinsics::scaled`] (subsamples at the centres of
+//! an s×s grid in each output pixel), and box-averaged: a pixel is valid when at least half of
+//! its subsamples are covered, and its colour is the rounded mean of the covered subsamples.
+//!
+//! The hot loop allocates nothing in steady state: the projected vertices and the z-buffer
+//! live in a [`MeshScratch`] that a worker reuses across views.
+
+mod raster;
+mod topology;
+
+#[cfg(test)]
+mod tests;
+
+use crate::camera::Intrinsics;
+use nalgebra::Matrix4;
+use raster::{Fixed, GUARD_PX, SUB};
+
+/// Parameters of the mesh (recorded in the bank config).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MeshParams {
+    /// τ: a triangle is cut when `z_max − z_min > z_min · max(τ, k / f)` (relative depth
+    /// tolerance).
+    pub depth_rtol: f32,
+    /// k: the same tolerance in source pixel footprints (`k / f`, f the source focal length in
+    /// pixels), which lets steep but continuous surfaces stay connected at long focal lengths.
+    pub footprint_k: f32,
+}
+
+/// Default τ (MoGe's edge rtol is 0.04; see docs/FIDELITY.md for the choice).
+pub const DEFAULT_DEPTH_RTOL: f32 = 0.04;
+/// Default k (MVE's footprint factor is 5; see docs/FIDELITY.md).
+pub const DEFAULT_FOOTPRINT_K: f32 = 5.0;
+/// Triangles with a vertex at or in front of this view depth (metres) are dropped.
+pub const NEAR_PLANE_M: f64 = 1e-3;
+/// Largest supersampling factor per axis.
+pub const MAX_SUPERSAMPLING: u32 = 4;
+
+impl Default for MeshParams {
+    fn default() -> Self {
+        MeshParams {
+            depth_rtol: DEFAULT_DEPTH_RTOL,
+            footprint_k: DEFAULT_FOOTPRINT_K,
+        }
+    }
+}
+
+impl MeshParams {
+    /// Checks that both are finite and ≥ 0.
+    pub fn validate(&self) -> Result<(), String> {
+        for (name, v) in [
+            ("depth_rtol", self.depth_rtol),
+            ("footprint_k", self.footprint_k),
+        ] {
+            if !v.is_finite() || v < 0.0 {
+                return Err(format!("mesh {name} must be a finite number ≥ 0, got {v}"));
+            }
+        }
+        Ok(())
+    }
+
+    /// `max(τ, k / f)` for a source focal length of `focal_px` pixels.
+    pub fn relative_threshold(&self, focal_px: f64) -> f32 {
+        let k_over_f = (f64::from(self.footprint_k) / focal_px) as f32;
+        let t = self.depth_rtol.max(k_over_f);
+        // NaN parameters connect nothing (as a threshold of 0 would) rather than everything.
+        if t.is_nan() { 0.0 } else { t }
+    }
+}
+
+/// The supersampling factors `(sx, sy)` for rendering a `src_w × src_h` surface at
+/// `out_w × out_h`: `clamp(ceil(src / out), 1, 4)` per axis.
+pub fn supersampling(src_w: u32, src_h: u32, out_w: u32, out_h: u32) -> (u32, u32) {
+    let f = |s: u32, o: u32| {
+        if o == 0 {
+            1
+        } else {
+            s.div_ceil(o).clamp(1, MAX_SUPERSAMPLING)
+        }
+    };
+    (f(src_w, out_w), f(src_h, out_h))
+}
+
+/// The vertices of one frame's mesh: every pixel of the depth map unprojected into the source
+/// camera frame (metres), with its colour. Invalid pixels are kept in the grid with `z = 0`.
+#[derive(Clone, Debug)]
+pub struct MeshSurface {
+    width: u32,
+    height: u32,
+    k: Intrinsics,
+    x: Vec<f32>,
+    y: Vec<f32>,
+    /// Depth; 0 marks an invalid pixel.
+    z: Vec<f32>,
+    /// `r | g << 8 | b << 16`.
+    rgb: Vec<u32>,
+}
+
+impl Default for MeshSurface {
+    fn default() -> Self {
+        MeshSurface {
+            width: 0,
+            height: 0,
+            k: Intrinsics {
+                fx: 1.0,
+                fy: 1.0,
+                cx: 0.0,
+                cy: 0.0,
+                skew: 0.0,
+            },
+            x: Vec::new(),
+            y: Vec::new(),
+            z: Vec::new(),
+            rgb: Vec::new(),
+        }
+    }
+}
+
+impl MeshSurface {
+    /// Unprojects every valid pixel of `depth_m` (row-major `width × height`) with
+    /// `p = d · K⁻¹ · [col, row, 1]ᵀ`, taking colours from `rgb` (row-major RGB u8).
+    /// Panics if the slices do not have `width · height` (· 3) elements.
+    pub fn from_depth(
+        depth_m: &[f32],
+        rgb: &[u8],
+        width: u32,
+        height: u32,
+        k: &Intrinsics,
+    ) -> Self {
+        let mut s = MeshSurface::default();
+        s.fill_from_depth(depth_m, rgb, width, height, k);
+        s
+    }
+
+    /// [`MeshSurface::from_depth`] into this surface, reusing its memory.
+    pub fn fill_from_depth(
+        &mut self,
+        depth_m: &[f32],
+        rgb: &[u8],
+        width: u32,
+        height: u32,
+        k: &Intrinsics,
+    ) {
+        let n = (width as usize) * (height as usize);
+        assert_eq!(depth_m.len(), n, "depth has the wrong size");
+        assert_eq!(rgb.len(), 3 * n, "rgb has the wrong size");
+        self.width = width;
+        self.height = height;
+        self.k = *k;
+        for v in [&mut self.x, &mut self.y, &mut self.z] {
+            v.clear();
+            v.reserve(n);
+        }
+        self.rgb.clear();
+        self.rgb.reserve(n);
+        let w = width as usize;
+        if n == 0 {
+            return;
+        }
+        for (row, (depth_row, rgb_row)) in depth_m
+            .chunks_exact(w)
+            .zip(rgb.chunks_exact(3 * w))
+            .enumerate()
+        {
+            let yr = (row as f64 - k.cy) / k.fy;
+            let x0 = (-k.cx - k.skew * yr) / k.fx;
+            for (col, (&d, c)) in depth_row.iter().zip(rgb_row.chunks_exact(3)).enumerate() {
+                let df = f64::from(d);
+                let x = ((x0 + col as f64 / k.fx) * df) as f32;
+                let y = (yr * df) as f32;
+                let valid = d.is_finite() && d > 0.0 && x.is_finite() && y.is_finite();
+                let (x, y, z) = if valid { (x, y, d) } else { (0.0, 0.0, 0.0) };
+                self.x.push(x);
+                self.y.push(y);
+                self.z.push(z);
+                self.rgb.push(u32::from_le_bytes([c[0], c[1], c[2], 0]));
+            }
+        }
+    }
+
+    /// Width of the source depth map, pixels.
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    /// Height of the source depth map, pixels.
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    /// Number of valid vertices.
+    pub fn valid_vertices(&self) -> usize {
+        self.z.iter().filter(|&&z| z > 0.0).count()
+    }
+
+    /// Source focal length in pixels, `√(fx·fy)`.
+    pub fn focal_px(&self) -> f64 {
+        (self.k.fx * self.k.fy).sqrt()
+    }
+
+    fn point(&self, i: usize) -> [f32; 3] {
+        [self.x[i], self.y[i], self.z[i]]
+    }
+}
+
+/// Reusable per-worker buffers: projected vertices and the z-buffer of (super)samples.
+///
+/// A z-buffer entry is one `u64`: `(u32::MAX − bits(1/z)) << 32 | rgb` (1/z as positive f32
+/// bits order like the values, so a smaller key is nearer), [`EMPTY`] when uncovered. A sample
+/// is replaced only by a strictly nearer one, in drawing order.
+#[derive(Default)]
+pub struct MeshScratch {
+    keys: Vec<u64>,
+    /// Whether every key is [`EMPTY`] (the resolve pass leaves them so).
+    clean: bool,
+    /// Projected vertices: fixed-point x (or [`UNUSABLE`]), fixed-point y, 1/z.
+    vx: Vec<i32>,
+    vy: Vec<i32>,
+    viz: Vec<f32>,
+    /// Test builds: how many triangles covered each sample (before the depth test).
+    #[cfg(test)]
+    hits: Vec<u32>,
+}
+
+const EMPTY: u64 = u64::MAX;
+const DEPTH_HALF: u64 = 0xffff_ffff_0000_0000;
+/// Fixed-point x of a vertex that is invalid, behind the near plane or beyond the guard band.
+const UNUSABLE: i32 = i32::MIN;
+
+/// Renders `surface` into the camera `cam_k_from_cam` (relative to the surface's source camera)
+/// with intrinsics `k_out` at `width × height`, writing RGB (row-major, 3 bytes a pixel) into
+/// `rgb_out` and the mask (1 valid, 0 empty) into `mask_out`; empty pixels are black. Returns the
+/// number of valid pixels. Every byte of both outputs is written.
+///
+/// Panics if the output slices have the wrong size or the image is too large to index.
+#[allow(clippy::too_many_arguments)]
+pub fn render_mesh_view(
+    surface: &MeshSurface,
+    cam_k_from_cam: &Matrix4<f64>,
+    k_out: &Intrinsics,
+    width: u32,
+    height: u32,
+    params: &MeshParams,
+    scratch: &mut MeshScratch,
+    rgb_out: &mut [u8],
+    mask_out: &mut [u8],
+) -> u64 {
+    let n_pix = (width as usize) * (height as usize);
+    assert_eq!(rgb_out.len(), 3 * n_pix, "rgb_out has the wrong size");
+    assert_eq!(mask_out.len(), n_pix, "mask_out has the wrong size");
+    let (sx, sy) = supersampling(surface.width, surface.height, width, height);
+    let (ws, hs) = (width * sx, height * sy);
+    assert!(
+        ws <= i32::MAX as u32 && hs <= i32::MAX as u32,
+        "image too large: {width}x{height}"
+    );
+    let k_ss = if (sx, sy) == (1, 1) {
+        *k_out
+    } else {
+        k_out.scaled(width, height, ws, hs)
+    };
+    let n_samples = n_pix * (sx * sy) as usize;
+    if !scratch.clean || scratch.keys.len() != n_samples {
+        scratch.keys.clear();
+        scratch.keys.resize(n_samples, EMPTY);
+    }
+    #[cfg(test)]
+    {
+        scratch.hits.clear();
+        scratch.hits.resize(n_samples, 0);
+    }
+    scratch.clean = false;
+    if n_samples > 0 {
+        let view = View::new(cam_k_from_cam, &k_ss, ws, hs);
+        project_vertices(surface, &view, scratch);
+        let threshold = params.relative_threshold(surface.focal_px());
+        let verts = Projected {
+            x: &scratch.vx,
+            y: &scratch.vy,
+            iz: &scratch.viz,
+        };
+        let mut target = Target {
+            keys: &mut scratch.keys,
+            #[cfg(test)]
+            hits: &mut scratch.hits,
+        };
+        topology::draw(surface, &verts, &view, threshold, &mut target);
+    }
+    let valid = resolve(&mut scratch.keys, sx, sy, width, height, rgb_out, mask_out);
+    scratch.clean = true;
+    valid
+}
+
+/// The view camera: `P = K · [R | t]` (3×4) and the (super)sample grid size.
+pub(crate) struct View {
+    p: [[f64; 4]; 3],
+    pub(crate) width: u32,
+    pub(crate) height: u32,
+}
+
+impl View {
+    fn new(cam_k_from_cam: &Matrix4<f64>, k: &Intrinsics, width: u32, height: u32) -> Self {
+        let rt = cam_k_from_cam.fixed_view::<3, 4>(0, 0).into_owned();
+        let p = k.matrix() * rt;
+        View {
+            p: std::array::from_fn(|i| std::array::from_fn(|j| p[(i, j)])),
+            width,
+            height,
+        }
+    }
+
+    /// Projects a source-frame point: fixed-point (x, y) rounded to nearest, and 1/z; x is
+    /// [`UNUSABLE`] when z ≤ the near plane, anything is not finite, or the point lands beyond
+    /// the guard band. Branch-free (the vertex pass vectorizes), and the same arithmetic for
+    /// every caller, so a point shared by two triangles projects to the same bits.
+    #[inline(always)]
+    pub(crate) fn project(&self, p: [f32; 3]) -> (i32, i32, f32) {
+        const SUBF: f64 = SUB as f64;
+        // floor(t + 0.5 + OFF) − OFF with OFF = 2^30: t + OFF is positive for |t| < 2^28
+        // (the guard band), so truncation is floor, and the result fits an i32.
+        const OFF: f64 = (1u64 << 30) as f64;
+        let pm = &self.p;
+        let (x, y, z) = (f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+        let zc = pm[2][0] * x + pm[2][1] * y + pm[2][2] * z + pm[2][3];
+        let inv = 1.0 / zc;
+        let u = (pm[0][0] * x + pm[0][1] * y + pm[0][2] * z + pm[0][3]) * inv;
+        let v = (pm[1][0] * x + pm[1][1] * y + pm[1][2] * z + pm[1][3]) * inv;
+        let ok = zc > NEAR_PLANE_M && u.abs() < GUARD_PX && v.abs() < GUARD_PX;
+        let (u, v) = if ok { (u, v) } else { (0.0, 0.0) };
+        let xi = ((u * SUBF + (0.5 + OFF)) as i32).wrapping_sub(OFF as i32);
+        let yi = ((v * SUBF + (0.5 + OFF)) as i32).wrapping_sub(OFF as i32);
+        (if ok { xi } else { UNUSABLE }, yi, inv as f32)
+    }
+}
+
+/// Projects every vertex of `surface` into `scratch.vx / vy / viz`.
+fn project_vertices(surface: &MeshSurface, view: &View, scratch: &mut MeshScratch) {
+    let n = surface.z.len();
+    for v in [&mut scratch.vx, &mut scratch.vy] {
+        v.clear();
+        v.resize(n, 0);
+    }
+    scratch.viz.clear();
+    scratch.viz.resize(n, 0.0);
+    let it = surface
+        .x
+        .iter()
+        .zip(&surface.y)
+        .zip(&surface.z)
+        .zip(scratch.vx.iter_mut())
+        .zip(scratch.vy.iter_mut())
+        .zip(scratch.viz.iter_mut());
+    for (((((&x, &y), &z), ox), oy), oiz) in it {
+        let (px, py, iz) = view.project([x, y, z]);
+        // Invalid source pixels (z = 0) are unusable whatever they project to.
+        *ox = if z > 0.0 { px } else { UNUSABLE };
+        *oy = py;
+        *oiz = iz;
+    }
+}
+
+/// Colour of a triangle's samples.
+#[derive(Clone, Copy)]
+pub(crate) enum Shade {
+    /// Perspective-correct interpolation of the three vertex colours.
+    Smooth([u32; 3]),
+    /// One colour (boundary patches).
+    Flat(u32),
+}
+
+/// Where triangles are drawn: the z-buffer (and, in tests, the coverage counts).
+pub(crate) struct Target<'a> {
+    keys: &'a mut [u64],
+    #[cfg(test)]
+    hits: &'a mut [u32],
+}
+
+/// The projected vertices of a view.
+pub(crate) struct Projected<'a> {
+    x: &'a [i32],
+    y: &'a [i32],
+    iz: &'a [f32],
+}
+
+impl Projected<'_> {
+    /// Vertex `i` in fixed point with its 1/z, or `None` when unusable.
+    #[inline(always)]
+    pub(crate) fn get(&self, i: usize) -> Option<(Fixed, f32)> {
+        let x = self.x[i];
+        (x != UNUSABLE).then(|| ((i64::from(x), i64::from(self.y[i])), self.iz[i]))
+    }
+}
+
+/// Rasterizes one triangle (fixed-point vertices, 1/z per vertex) into the z-buffer.
+#[inline(always)]
+pub(crate) fn draw_triangle(
+    target: &mut Target<'_>,
+    view: &View,
+    v: &[Fixed; 3],
+    iz: [f32; 3],
+    shade: Shade,
+) {
+    let area = raster::area2(v);
+    if area <= 0 {
+        return;
+    }
+    let inv_area = 1.0 / area as f32;
+    let colours = match shade {
+        Shade::Smooth(c) => c,
+        Shade::Flat(c) => [c; 3],
+    };
+    let unpack = |c: u32| {
+        let b = c.to_le_bytes();
+        [f32::from(b[0]), f32::from(b[1]), f32::from(b[2])]
+    };
+    let izc: [[f32; 3]; 3] = std::array::from_fn(|i| {
+        let c = unpack(colours[i]);
+        [c[0] * iz[i], c[1] * iz[i], c[2] * iz[i]]
+    });
+    let flat = matches!(shade, Shade::Flat(_));
+    raster::raster_triangle(v, view.width, view.height, |idx, e| {
+        #[cfg(test)]
+        {
+            target.hits[idx] += 1;
+        }
+        let w = [
+            e[0] as f32 * inv_area,
+            e[1] as f32 * inv_area,
+            e[2] as f32 * inv_area,
+        ];
+        let z_inv = w[0] * iz[0] + w[1] * iz[1] + w[2] * iz[2];
+        let depth_key = u64::from(u32::MAX.saturating_sub(z_inv.to_bits())) << 32;
+        let slot = &mut target.keys[idx];
+        if depth_key >= (*slot & DEPTH_HALF) {
+            return;
+        }
+        let rgb = if flat {
+            colours[0]
+        } else {
+            let r = 1.0 / z_inv;
+            let ch = |c: usize| {
+                let val = (w[0] * izc[0][c] + w[1] * izc[1][c] + w[2] * izc[2][c]) * r;
+                u32::from((val + 0.5) as u8)
+            };
+            ch(0) | ch(1) << 8 | ch(2) << 16
+        };
+        *slot = depth_key | u64::from(rgb);
+    });
+}
+
+/// Writes the output from the z-buffer (box-averaging `sx × sy` subsamples per pixel) and
+/// resets every key to [`EMPTY`]. Returns the number of valid pixels.
+fn resolve(
+    keys: &mut [u64],
+    sx: u32,
+    sy: u32,
+    width: u32,
+    height: u32,
+    rgb_out: &mut [u8],
+    mask_out: &mut [u8],
+) -> u64 {
+    let mut valid = 0u64;
+    if (sx, sy) == (1, 1) {
+        for ((slot, rgb), m) in keys
+            .iter_mut()
+            .zip(rgb_out.chunks_exact_mut(3))
+            .zip(mask_out.iter_mut())
+        {
+            let key = std::mem::replace(slot, EMPTY);
+            let hit = key != EMPTY;
+            let c = (key as u32) & 0u32.wrapping_sub(u32::from(hit));
+            rgb.copy_from_slice(&c.to_le_bytes()[..3]);
+            *m = u8::from(hit);
+            valid += u64::from(hit);
+        }
+        return valid;
+    }
+    let (w, sx, sy) = (width as usize, sx as usize, sy as usize);
+    let ws = w * sx;
+    let needed = (sx * sy) as u32;
+    for row in 0..height as usize {
+        for col in 0..w {
+            let (mut n, mut sum) = (0u32, [0u32; 3]);
+            for r in 0..sy {
+                let start = (row * sy + r) * ws + col * sx;
+                for slot in &mut keys[start..start + sx] {
+                    let key = std::mem::replace(slot, EMPTY);
+                    if key != EMPTY {
+                        let b = (key as u32).to_le_bytes();
+                        n += 1;
+                        sum[0] += u32::from(b[0]);
+                        sum[1] += u32::from(b[1]);
+                        sum[2] += u32::from(b[2]);
+                    }
+                }
+            }
+            let pix = row * w + col;
+            let hit = 2 * n >= needed;
+            let out = &mut rgb_out[3 * pix..3 * pix + 3];
+            if hit {
+                for (o, s) in out.iter_mut().zip(sum) {
+                    *o = ((s + n / 2) / n) as u8;
+                }
+            } else {
+                out.fill(0);
+            }
+            mask_out[pix] = u8::from(hit);
+            valid += u64::from(hit);
+        }
+    }
+    valid
+}
