@@ -24,6 +24,7 @@ pub mod geometry;
 pub mod imageio;
 pub mod input;
 pub mod inspect;
+pub mod mesh;
 pub mod moge;
 pub mod npy;
 pub mod perturb;
