@@ -31,6 +31,10 @@ pub struct BankConfig {
     pub resize: Option<[u32; 2]>,
     /// The geometry source and its settings (e.g. `{"source": "depth"}`).
     pub geometry: serde_json::Value,
+    /// The renderer of the views and its parameters (`{"kind": "mesh", ...}`); absent for
+    /// the point splat, so points banks keep their bytes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub render: Option<crate::render::Renderer>,
     /// The input's own settings when it is not viewbank's directory format (a LeRobot
     /// dataset: cameras, frame selection, chunk, calibration route, task strings); absent
     /// otherwise, so directory banks keep their bytes.

@@ -111,6 +111,9 @@ impl InspectReport {
             self.config.min_coverage,
             self.config.seed
         );
+        if let Some(r) = &self.config.render {
+            let _ = writeln!(s, "render        {}", r.describe());
+        }
         if let Some(c) = &self.coverage {
             let _ = writeln!(
                 s,

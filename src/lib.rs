@@ -31,6 +31,7 @@ pub mod perturb;
 pub mod pipeline;
 pub mod preview;
 pub mod progress;
+pub mod render;
 pub mod schema;
 pub mod splat;
 pub mod transform;

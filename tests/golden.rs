@@ -70,7 +70,7 @@ fn check_golden(name: &str, actual: &str) {
 /// A bank of the fixtures with default flags.
 fn default_bank(dir: &Path) -> PathBuf {
     let bank = dir.join("bank");
-    generate_ok(&fixtures(), &bank, &["--quiet"]);
+    generate_ok(&fixtures(), &bank, &["--quiet", "--render", "points"]);
     bank
 }
 
@@ -192,4 +192,29 @@ fn a_streamed_shard_equals_the_same_tensors_written_at_once() {
             "{resize:?}: the streamed shard differs from write_shard's"
         );
     }
+}
+
+/// Issue #22: mesh banks (the default renderer) have goldens of their own: `index.json`
+/// (config with `render`, totals, coverage, every shard's BLAKE3) and the `inspect` text.
+#[test]
+fn golden_mesh_bank() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bank = tmp.path().join("mesh");
+    generate_ok(&fixtures(), &bank, &["--quiet"]);
+    let text = std::fs::read_to_string(bank.join("index.json")).unwrap();
+    assert!(text.contains("\"kind\": \"mesh\""), "{text}");
+    let version_line = format!("\"tool_version\": \"{}\"", env!("CARGO_PKG_VERSION"));
+    check_golden(
+        "mesh-index.json",
+        &text.replace(&version_line, "\"tool_version\": \"<version>\""),
+    );
+    let run = viewbank([OsStr::new("inspect"), bank.as_os_str()]);
+    run.expect_code(0);
+    assert!(run.stdout.contains("render        mesh"), "{}", run.stdout);
+    let version = format!("viewbank {})", env!("CARGO_PKG_VERSION"));
+    let shown = run
+        .stdout
+        .replace(&version, "viewbank <version>)")
+        .replace(bank.to_str().unwrap(), "BANK");
+    check_golden("mesh-inspect.txt", &shown);
 }

@@ -161,7 +161,11 @@ fn check_bank(ds: &Path, bank: &Path) {
 fn views_match_an_independent_render() {
     let tmp = tempfile::tempdir().unwrap();
     let bank = tmp.path().join("bank");
-    generate_ok(&fixtures(), &bank, &["-q", "--views", "4"]);
+    generate_ok(
+        &fixtures(),
+        &bank,
+        &["-q", "--views", "4", "--render", "points"],
+    );
     check_bank(&fixtures(), &bank);
 }
 
@@ -174,6 +178,8 @@ fn resized_views_match_an_independent_render() {
         &bank,
         &[
             "-q",
+            "--render",
+            "points",
             "--views",
             "3",
             "--resize",
@@ -194,6 +200,8 @@ fn large_perturbations_match_an_independent_render() {
         &bank,
         &[
             "-q",
+            "--render",
+            "points",
             "--views",
             "3",
             "--min-translation",
@@ -241,7 +249,7 @@ fn float64_npy_depth_equals_float32() {
     // Same manifest and cameras bytes, so the same config: the banks must hold the same data
     // (only the input digest differs: the depth file's bytes are not the same).
     let (b32, b64) = (tmp.path().join("f32"), tmp.path().join("f64"));
-    generate_ok(&fixtures(), &b32, &["-q"]);
-    generate_ok(&ds, &b64, &["-q"]);
+    generate_ok(&fixtures(), &b32, &["-q", "--render", "points"]);
+    generate_ok(&ds, &b64, &["-q", "--render", "points"]);
     assert_same_bank_data(&b32, &b64);
 }

@@ -6,8 +6,10 @@ use anyhow::Context;
 use clap::Args;
 use std::path::PathBuf;
 use viewbank::geometry::{DepthFiles, GeometrySource};
+use viewbank::mesh::MeshParams;
 use viewbank::perturb::PerturbationBounds;
 use viewbank::pipeline::{self, GenerateOptions, GeometryRequest, Partition, generate};
+use viewbank::render::Renderer;
 
 /// Build a view bank from a dataset directory.
 ///
@@ -31,6 +33,15 @@ use viewbank::pipeline::{self, GenerateOptions, GeometryRequest, Partition, gene
 /// --calibration fixtures/lerobot/cameras.json --model fixtures/models/plane.onnx
 ///
 /// Exit codes: 0 success, 1 error, 2 usage error, 3 finished but some frames failed.
+/// `--render`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum RenderKind {
+    /// The mesh renderer (default).
+    Mesh,
+    /// The point splat.
+    Points,
+}
+
 #[derive(Args, Debug)]
 pub struct GenerateArgs {
     /// Dataset directory: viewbank's format (cameras.json and frames.jsonl) or a LeRobot
@@ -79,7 +90,23 @@ pub struct GenerateArgs {
     /// SLURM_CPUS_PER_TASK). Output does not depend on it.
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
-    /// Replace a bank of a different config in --out.
+    /// How views are drawn: `mesh` (triangles over the source pixels, cut at depth
+    /// discontinuities; no cracks when the view magnifies the surface, area-averaged colour
+    /// when it shrinks it) or `points` (one z-buffered point per source pixel, the renderer of
+    /// banks made before the mesh).
+    #[arg(long, value_enum, default_value_t = RenderKind::Mesh)]
+    pub render: RenderKind,
+    /// Mesh: a triangle is cut when its source depths differ by more than this fraction of the
+    /// nearest (τ; see also --mesh-footprint-k, the larger applies).
+    #[arg(long, value_name = "FRACTION", default_value_t = viewbank::mesh::DEFAULT_DEPTH_RTOL)]
+    pub mesh_depth_rtol: f32,
+    /// Mesh: the same cut in source pixel footprints: depths may differ by k·z/f (f the source
+    /// focal length in pixels).
+    #[arg(long, value_name = "K", default_value_t = viewbank::mesh::DEFAULT_FOOTPRINT_K)]
+    pub mesh_footprint_k: f32,
+    /// Replace the bank in --out (of this or another config). The new bank is built beside
+    /// the old one (BANK/.viewbank-overwrite) and swapped in only when complete, so a failed
+    /// run keeps the old bank.
     #[arg(long)]
     pub overwrite: bool,
     /// Abort on the first failed frame (exit 1) instead of recording it and going on.
@@ -105,6 +132,23 @@ pub struct GenerateArgs {
 }
 
 impl GenerateArgs {
+    /// The renderer the flags select; mesh parameters with `--render points` are refused.
+    fn renderer(&self) -> anyhow::Result<Renderer> {
+        let mesh = MeshParams {
+            depth_rtol: self.mesh_depth_rtol,
+            footprint_k: self.mesh_footprint_k,
+        };
+        match self.render {
+            RenderKind::Mesh => Ok(Renderer::Mesh(mesh)),
+            RenderKind::Points if mesh != MeshParams::default() => Err(viewbank::Error::Config(
+                "--mesh-depth-rtol and --mesh-footprint-k apply to --render mesh, not points"
+                    .into(),
+            )
+            .into()),
+            RenderKind::Points => Ok(Renderer::Points),
+        }
+    }
+
     /// Runs the subcommand.
     pub fn run(self) -> anyhow::Result<u8> {
         let partition = match self.partition.as_deref() {
@@ -130,6 +174,7 @@ impl GenerateArgs {
             fail_fast: self.fail_fast,
             strict_manifest: self.strict_manifest,
             lerobot: self.lerobot.options(),
+            render: self.renderer()?,
             geometry: Some(GeometryRequest {
                 kind: self.geometry,
                 model: self.model.model.is_some(),

@@ -6,6 +6,7 @@ use crate::error::{Error, Result};
 use crate::geometry::GeometryKind;
 use crate::input::{InputFormat, InputOptions, dir::LoadOptions, lerobot::LeRobotOptions};
 use crate::perturb::PerturbationBounds;
+use crate::render::Renderer;
 use std::path::PathBuf;
 
 /// Default views kept per frame (the paper's K = 10).
@@ -60,6 +61,9 @@ pub struct GenerateOptions {
     pub strict_manifest: bool,
     /// How to read a LeRobot dataset (cameras, calibration, frames, chunk).
     pub lerobot: LeRobotOptions,
+    /// The renderer of the views (`--render`; the CLI's default is the mesh, this struct's
+    /// [`GenerateOptions::new`] keeps the point splat for library callers).
+    pub render: Renderer,
     /// The geometry flags as given (the CLI's); [`GenerateOptions::checked`] settles them into
     /// [`CheckedOptions::geometry_kind`], from which the caller builds the source. `None`: the
     /// caller picks the source itself (library use).
@@ -97,6 +101,7 @@ impl GenerateOptions {
             strict_manifest: false,
             lerobot: LeRobotOptions::default(),
             geometry: None,
+            render: Renderer::Points,
         }
     }
 
@@ -104,6 +109,7 @@ impl GenerateOptions {
     /// that [`super::generate`] takes, so validation runs exactly once.
     pub fn checked(self) -> Result<CheckedOptions> {
         self.bounds.validate().map_err(Error::Config)?;
+        self.render.validate().map_err(Error::Config)?;
         if self.views == 0 {
             return Err(Error::Config("--views must be at least 1".into()));
         }

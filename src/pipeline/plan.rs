@@ -238,6 +238,7 @@ impl<'a> Plan<'a> {
             frames_per_shard: opts.frames_per_shard,
             resize: opts.resize.map(|(w, h)| [w, h]),
             geometry: geometry.describe(),
+            render: opts.render.for_config(),
             source: dataset.source.clone(),
         };
         let source_pixels = dataset
@@ -267,7 +268,7 @@ impl<'a> Plan<'a> {
             config,
             out_w,
             out_h,
-            buffers: Buffers::new(out_w, out_h, &budget),
+            buffers: Buffers::new(out_w, out_h, &budget, opts.render),
             budget,
             inputs: InputDigests::default(),
             header,

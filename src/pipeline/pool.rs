@@ -5,7 +5,7 @@
 
 use super::plan::Budget;
 use crate::error::{Result, try_zeroed};
-use crate::splat::PointCloud;
+use crate::render::{Renderer, Surface};
 use std::sync::Mutex;
 
 /// A bounded free list.
@@ -57,16 +57,18 @@ pub(crate) struct Buffers {
     n_pix: usize,
     rgb: Pool<Vec<u8>>,
     masks: Pool<Vec<u8>>,
-    clouds: Pool<PointCloud>,
+    clouds: Pool<Surface>,
+    renderer: Renderer,
 }
 
 impl Buffers {
-    pub(crate) fn new(out_w: u32, out_h: u32, budget: &Budget) -> Self {
+    pub(crate) fn new(out_w: u32, out_h: u32, budget: &Budget, renderer: Renderer) -> Self {
         Buffers {
             n_pix: out_w as usize * out_h as usize,
             rgb: Pool::new(budget.rgb_buffers),
             masks: Pool::new(budget.mask_buffers),
             clouds: Pool::new(budget.clouds),
+            renderer,
         }
     }
 
@@ -98,36 +100,37 @@ impl Buffers {
         self.recycle(bufs.mask);
     }
 
-    /// A point cloud (possibly recycled), given back when dropped.
+    /// A surface for the run's renderer (possibly recycled), given back when dropped.
     pub(crate) fn cloud(&self) -> PooledCloud<'_> {
         PooledCloud {
-            cloud: self.clouds.take_or(PointCloud::default),
+            cloud: self.clouds.take_or(|| Surface::new(&self.renderer)),
             pool: &self.clouds,
         }
     }
 }
 
-/// A cloud taken from the pool, given back when dropped.
+/// A surface taken from the pool, given back when dropped.
 pub(crate) struct PooledCloud<'a> {
-    cloud: PointCloud,
-    pool: &'a Pool<PointCloud>,
+    cloud: Surface,
+    pool: &'a Pool<Surface>,
 }
 
 impl std::ops::Deref for PooledCloud<'_> {
-    type Target = PointCloud;
-    fn deref(&self) -> &PointCloud {
+    type Target = Surface;
+    fn deref(&self) -> &Surface {
         &self.cloud
     }
 }
 
 impl std::ops::DerefMut for PooledCloud<'_> {
-    fn deref_mut(&mut self) -> &mut PointCloud {
+    fn deref_mut(&mut self) -> &mut Surface {
         &mut self.cloud
     }
 }
 
 impl Drop for PooledCloud<'_> {
     fn drop(&mut self) {
-        self.pool.put(std::mem::take(&mut self.cloud));
+        let empty = Surface::Points(crate::splat::PointCloud::default());
+        self.pool.put(std::mem::replace(&mut self.cloud, empty));
     }
 }

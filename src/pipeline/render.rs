@@ -13,8 +13,9 @@ use crate::error::{Error, Result};
 use crate::imageio::{DepthMap, Rgb8, resize_rgb};
 use crate::input::Frame;
 use crate::perturb::frame_rng;
+use crate::render::Surface;
 use crate::schema::FrameRecord;
-use crate::splat::{SplatScratch, coverage, splat_view};
+use crate::splat::coverage;
 use nalgebra::Matrix4;
 use rayon::prelude::*;
 
@@ -72,11 +73,6 @@ struct Candidate {
     buffers: ViewBuffers,
     /// Valid pixels / all pixels.
     coverage: f32,
-}
-
-thread_local! {
-    /// Each render thread's z-buffer, kept across views and frames.
-    static SCRATCH: std::cell::RefCell<SplatScratch> = std::cell::RefCell::new(SplatScratch::default());
 }
 
 /// Samples perturbations and renders one frame's views from its image and metric depth.
@@ -152,7 +148,7 @@ pub(crate) fn render_frame(
 /// output size with the output K, or at any other size (a model's own) with K scaled to it and
 /// the colours resampled to it.
 fn fill_cloud(
-    cloud: &mut crate::splat::PointCloud,
+    cloud: &mut Surface,
     frame: &Frame,
     image: &Rgb8,
     source_out: &Rgb8,
@@ -183,7 +179,7 @@ fn fill_cloud(
 fn select_views(
     plan: &Plan<'_>,
     frame: &Frame,
-    cloud: &crate::splat::PointCloud,
+    cloud: &Surface,
     k_out: &crate::camera::Intrinsics,
 ) -> Result<Option<Vec<Candidate>>> {
     let cfg = &plan.config;
@@ -209,18 +205,13 @@ fn select_views(
         let rendered: Vec<Candidate> = draws
             .into_par_iter()
             .map(|(cam_k_from_cam, mut buffers)| {
-                let valid = SCRATCH.with_borrow_mut(|scratch| {
-                    splat_view(
-                        cloud,
-                        &cam_k_from_cam,
-                        k_out,
-                        ow,
-                        oh,
-                        scratch,
-                        &mut buffers.rgb,
-                        &mut buffers.mask,
-                    )
-                });
+                let valid = cloud.render(
+                    &cam_k_from_cam,
+                    k_out,
+                    (ow, oh),
+                    &mut buffers.rgb,
+                    &mut buffers.mask,
+                );
                 Candidate {
                     cam_k_from_cam,
                     buffers,
