@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 pub mod math;
 pub mod npz;
+pub mod pq;
 
 use viewbank::bank::{ShardHeader, read_shard_header};
 
