@@ -58,40 +58,56 @@ pub fn read_rgb(path: &Path) -> Result<Rgb8, String> {
 /// size): a larger one is refused from its header, before any pixel is decoded or allocated
 /// (a small file can claim a huge image).
 pub fn read_rgb_at_most(path: &Path, max_width: u32, max_height: u32) -> Result<Rgb8, String> {
-    let mut reader = image_reader(path)
+    let reader = image_reader(path)
         .map_err(|e| format!("image: {e}"))?
         .with_guessed_format()
         .map_err(|e| format!("cannot read image ({e})"))?;
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(max_width);
-    limits.max_image_height = Some(max_height);
-    reader.limits(limits);
-    let img = match reader.decode() {
-        Ok(img) => img,
-        Err(image::ImageError::Limits(_)) => {
-            let dims = image_reader(path)
-                .ok()
-                .and_then(|r| r.with_guessed_format().ok())
-                .and_then(|r| r.into_dimensions().ok());
-            return Err(match dims {
-                Some((w, h)) => format!(
-                    "image is {w}x{h}, larger than its camera's {max_width}x{max_height} (refused before decoding)"
-                ),
-                None => format!("image is larger than its camera's {max_width}x{max_height}"),
-            });
-        }
-        Err(e) => return Err(format!("cannot decode image ({e})")),
-    };
-    Ok(to_rgb8(img))
+    decode_at_most(reader, max_width, max_height)
 }
 
-/// Decodes PNG or JPEG bytes (e.g. an image feature inside a LeRobot parquet) into RGB8.
+/// Decodes PNG or JPEG bytes into RGB8 (grey or alpha channels are converted).
 pub fn decode_rgb(bytes: &[u8]) -> Result<Rgb8, String> {
     let img = ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| format!("cannot read image ({e})"))?
         .decode()
         .map_err(|e| format!("cannot decode image ({e})"))?;
+    Ok(to_rgb8(img))
+}
+
+/// [`decode_rgb`] for an image that must be at most `max_width`×`max_height` (e.g. an image
+/// feature inside a LeRobot parquet, against its feature's shape): the header's size is
+/// checked before any pixel is decoded or allocated.
+pub fn decode_rgb_at_most(bytes: &[u8], max_width: u32, max_height: u32) -> Result<Rgb8, String> {
+    let reader = ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| format!("cannot read image ({e})"))?;
+    decode_at_most(reader, max_width, max_height)
+}
+
+/// Reads the header of `reader`'s image, refuses it when larger than `max_width`×`max_height`
+/// (W×H, as every size viewbank names), and decodes it otherwise.
+fn decode_at_most<R: std::io::BufRead + std::io::Seek>(
+    reader: ImageReader<R>,
+    max_width: u32,
+    max_height: u32,
+) -> Result<Rgb8, String> {
+    let mut decoder = reader
+        .into_decoder()
+        .map_err(|e| format!("cannot read image ({e})"))?;
+    let (w, h) = image::ImageDecoder::dimensions(&decoder);
+    if w > max_width || h > max_height {
+        return Err(format!(
+            "image is {w}x{h}, larger than its camera's {max_width}x{max_height} (refused before decoding)"
+        ));
+    }
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(max_width);
+    limits.max_image_height = Some(max_height);
+    image::ImageDecoder::set_limits(&mut decoder, limits)
+        .map_err(|e| format!("cannot read image ({e})"))?;
+    let img =
+        DynamicImage::from_decoder(decoder).map_err(|e| format!("cannot decode image ({e})"))?;
     Ok(to_rgb8(img))
 }
 

@@ -23,12 +23,19 @@ impl Confinement {
         })
     }
 
-    pub fn check(&mut self, path: &Path) -> std::result::Result<(), String> {
+    /// The canonical dataset directory.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// Where `path` really is when that is outside the dataset (`None`: inside, or it does
+    /// not exist).
+    pub fn escape(&mut self, path: &Path) -> Option<PathBuf> {
         let (Some(parent), Some(name)) = (path.parent(), path.file_name()) else {
-            return Ok(());
+            return None;
         };
         let real = match std::fs::symlink_metadata(path) {
-            Err(_) => return Ok(()),
+            Err(_) => return None,
             Ok(m) if m.file_type().is_symlink() => std::fs::canonicalize(path).ok(),
             Ok(_) => {
                 let dir = self
@@ -38,14 +45,20 @@ impl Confinement {
                 dir.as_ref().map(|d| d.join(name))
             }
         };
-        match real {
-            Some(real) if !real.starts_with(&self.root) => Err(format!(
+        real.filter(|real| !real.starts_with(&self.root))
+    }
+
+    /// [`Confinement::escape`] as an error message naming the path, where it resolves and the
+    /// dataset directory.
+    pub fn check(&mut self, path: &Path) -> std::result::Result<(), String> {
+        match self.escape(path) {
+            Some(real) => Err(format!(
                 "{} resolves to {}, outside the dataset directory {}",
                 path.display(),
                 real.display(),
                 self.root.display()
             )),
-            _ => Ok(()),
+            None => Ok(()),
         }
     }
 }

@@ -4,7 +4,7 @@
 
 use super::parquet::{Table, as_i64, get, image_bytes};
 use crate::error::{Error, Result};
-use crate::imageio::{Rgb8, decode_rgb, read_rgb_at_most};
+use crate::imageio::{Rgb8, decode_rgb_at_most, read_rgb_at_most};
 use crate::input::video::VideoDecoder;
 use crate::input::{Frame, ImageAt};
 use std::collections::HashMap;
@@ -62,7 +62,7 @@ impl FrameDecoder {
             }
             ImageAt::ParquetRow { column, index } => {
                 let bytes = self.image_row(frame, column, *index)?;
-                decode_rgb(&bytes)
+                decode_rgb_at_most(&bytes, frame.width, frame.height)
                     .map_err(|m| fail(episode_msg(frame, format!("`{column}`: {m}"))))?
             }
         };

@@ -19,9 +19,13 @@ pub struct Table {
 }
 
 impl Table {
-    /// Opens `path` and reads its footer.
+    /// Opens `path` and reads its footer; anything but a regular file (a FIFO, a device, a
+    /// directory) is refused without blocking.
     pub fn open(path: &Path) -> Result<Table> {
-        let file = File::open(path).map_err(|e| Error::io("opening", path, e))?;
+        let file: File = crate::fsio::open_regular(path).map_err(|msg| Error::Dataset {
+            msg: format!("cannot read parquet file: {msg}"),
+            path: path.to_path_buf(),
+        })?;
         let reader = SerializedFileReader::new(file).map_err(|e| Error::Dataset {
             msg: format!("not a readable parquet file ({e})"),
             path: path.to_path_buf(),
@@ -70,6 +74,17 @@ impl Table {
         &self,
         columns: &[&str],
         index_range: Option<Range<u64>>,
+        each: impl FnMut(&Row) -> Result<bool>,
+    ) -> Result<()> {
+        self.for_each_row_where(columns, index_range.map(|r| ("index", r)), each)
+    }
+
+    /// [`Table::for_each_row`] with the row groups chosen by the statistics of any integer
+    /// column: those whose `filter.0` column may hold a value in `filter.1`.
+    pub fn for_each_row_where(
+        &self,
+        columns: &[&str],
+        filter: Option<(&str, Range<u64>)>,
         mut each: impl FnMut(&Row) -> Result<bool>,
     ) -> Result<()> {
         let root = self.root();
@@ -91,16 +106,17 @@ impl Table {
             .with_fields(fields)
             .build()
             .map_err(|e| self.error(format!("cannot project columns ({e})")))?;
-        let index_leaf = self
-            .reader
-            .metadata()
-            .file_metadata()
-            .schema_descr()
-            .columns()
-            .iter()
-            .position(|c| c.path().string() == "index");
+        let filter_leaf = filter.as_ref().and_then(|(name, _)| {
+            self.reader
+                .metadata()
+                .file_metadata()
+                .schema_descr()
+                .columns()
+                .iter()
+                .position(|c| c.path().string() == *name)
+        });
         for g in 0..self.reader.num_row_groups() {
-            if let (Some(range), Some(leaf)) = (&index_range, index_leaf)
+            if let (Some((_, range)), Some(leaf)) = (&filter, filter_leaf)
                 && !self.group_may_hold(g, leaf, range)
             {
                 continue;

@@ -69,6 +69,10 @@ pub struct VideoDecoder {
     pending: Option<VideoFrame>,
     /// The time of the last frame read, seconds.
     last_time_s: Option<f64>,
+    /// The last frame [`VideoDecoder::frame_at`] handed out, kept so that a time asked for
+    /// twice in a row (two rows with one timestamp, two frames of one row) is served again
+    /// instead of being looked for past it.
+    last_served: Option<VideoFrame>,
 }
 
 impl VideoDecoder {
@@ -111,6 +115,7 @@ impl VideoDecoder {
             times,
             pending: None,
             last_time_s: None,
+            last_served: None,
         })
     }
 
@@ -169,9 +174,15 @@ impl VideoDecoder {
     }
 
     /// The frame whose time is within `tolerance_s` of `time_s`, reading forward to it.
-    /// Times must be asked for in increasing order. Errors when the video has no such frame
-    /// (it ends first, or its next frame is already later).
+    /// Times must be asked for in non-decreasing order (the last frame served is served again
+    /// for its own time). Errors when the video has no such frame (it ends first, or its next
+    /// frame is already later).
     pub fn frame_at(&mut self, time_s: f64, tolerance_s: f64) -> Result<Vec<u8>, String> {
+        if let Some(last) = &self.last_served
+            && (last.time_s - time_s).abs() <= tolerance_s
+        {
+            return Ok(last.rgb.clone());
+        }
         loop {
             let Some(frame) = self.next_frame()? else {
                 return Err(format!(
@@ -182,7 +193,9 @@ impl VideoDecoder {
                 ));
             };
             if (frame.time_s - time_s).abs() <= tolerance_s {
-                return Ok(frame.rgb);
+                let rgb = frame.rgb.clone();
+                self.last_served = Some(frame);
+                return Ok(rgb);
             }
             if frame.time_s > time_s {
                 let next = frame.time_s;

@@ -157,6 +157,18 @@ impl GenerateOptions {
                 self.dataset.display()
             )));
         }
+        let cams = &self.lerobot.cameras;
+        if let Some((i, k)) = cams
+            .iter()
+            .enumerate()
+            .find(|(i, k)| cams[..*i].contains(k))
+        {
+            return Err(Error::Config(format!(
+                "--camera {k} is given more than once (as camera {} and {}); name each camera once",
+                cams.iter().position(|c| c == k).unwrap_or(0) + 1,
+                i + 1
+            )));
+        }
         if self.lerobot.every == 0 {
             return Err(Error::Config("--every must be at least 1".into()));
         }

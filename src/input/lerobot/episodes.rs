@@ -1,8 +1,17 @@
 //! Episode and task metadata of a LeRobot dataset, read once per run: which rows (global
 //! `index` range) and which data / video files each episode has, and the task strings.
+//!
+//! Checked here, before any data row is read: the files the path templates give stay inside
+//! the dataset (no `..` out of it, no absolute path, no link out of it), v3.0's `length`
+//! agrees with `dataset_from_index..dataset_to_index`, and each episode's video span
+//! (`from_timestamp..to_timestamp`) is as long as its frames at the dataset's fps and overlaps
+//! no other episode's span of the same file. The rows themselves are checked against the
+//! lengths when a run reads them (`rows.rs`).
 
 use super::info::{Info, Version, fill_template};
 use crate::error::{Error, Result};
+use crate::input::confine::{Confinement, read_regular, resolve};
+use crate::input::decode::TOLERANCE_S;
 use crate::input::parquet::{Table, as_f64, as_i64, as_str, get};
 use serde_json::Value;
 use std::collections::BTreeMap;
@@ -15,6 +24,8 @@ pub struct VideoSpan {
     pub file: PathBuf,
     /// The episode's first frame's time in that file, seconds (0 in v2.1).
     pub from_timestamp_s: f64,
+    /// The end of the episode's span in that file, seconds (v2.1: its length over the fps).
+    pub to_timestamp_s: f64,
 }
 
 /// One episode.
@@ -30,6 +41,8 @@ pub struct Episode {
     pub data_file: PathBuf,
     /// Per video key, where its frames are.
     pub videos: BTreeMap<String, VideoSpan>,
+    /// The metadata file that lists it (`meta/episodes.jsonl`, a `meta/episodes/` parquet).
+    pub listed_in: PathBuf,
 }
 
 /// Episodes (in `episode_index` order) and tasks (`task_index` → string).
@@ -66,16 +79,109 @@ pub fn read(root: &Path, info: &Info, video_keys: &[String]) -> Result<Meta> {
             });
         }
     }
+    confine_files(root, &meta)?;
+    check_video_spans(root, info, &meta)?;
     Ok(meta)
 }
 
-fn template(info: &Info, t: &str, strs: &[(&str, &str)], ints: &[(&str, u64)]) -> Result<PathBuf> {
-    fill_template(t, strs, ints)
-        .map(PathBuf::from)
-        .map_err(|msg| Error::Dataset {
-            msg,
-            path: info.path.clone(),
-        })
+/// The files of every episode stay inside the dataset: a data parquet or mp4 that is a link
+/// out of it is refused, naming the episode.
+fn confine_files(root: &Path, meta: &Meta) -> Result<()> {
+    let mut c = Confinement::new(root)?;
+    for e in &meta.episodes {
+        let files = std::iter::once(("data", &e.data_file))
+            .chain(e.videos.iter().map(|(k, v)| (k.as_str(), &v.file)));
+        for (what, file) in files {
+            if let Some(real) = c.escape(file) {
+                return Err(Error::Dataset {
+                    msg: format!(
+                        "episode {}: its {} file resolves to {}, outside the dataset directory {}",
+                        e.index,
+                        if what == "data" {
+                            "data".to_string()
+                        } else {
+                            format!("`{what}` video")
+                        },
+                        real.display(),
+                        c.root().display()
+                    ),
+                    path: file.clone(),
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Each episode's span of each video is as long as its frames at the dataset's fps (half a
+/// frame of slack), and no two spans of one file overlap: a wrong `from_timestamp` would
+/// otherwise give an episode another episode's images.
+fn check_video_spans(root: &Path, info: &Info, meta: &Meta) -> Result<()> {
+    let rel = |p: &Path| p.strip_prefix(root).unwrap_or(p).display().to_string();
+    let half_frame = 0.5 / info.fps;
+    // (video key, file) → (from, to, episode) of each span in it.
+    type Spans<'a> = Vec<(f64, f64, &'a Episode)>;
+    let mut by_file: BTreeMap<(&str, &Path), Spans> = BTreeMap::new();
+    for e in &meta.episodes {
+        for (k, v) in &e.videos {
+            let span = v.to_timestamp_s - v.from_timestamp_s;
+            let want = e.length as f64 / info.fps;
+            if (span - want).abs() > half_frame + TOLERANCE_S {
+                return Err(Error::Dataset {
+                    msg: format!(
+                        "episode {}: its `{k}` span of {} (videos/{k}/from_timestamp..to_timestamp) is {}..{} s, {span:.4} s long, but its {} frames at {} fps take {want:.4} s",
+                        e.index,
+                        rel(&v.file),
+                        v.from_timestamp_s,
+                        v.to_timestamp_s,
+                        e.length,
+                        info.fps
+                    ),
+                    path: e.listed_in.clone(),
+                });
+            }
+            by_file
+                .entry((k.as_str(), v.file.as_path()))
+                .or_default()
+                .push((v.from_timestamp_s, v.to_timestamp_s, e));
+        }
+    }
+    for ((k, file), mut spans) in by_file {
+        spans.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.2.index.cmp(&b.2.index)));
+        for w in spans.windows(2) {
+            let ((a_from, a_to, a), (b_from, b_to, b)) = (w[0], w[1]);
+            if b_from < a_to - TOLERANCE_S {
+                return Err(Error::Dataset {
+                    msg: format!(
+                        "episode {}: its `{k}` span {b_from}..{b_to} s of {} overlaps episode {}'s {a_from}..{a_to} s (each episode's frames must have their own span of the file)",
+                        b.index,
+                        rel(file),
+                        a.index
+                    ),
+                    path: b.listed_in.clone(),
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The dataset file that template `name` (`data_path`, `video_path`) gives for these values:
+/// a relative path that stays inside the dataset.
+fn template(
+    root: &Path,
+    info: &Info,
+    name: &str,
+    t: &str,
+    strs: &[(&str, &str)],
+    ints: &[(&str, u64)],
+) -> Result<PathBuf> {
+    let bad = |msg: String| Error::Dataset {
+        msg: format!("LeRobot info: `{name}` `{t}`: {msg}"),
+        path: info.path.clone(),
+    };
+    let rel = fill_template(t, strs, ints).map_err(bad)?;
+    resolve(root, &rel).map_err(bad)
 }
 
 fn read_v30(root: &Path, info: &Info, video_keys: &[String]) -> Result<Meta> {
@@ -95,13 +201,19 @@ fn read_v30(root: &Path, info: &Info, video_keys: &[String]) -> Result<Meta> {
             "episode_index",
             "length",
             "dataset_from_index",
+            "dataset_to_index",
             "data/chunk_index",
             "data/file_index",
         ]
         .map(String::from)
         .to_vec();
         for k in video_keys {
-            for c in ["chunk_index", "file_index", "from_timestamp"] {
+            for c in [
+                "chunk_index",
+                "file_index",
+                "from_timestamp",
+                "to_timestamp",
+            ] {
                 cols.push(format!("videos/{k}/{c}"));
             }
         }
@@ -116,15 +228,25 @@ fn read_v30(root: &Path, info: &Info, video_keys: &[String]) -> Result<Meta> {
                     })
             };
             let index = int("episode_index")?;
-            let data_file = root.join(template(
+            let (length, from_index) = (int("length")?, int("dataset_from_index")?);
+            let to_index = int("dataset_to_index")?;
+            if to_index.checked_sub(from_index) != Some(length) {
+                return Err(t.error(format!(
+                    "episode {index}: length {length} disagrees with its dataset_from_index..dataset_to_index, {from_index}..{to_index} ({} rows)",
+                    to_index as i128 - from_index as i128
+                )));
+            }
+            let data_file = template(
+                root,
                 info,
+                "data_path",
                 &info.data_path,
                 &[],
                 &[
                     ("chunk_index", int("data/chunk_index")?),
                     ("file_index", int("data/file_index")?),
                 ],
-            )?);
+            )?;
             let mut videos = BTreeMap::new();
             for k in video_keys {
                 let video_path = info.video_path.as_deref().ok_or_else(|| {
@@ -132,38 +254,44 @@ fn read_v30(root: &Path, info: &Info, video_keys: &[String]) -> Result<Meta> {
                         "episode {index}: `{k}` is a video but info.json has no video_path"
                     ))
                 })?;
-                let file = root.join(template(
+                let file = template(
+                    root,
                     info,
+                    "video_path",
                     video_path,
                     &[("video_key", k)],
                     &[
                         ("chunk_index", int(&format!("videos/{k}/chunk_index"))?),
                         ("file_index", int(&format!("videos/{k}/file_index"))?),
                     ],
-                )?);
-                let c = format!("videos/{k}/from_timestamp");
-                let from = get(row, &c)
-                    .and_then(as_f64)
-                    .filter(|x| x.is_finite() && *x >= 0.0);
-                let from_timestamp_s = from.ok_or_else(|| {
-                    t.error(format!(
-                        "episode {index}: `{c}` must be a non-negative number"
-                    ))
-                })?;
+                )?;
+                let time = |c: &str| {
+                    let c = format!("videos/{k}/{c}");
+                    get(row, &c)
+                        .and_then(as_f64)
+                        .filter(|x| x.is_finite() && *x >= 0.0)
+                        .ok_or_else(|| {
+                            t.error(format!(
+                                "episode {index}: `{c}` must be a non-negative number"
+                            ))
+                        })
+                };
                 videos.insert(
                     k.clone(),
                     VideoSpan {
                         file,
-                        from_timestamp_s,
+                        from_timestamp_s: time("from_timestamp")?,
+                        to_timestamp_s: time("to_timestamp")?,
                     },
                 );
             }
             episodes.push(Episode {
                 index,
-                length: int("length")?,
-                from_index: int("dataset_from_index")?,
+                length,
+                from_index,
                 data_file,
                 videos,
+                listed_in: file.clone(),
             });
             Ok(true)
         })?;
@@ -220,7 +348,11 @@ fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>> {
 }
 
 fn jsonl(path: &Path) -> Result<Vec<(usize, Value)>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io("reading", path, e))?;
+    let bytes = read_regular(path)?;
+    let text = String::from_utf8(bytes).map_err(|e| Error::Dataset {
+        msg: format!("not UTF-8 text ({e})"),
+        path: path.to_path_buf(),
+    })?;
     let text = text.strip_prefix('\u{feff}').unwrap_or(&text);
     let mut out = Vec::new();
     for (i, line) in text.lines().enumerate() {
@@ -259,29 +391,34 @@ fn read_v21(root: &Path, info: &Info, video_keys: &[String]) -> Result<Meta> {
     let mut from_index = 0;
     for (index, length) in rows {
         let chunk = index / info.chunks_size;
-        let data_file = root.join(template(
+        let data_file = template(
+            root,
             info,
+            "data_path",
             &info.data_path,
             &[],
             &[("episode_chunk", chunk), ("episode_index", index)],
-        )?);
+        )?;
         let mut videos = BTreeMap::new();
         for k in video_keys {
             let vp = info.video_path.as_deref().ok_or_else(|| Error::Dataset {
                 msg: format!("`{k}` is a video but info.json has no video_path"),
                 path: info.path.clone(),
             })?;
-            let file = root.join(template(
+            let file = template(
+                root,
                 info,
+                "video_path",
                 vp,
                 &[("video_key", k)],
                 &[("episode_chunk", chunk), ("episode_index", index)],
-            )?);
+            )?;
             videos.insert(
                 k.clone(),
                 VideoSpan {
                     file,
                     from_timestamp_s: 0.0,
+                    to_timestamp_s: length as f64 / info.fps,
                 },
             );
         }
@@ -291,8 +428,14 @@ fn read_v21(root: &Path, info: &Info, video_keys: &[String]) -> Result<Meta> {
             from_index,
             data_file,
             videos,
+            listed_in: ep_path.clone(),
         });
-        from_index += length;
+        from_index = from_index
+            .checked_add(length)
+            .ok_or_else(|| Error::Dataset {
+                msg: format!("episode {index}: the episodes' lengths add up past 2^64 rows"),
+                path: ep_path.clone(),
+            })?;
     }
     let tasks_path = root.join("meta").join("tasks.jsonl");
     let mut tasks = BTreeMap::new();

@@ -6,6 +6,7 @@ use super::camera_plan::CameraPlan;
 use super::episodes::Episode;
 use super::rows::RowData;
 use crate::error::{Error, Result};
+use crate::input::decode::TOLERANCE_S;
 use crate::input::frame::{Actions, Frame, ImageAt, LeRobotRow};
 use std::collections::HashMap;
 use std::path::Path;
@@ -42,10 +43,24 @@ impl Opened {
             .calibration(cam, row)
             .map_err(|m| err(m, &e.data_file))?;
         let (image, image_at) = match e.videos.get(&cam.key) {
-            Some(v) => (
-                v.file.clone(),
-                ImageAt::VideoTime(v.from_timestamp_s + f64::from(row.timestamp)),
-            ),
+            Some(v) => {
+                // A row's time must fall inside its episode's span of the video (its last
+                // frame starts a frame before the span's end), or it shows another episode.
+                let (t, span) = (
+                    f64::from(row.timestamp),
+                    v.to_timestamp_s - v.from_timestamp_s,
+                );
+                if !(t > -TOLERANCE_S && t < span - 0.5 / self.info.fps) {
+                    return Err(err(
+                        format!(
+                            "timestamp {t} s (row index {index}) is outside the episode's {span:.4} s span of its `{}` video",
+                            cam.key
+                        ),
+                        &e.data_file,
+                    ));
+                }
+                (v.file.clone(), ImageAt::VideoTime(v.from_timestamp_s + t))
+            }
             None => (
                 e.data_file.clone(),
                 ImageAt::ParquetRow {

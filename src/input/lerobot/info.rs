@@ -97,7 +97,7 @@ impl Info {
     /// Reads `root/meta/info.json`.
     pub fn read(root: &Path) -> Result<Info> {
         let path = root.join("meta").join("info.json");
-        let bytes = std::fs::read(&path).map_err(|e| Error::io("reading", &path, e))?;
+        let bytes = crate::input::confine::read_regular(&path)?;
         let bad = |msg: String| Error::Dataset {
             msg: format!("LeRobot info: {msg}"),
             path: path.clone(),
@@ -110,12 +110,18 @@ impl Info {
                 e.column()
             ))
         })?;
-        let version = match v.get("codebase_version").and_then(Value::as_str) {
-            Some("v3.0") => Version::V30,
-            Some("v2.1") => Version::V21,
-            Some(other) => {
+        let version = match v.get("codebase_version") {
+            Some(Value::String(s)) if s == "v3.0" => Version::V30,
+            Some(Value::String(s)) if s == "v2.1" => Version::V21,
+            Some(Value::String(other)) => {
                 return Err(bad(format!(
                     "codebase_version `{other}` is not supported (viewbank reads v2.1 and v3.0; convert older datasets with lerobot's converters)"
+                )));
+            }
+            Some(other) => {
+                return Err(bad(format!(
+                    "`codebase_version` must be a string like \"v3.0\" or \"v2.1\", found {}",
+                    short_json(other)
                 )));
             }
             None => return Err(bad("no `codebase_version`".into())),
@@ -188,6 +194,15 @@ impl Info {
                 })
             }
         }
+    }
+}
+
+/// A JSON value for a message, cut to 40 characters.
+fn short_json(v: &Value) -> String {
+    let text = v.to_string();
+    match text.char_indices().nth(40) {
+        Some((at, _)) => format!("{}…", &text[..at]),
+        None => text,
     }
 }
 

@@ -37,9 +37,10 @@ use std::path::{Path, PathBuf};
 
 pub use crate::input::decode::TOLERANCE_S;
 
-/// Whether `root` is a LeRobot dataset (has `meta/info.json`).
+/// Whether `root` is a LeRobot dataset (has `meta/info.json`; whatever kind of file it is, so
+/// that a FIFO or directory there is refused as such instead of read as another format).
 pub fn is_lerobot(root: &Path) -> bool {
-    root.join("meta").join("info.json").is_file()
+    std::fs::symlink_metadata(root.join("meta").join("info.json")).is_ok()
 }
 
 /// A LeRobot dataset opened for a run: everything but the data rows.
@@ -86,7 +87,7 @@ pub fn open(root: &Path, opts: &LeRobotOptions) -> Result<Opened> {
     let mut h = blake3::Hasher::new();
     h.update(&info.bytes);
     for f in &meta.files {
-        h.update(&std::fs::read(f).map_err(|e| Error::io("reading", f, e))?);
+        h.update(&crate::input::confine::read_regular(f)?);
     }
     h.update(&table_bytes);
     let selection = Selection::new(&meta, opts);

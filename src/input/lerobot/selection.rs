@@ -50,6 +50,20 @@ impl Selection {
 }
 
 impl Opened {
+    /// The episodes (positions in `meta.episodes`) that selected rows `rows` belong to, in order.
+    pub(super) fn touched(&self, rows: Range<u64>) -> Vec<usize> {
+        let mut out = Vec::new();
+        if rows.is_empty() {
+            return out;
+        }
+        let first = self.selection.prefix.partition_point(|&x| x <= rows.start) - 1;
+        let last = self.selection.prefix.partition_point(|&x| x < rows.end) - 1;
+        for i in first..=last {
+            out.push(self.selection.episodes[i].0);
+        }
+        out
+    }
+
     /// Global index ranges (per data file) that selected rows `rows` need, with the action look-ahead.
     pub(super) fn needed(&self, rows: Range<u64>) -> BTreeMap<PathBuf, Vec<Range<u64>>> {
         let every = self.opts.every as u64;
