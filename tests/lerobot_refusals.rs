@@ -503,3 +503,71 @@ fn a_codebase_version_that_is_not_a_string_says_so() {
     );
     assert!(!line.contains("no `codebase_version`"), "{line}");
 }
+
+// ---- item 9: settings too large for memory ----
+
+/// `generate ds --out out ARGS` (calibration and model given) under `ulimit -v kb`.
+fn run_limited(ds: &Path, out: &Path, kb: u64, extra: &[&str]) -> Run {
+    let quote = |s: &str| format!("'{}'", s.replace('\'', r"'\''"));
+    let mut cmd = format!(
+        "ulimit -v {kb} && exec {} generate {} --out {} --quiet --min-coverage 0.05 --calibration {} --model {}",
+        quote(BIN),
+        quote(&ds.display().to_string()),
+        quote(&out.display().to_string()),
+        quote(&lerobot_dir().join("cameras.json").display().to_string()),
+        quote(
+            &Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("fixtures/models/plane.onnx")
+                .display()
+                .to_string()
+        ),
+    );
+    for a in extra {
+        cmd.push(' ');
+        cmd.push_str(&quote(a));
+    }
+    let out = std::process::Command::new("bash")
+        .arg("-c")
+        .arg(&cmd)
+        .stdin(std::process::Stdio::null())
+        .output()
+        .unwrap();
+    Run {
+        code: out.status.code().unwrap_or(-1),
+        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
+        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+    }
+}
+
+#[test]
+fn settings_too_large_for_the_address_space_are_one_line_errors_not_aborts() {
+    for (kb, extra, names) in [
+        (
+            2_000_000,
+            &["--views", "2", "--chunk", "10000000"][..],
+            "--chunk 10000000",
+        ),
+        (
+            4_000_000,
+            &["--views", "100000", "--max-attempts", "100000"][..],
+            "100000 views",
+        ),
+    ] {
+        let tmp = tempfile::tempdir().unwrap();
+        let out = tmp.path().join("bank");
+        let r = run_limited(&lerobot_dir().join("v30"), &out, kb, extra);
+        assert_eq!(r.code, 1, "{extra:?}: {}", r.stderr);
+        let lines = r.stderr_lines();
+        assert_eq!(lines.len(), 1, "{extra:?}: {}", r.stderr);
+        assert!(
+            lines[0].contains("out of memory: cannot allocate") && lines[0].contains(names),
+            "{extra:?}: {}",
+            lines[0]
+        );
+        assert!(
+            file_names(&out).is_empty(),
+            "{extra:?}: left {:?}",
+            file_names(&out)
+        );
+    }
+}

@@ -251,7 +251,14 @@ impl<'a> Plan<'a> {
             u64::from(out_w) * u64::from(out_h),
             source_pixels,
         );
-        preflight_memory(&budget, opts.views as usize, out_w, out_h, source_pixels)?;
+        preflight_memory(
+            &budget,
+            opts.views as usize,
+            (out_w, out_h),
+            source_pixels,
+            frames_per_shard.min(dataset.frames.len()).max(1),
+            record_extra_bytes(&dataset),
+        )?;
         Ok(Plan {
             opts,
             layout: ShardLayout::new(frames_per_shard, dataset.total_frames),
@@ -303,29 +310,52 @@ impl<'a> Plan<'a> {
     }
 }
 
-/// Reserves, and frees at once, what the first frame needs at the least — its views and two
-/// rejected candidates (RGB + mask), its point cloud (positions and colours), its source
-/// image and each worker's z-buffer — so that settings that cannot fit (`--resize 16384x16384`
-/// under `ulimit -v`) fail before any work with [`Error::OutOfMemory`], not an abort. Under a
-/// cgroup limit (no address-space limit) the kernel grants the reservation and may kill the
-/// process later instead; docs/SCALING.md has the memory model to size a job by.
+/// Bytes a frame's record holds besides its images: its action chunk (float32 values and
+/// validity flags) and state, each held twice while the writer encodes them.
+fn record_extra_bytes(dataset: &Dataset) -> u64 {
+    let actions = dataset
+        .actions_shape
+        .map_or(0, |(t, d)| (t as u64).saturating_mul(4 * d as u64 + 1));
+    let state = dataset.state_len.map_or(0, |s| 4 * s as u64);
+    actions.saturating_add(state).saturating_mul(2)
+}
+
+/// Reserves, and frees at once, what the first shard needs at the least — its first frame's
+/// views and two rejected candidates (RGB + mask), point cloud (positions and colours), source
+/// image and each worker's z-buffer; the masks and source images of the shard's `shard_frames`
+/// frames, which wait in the writer until the shard ends; and those frames' actions and state
+/// (`extra_per_frame`) — so that settings that cannot fit (`--resize 16384x16384`, `--views
+/// 100000`, `--chunk 10000000` under `ulimit -v`) fail before any work, and before any file
+/// is created, with [`Error::OutOfMemory`], not an abort. Under a cgroup limit (no
+/// address-space limit) the kernel grants the reservation and may kill the process later
+/// instead; docs/SCALING.md has the memory model to size a job by.
 fn preflight_memory(
     budget: &Budget,
     views: usize,
-    out_w: u32,
-    out_h: u32,
+    (out_w, out_h): (u32, u32),
     source_pixels: u64,
+    shard_frames: usize,
+    extra_per_frame: u64,
 ) -> Result<()> {
     let out_pix = u64::from(out_w) * u64::from(out_h);
-    let bytes = ((views as u64 + 2) * 4 * out_pix)
-        .saturating_add(15 * source_pixels.max(out_pix))
+    let k = views as u64;
+    let f = shard_frames as u64;
+    let bytes = ((k + 2).saturating_mul(4).saturating_mul(out_pix))
+        .saturating_add(15u64.saturating_mul(source_pixels.max(out_pix)))
         .saturating_add(3 * source_pixels)
-        .saturating_add(8 * out_pix * budget.workers as u64);
+        .saturating_add(8 * out_pix * budget.workers as u64)
+        .saturating_add(f.saturating_mul(k + 3).saturating_mul(out_pix))
+        .saturating_add(f.saturating_add(1).saturating_mul(extra_per_frame));
     let len = usize::try_from(bytes).unwrap_or(usize::MAX);
     let mut probe: Vec<u8> = Vec::new();
     probe.try_reserve_exact(len).map_err(|_| Error::OutOfMemory {
         what: format!(
-            "one frame's working set ({views} views of {out_w}x{out_h} plus two candidates, its point cloud and {} z-buffers)",
+            "a shard's working set ({views} views of {out_w}x{out_h} per frame plus two candidates, the masks and source images of its {shard_frames} frames{}, a point cloud and {} z-buffers; fewer --views, a smaller --resize or fewer --frames-per-shard need less)",
+            if extra_per_frame > 0 {
+                " with their actions and state"
+            } else {
+                ""
+            },
             budget.workers
         ),
         bytes,

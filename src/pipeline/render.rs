@@ -126,7 +126,11 @@ pub(crate) fn render_frame(
         cam_k_from_robot: Vec::with_capacity(views),
         cam_from_robot: frame.cam_from_robot,
         intrinsics: k_out,
-        actions: frame.actions.as_ref().map(|a| a.data.clone()),
+        actions: frame
+            .actions
+            .as_ref()
+            .map(|a| try_clone(&a.data, &frame.id))
+            .transpose()?,
         state: frame.state.clone(),
         action_valid: frame.actions.as_ref().map(|a| {
             frame
@@ -246,4 +250,16 @@ fn select_views(
         return Ok(None);
     }
     Ok(Some(kept))
+}
+
+/// A copy of a frame's action values, or [`Error::OutOfMemory`] instead of an abort.
+fn try_clone(values: &[f32], id: &str) -> Result<Vec<f32>> {
+    let mut v = Vec::new();
+    v.try_reserve_exact(values.len())
+        .map_err(|_| Error::OutOfMemory {
+            what: format!("frame {id}'s actions"),
+            bytes: 4 * values.len() as u64,
+        })?;
+    v.extend_from_slice(values);
+    Ok(v)
 }

@@ -164,6 +164,22 @@ impl<'p> ShardWriter<'p> {
         let k = self.plan.config.views as usize;
         let view_bytes = 3 * self.plan.out_w as usize * self.plan.out_h as usize;
         if let Some(st) = self.stream.as_mut() {
+            // The streamed views come back into memory: check that they fit first (an error
+            // then drops the stream, which removes its temporary file).
+            let back = (self.streamed as u64)
+                .saturating_mul(k as u64)
+                .saturating_mul(view_bytes as u64);
+            let mut probe: Vec<u8> = Vec::new();
+            probe
+                .try_reserve_exact(usize::try_from(back).unwrap_or(usize::MAX))
+                .map_err(|_| Error::OutOfMemory {
+                    what: format!(
+                        "{}: reading back the {} streamed frames' views to rewrite the shard",
+                        self.name, self.streamed
+                    ),
+                    bytes: back,
+                })?;
+            drop(probe);
             for (j, record) in self.records.iter_mut().take(self.streamed).enumerate() {
                 for view in 0..k {
                     let offset = ((j * k + view) * view_bytes) as u64;

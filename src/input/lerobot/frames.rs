@@ -86,9 +86,7 @@ impl Opened {
         let (actions, action_valid) = match self.has_action {
             None => (None, None),
             Some(d) => {
-                let (a, v) = self
-                    .action_chunk(e, j, d, data)
-                    .map_err(|m| err(m, &e.data_file))?;
+                let (a, v) = self.action_chunk(&id, e, j, d, data, &err)?;
                 (Some(a), Some(v))
             }
         };
@@ -121,22 +119,42 @@ impl Opened {
     }
 
     /// The `--chunk` actions of episode `e` from its frame `j` on (the last one repeated past
-    /// the episode's end) and which positions are real.
+    /// the episode's end) and which positions are real. The chunk's memory is reserved
+    /// fallibly: a `--chunk` too large for the address space is [`Error::OutOfMemory`].
     fn action_chunk(
         &self,
+        id: &str,
         e: &Episode,
         j: u64,
         dims: usize,
         data: &HashMap<u64, RowData>,
-    ) -> std::result::Result<(Actions, Vec<bool>), String> {
+        err: &dyn Fn(String, &Path) -> Error,
+    ) -> Result<(Actions, Vec<bool>)> {
         let t = self.opts.chunk;
-        let (mut values, mut valid) = (Vec::with_capacity(t * dims), Vec::with_capacity(t));
+        let oom = |bytes: usize| Error::OutOfMemory {
+            what: format!("frame {id}'s --chunk {t} actions ({t} × {dims} float32)"),
+            bytes: bytes as u64,
+        };
+        let n = t.checked_mul(dims).ok_or_else(|| oom(usize::MAX))?;
+        let (mut values, mut valid) = (Vec::new(), Vec::new());
+        values
+            .try_reserve_exact(n)
+            .map_err(|_| oom(n.saturating_mul(4)))?;
+        valid.try_reserve_exact(t).map_err(|_| oom(t))?;
         for step in 0..t as u64 {
             let index = e.from_index + (j + step).min(e.length - 1);
             let r = data
                 .get(&index)
-                .ok_or_else(|| format!("no data row with index {index}"))?;
-            values.extend(r.action.clone().unwrap_or_default());
+                .ok_or_else(|| err(format!("no data row with index {index}"), &e.data_file))?;
+            match &r.action {
+                Some(a) if a.len() == dims => values.extend_from_slice(a),
+                _ => {
+                    return Err(err(
+                        format!("row index {index} has no {dims}-number `action`"),
+                        &e.data_file,
+                    ));
+                }
+            }
             valid.push(j + step < e.length);
         }
         Ok((

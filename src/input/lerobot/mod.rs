@@ -161,6 +161,25 @@ fn float_vector(info: &Info, name: &str) -> Result<Option<usize>> {
 }
 
 impl Opened {
+    /// Reserves, and frees at once, the action chunks of `frames` frames (`--chunk` × `dims`
+    /// float32 and `--chunk` validity flags each), so that a `--chunk` the address space cannot
+    /// hold is one [`Error::OutOfMemory`] naming it, before any row is read.
+    fn reserve_actions(&self, frames: usize, dims: usize) -> Result<()> {
+        let t = self.opts.chunk as u64;
+        let bytes = (frames as u64)
+            .saturating_mul(t)
+            .saturating_mul(4 * dims as u64 + 1);
+        let mut probe: Vec<u8> = Vec::new();
+        probe
+            .try_reserve_exact(usize::try_from(bytes).unwrap_or(usize::MAX))
+            .map_err(|_| Error::OutOfMemory {
+                what: format!(
+                    "the action chunks of {frames} frames (--chunk {t} × {dims} float32 each; a smaller --chunk needs less)"
+                ),
+                bytes,
+            })
+    }
+
     /// Frames in the whole selection (all tasks together).
     pub fn total_frames(&self) -> usize {
         (self.selection.rows as usize) * self.cameras.len()
@@ -175,6 +194,9 @@ impl Opened {
         } else {
             (window.start / nc) as u64..((window.end - 1) / nc + 1) as u64
         };
+        if let Some(d) = self.has_action {
+            self.reserve_actions(window.len(), d)?;
+        }
         let data = self.read_rows(rows.clone())?;
         let mut frames = Vec::with_capacity(window.len());
         for pos in window.clone() {
