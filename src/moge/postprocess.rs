@@ -7,8 +7,11 @@
 //! 3. shift = argmin_s Σ ‖focal·(x, y)/(z + s) − (u, v)‖² over the valid pixels of the 64×64
 //!    nearest-downsampled map (source index `floor(i · in / 64)`), solved by a 1-D
 //!    Levenberg–Marquardt iteration in f64 that keeps `z + s > 0` for every sample, until the
-//!    step is below 1e-12 relative (far better than the 1e-6 the contract asks).
-//! 4. depth = (z + shift)·metric_scale; valid &= depth > 0 and finite.
+//!    step is below 1e-12 relative (far better than the 1e-6 the contract asks). A shift that
+//!    runs away (not finite, or more than [`MAX_SHIFT_RATIO`] times the samples' largest |z|:
+//!    a map whose rays point away from its pixels, which no finite shift fits) is no geometry.
+//! 4. depth = (z + shift)·metric_scale, as f32; valid &= depth > 0 and finite *after* the cast
+//!    (a value finite in f64 can overflow f32 to +inf).
 //! 5. Optionally (`edge_rtol = R`) drop flying pixels: a valid pixel whose 3×3 neighbourhood
 //!    (valid pixels only) has max/min depth > 1 + R.
 //!
@@ -20,6 +23,10 @@ use crate::imageio::DepthMap;
 
 /// Side of the downsampled map used for the shift solve.
 pub const SOLVE_SIZE: usize = 64;
+
+/// The largest |shift| accepted, relative to `1 + max |z|` of the samples: beyond it the
+/// solve has run away (every depth would be the shift itself, a flat wall at any distance).
+pub const MAX_SHIFT_RATIO: f64 = 1e6;
 
 /// The outcome for one image.
 #[derive(Clone, Debug)]
@@ -60,14 +67,19 @@ pub fn recover_metric_depth(raw: &RawOutput, k: &Intrinsics, edge_rtol: Option<f
     }
     let mut depth = vec![0.0f32; w * h];
     let n_samples = samples.len();
-    let shift = (n_samples >= 2).then(|| solve_shift(&samples, focal));
+    let shift = (n_samples >= 2)
+        .then(|| solve_shift(&samples, focal))
+        .filter(|s| {
+            let max_abs_z = samples.iter().map(|p| p[2].abs()).fold(0.0, f64::max);
+            s.is_finite() && s.abs() <= MAX_SHIFT_RATIO * (1.0 + max_abs_z)
+        });
     if let Some(shift) = shift {
         let scale = f64::from(raw.metric_scale);
         for (p, d) in depth.iter_mut().enumerate() {
             if raw.mask[p] > 0.5 {
-                let v = (f64::from(raw.points[3 * p + 2]) + shift) * scale;
+                let v = ((f64::from(raw.points[3 * p + 2]) + shift) * scale) as f32;
                 if v.is_finite() && v > 0.0 {
-                    *d = v as f32;
+                    *d = v;
                 }
             }
         }
@@ -234,6 +246,54 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_shift_solve_that_runs_away_is_no_geometry() {
+        // Mirrored rays: every point lies on the opposite side of the axis from its pixel, so
+        // the cost falls as the shift grows, without bound.
+        let (mut raw, k, _) = plane(64, 48, 0.5, 1.0);
+        for p in raw.points.chunks_exact_mut(3) {
+            p[0] = -p[0];
+            p[1] = -p[1];
+        }
+        let samples: Vec<[f64; 5]> = (0..48)
+            .flat_map(|r| (0..64).map(move |c| (r, c)))
+            .filter(|&(r, c)| r > 0 && c > 0 && r < 47 && c < 63)
+            .map(|(r, c)| {
+                let p = r * 64 + c;
+                let diag = (64.0f64 * 64.0 + 48.0 * 48.0).sqrt();
+                [
+                    f64::from(raw.points[3 * p]),
+                    f64::from(raw.points[3 * p + 1]),
+                    f64::from(raw.points[3 * p + 2]),
+                    (2.0 * c as f64 + 1.0 - 64.0) / diag,
+                    (2.0 * r as f64 + 1.0 - 48.0) / diag,
+                ]
+            })
+            .collect();
+        let runaway = solve_shift(&samples, 2.0 * k.fx / (64.0f64 * 64.0 + 48.0 * 48.0).sqrt());
+        assert!(
+            !runaway.is_finite() || runaway.abs() > MAX_SHIFT_RATIO * 10.0,
+            "the solve should run away here, got {runaway}"
+        );
+        let rec = recover_metric_depth(&raw, &k, None);
+        assert_eq!(rec.shift, None, "a runaway shift is no geometry");
+        assert!(rec.depth.depth_m.iter().all(|&d| d == 0.0));
+    }
+
+    #[test]
+    fn depth_that_overflows_f32_is_invalid() {
+        // Finite in f64 (≈ 2 × f32::MAX), +inf as f32: must not count as valid depth.
+        let (mut raw, k, _) = plane(32, 24, 0.0, 1.0);
+        raw.metric_scale = f32::MAX;
+        let rec = recover_metric_depth(&raw, &k, None);
+        assert!(rec.shift.is_some());
+        assert!(
+            rec.depth.depth_m.iter().all(|d| d.is_finite()),
+            "depth holds a non-finite value"
+        );
+        assert!(rec.depth.depth_m.iter().all(|&d| d == 0.0));
     }
 
     #[test]
