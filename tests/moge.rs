@@ -759,3 +759,37 @@ fn issue15_failing_model_run_prints_one_line_without_onnxruntime_log() {
         "--verbose shows the runtime's own line: {e}"
     );
 }
+
+/// Issue #23 item 11: a 10 KB frame id (which `generate` accepts) gets file names that fit the
+/// 255-byte limit — its first characters, `~` and a hash — instead of "File name too long"
+/// after other frames were written.
+#[test]
+fn issue23_geometry_names_fit_for_a_10_kb_frame_id() {
+    let ds = tempfile::tempdir().unwrap();
+    let out = tempfile::tempdir().unwrap();
+    plane_dataset_of(ds.path(), &["a", "a"]);
+    let long = format!("ep0/{}", "x".repeat(10_000));
+    let frames = std::fs::read_to_string(ds.path().join("frames.jsonl"))
+        .unwrap()
+        .replacen("\"f1\"", &format!("\"{long}\""), 1);
+    std::fs::write(ds.path().join("frames.jsonl"), frames).unwrap();
+    let stats = run_geometry(ds.path(), out.path(), "plane.onnx", &[]);
+    assert_eq!(stats.len(), 2);
+    assert_eq!(
+        stats[0]["depth"], "00000-f0.depth.npy",
+        "short ids keep their name"
+    );
+    assert_eq!(stats[1]["id"], long.as_str());
+    for s in &stats {
+        for key in ["depth", "mask", "preview"] {
+            let name = s[key].as_str().unwrap();
+            assert!(name.len() <= 255, "{key}: {} bytes", name.len());
+            assert!(out.path().join(name).is_file(), "{name}");
+        }
+    }
+    let name = stats[1]["depth"].as_str().unwrap();
+    assert!(
+        name.starts_with(&format!("00001-ep0_{}~", "x".repeat(43))) && name.len() < 100,
+        "{name}"
+    );
+}

@@ -16,6 +16,12 @@ use viewbank::input::{Dataset, Frame, dir::LoadOptions};
 /// model's inference size, as in `generate`: the frame's size, or --model-max-side N on the
 /// long side, or a fixed-shape export's own size.
 ///
+/// Files are named NNNNN-ID.depth.npy, .mask.png and .depth.png: the frame's index, then its id
+/// with characters other than ASCII letters, digits, `-` and `.` made `_`. An id of more than
+/// 64 characters is cut to its first 47 and followed by `~` and 16 hex digits of the BLAKE3 of
+/// the whole id, so that every name fits the file system's 255-byte limit; geometry.jsonl
+/// gives each frame's id and file names.
+///
 /// Example: viewbank geometry fixtures/tabletop --model fixtures/models/baked_tabletop_ep0_000.onnx --out geo/
 #[derive(Args, Debug)]
 pub struct GeometryArgs {
@@ -59,7 +65,14 @@ struct FrameGeometry {
     preview: String,
 }
 
-/// A file-name stem for a frame: its index and its id with unusual characters replaced.
+/// Longest id part of a file-name stem, characters (see [`stem`]).
+const STEM_ID_MAX: usize = 64;
+/// Characters of a longer id kept before its hash.
+const STEM_ID_KEPT: usize = 47;
+
+/// A file-name stem for a frame: its index and its id with unusual characters replaced; an id
+/// longer than [`STEM_ID_MAX`] is cut and followed by `~` and 16 hex digits of its BLAKE3, so
+/// names stay far below the 255-byte limit of file names (documented in `--help`).
 fn stem(frame: &Frame) -> String {
     let id: String = frame
         .id
@@ -71,8 +84,17 @@ fn stem(frame: &Frame) -> String {
                 '_'
             }
         })
-        .collect();
-    format!("{:05}-{id}", frame.index)
+        .collect::<String>();
+    if id.len() <= STEM_ID_MAX {
+        return format!("{:05}-{id}", frame.index);
+    }
+    let hash = blake3::hash(frame.id.as_bytes()).to_hex();
+    format!(
+        "{:05}-{}~{}",
+        frame.index,
+        &id[..STEM_ID_KEPT],
+        &hash.as_str()[..16]
+    )
 }
 
 impl GeometryArgs {
