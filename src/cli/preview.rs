@@ -15,7 +15,8 @@ use viewbank::preview::{PreviewOptions, render_sheet};
 pub struct PreviewArgs {
     /// Bank directory (with index.json).
     pub bank: PathBuf,
-    /// PNG file to write (written to a temporary name, then renamed).
+    /// PNG file to write (written to a temporary name, then renamed); not a directory, and in
+    /// a directory that exists.
     #[arg(long)]
     pub out: PathBuf,
     /// The first frame, by id (as `viewbank inspect` and the shards list them).
@@ -24,7 +25,7 @@ pub struct PreviewArgs {
     /// The first frame, by position among the bank's written frames (0-based).
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub index: usize,
-    /// Frames to stack, from the first one on.
+    /// Frames to stack, from the first one on (at least 1).
     #[arg(long, value_name = "N", default_value_t = 1)]
     pub frames: usize,
     /// Add a row with each view's validity mask (white = a point reached the pixel).
@@ -41,6 +42,7 @@ pub struct PreviewArgs {
 impl PreviewArgs {
     /// Runs the subcommand.
     pub fn run(self) -> anyhow::Result<u8> {
+        let (dir, name) = self.check()?;
         let opts = PreviewOptions {
             frame_id: self.frame.clone(),
             index: self.index,
@@ -52,15 +54,6 @@ impl PreviewArgs {
             .with_context(|| format!("previewing {}", self.bank.display()))?;
         let img = image::RgbImage::from_raw(sheet.width, sheet.height, sheet.data)
             .context("sheet buffer has the wrong size")?;
-        let name = self
-            .out
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let dir = match self.out.parent() {
-            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-            _ => std::path::PathBuf::from("."),
-        };
         let mut png = Vec::new();
         img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
             .context("encoding the sheet as PNG")?;
@@ -76,5 +69,38 @@ impl PreviewArgs {
             );
         }
         Ok(EXIT_OK)
+    }
+
+    /// The arguments, checked before anything is read or rendered (usage errors): `--frames`
+    /// at least 1, and `--out` a file name (not an existing directory, not ending in `/`) in a
+    /// directory that exists. Returns that directory and the file name.
+    fn check(&self) -> anyhow::Result<(PathBuf, String)> {
+        let usage = |msg: String| anyhow::Error::new(viewbank::Error::Config(msg));
+        if self.frames == 0 {
+            return Err(usage("--frames must be at least 1".into()));
+        }
+        let out = self.out.display();
+        let ends_in_slash = self.out.as_os_str().as_encoded_bytes().ends_with(b"/");
+        if ends_in_slash || self.out.is_dir() {
+            return Err(usage(format!(
+                "--out {out} is a directory; give the PNG file to write (e.g. {}/sheet.png)",
+                out.to_string().trim_end_matches('/')
+            )));
+        }
+        let name = match self.out.file_name() {
+            Some(n) => n.to_string_lossy().into_owned(),
+            None => return Err(usage(format!("--out {out} names no file"))),
+        };
+        let dir = match self.out.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        if !dir.is_dir() {
+            return Err(usage(format!(
+                "--out {out}: the directory {} does not exist",
+                dir.display()
+            )));
+        }
+        Ok((dir, name))
     }
 }
