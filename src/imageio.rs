@@ -149,9 +149,17 @@ pub fn read_depth(
         limits.max_image_height = Some(max_height);
         reader.limits(limits);
         let img = reader.decode().map_err(|e| match e {
-            image::ImageError::Limits(_) => format!(
-                "depth image is larger than its camera's {max_width}x{max_height} (refused before decoding)"
-            ),
+            image::ImageError::Limits(_) => {
+                let dims = image_reader(path)
+                    .ok()
+                    .and_then(|r| r.with_guessed_format().ok())
+                    .and_then(|r| r.into_dimensions().ok())
+                    .map(|(w, h)| format!(" {w}x{h},"))
+                    .unwrap_or_default();
+                format!(
+                    "depth image is{dims} larger than its camera's {max_width}x{max_height} (refused before decoding)"
+                )
+            }
             e => format!("cannot decode depth ({e})"),
         })?;
         let DynamicImage::ImageLuma16(luma) = img else {

@@ -115,8 +115,12 @@ fn values(h: &NpyHeader, body: &[u8]) -> Result<Npy2, String> {
         ));
     }
     let mut data = Vec::new();
-    data.try_reserve_exact(h.rows * h.cols)
-        .map_err(|_| format!("out of memory for a {}x{} array", h.rows, h.cols))?;
+    data.try_reserve_exact(h.rows * h.cols).map_err(|_| {
+        format!(
+            "out of memory for an array of shape ({}, {})",
+            h.rows, h.cols
+        )
+    })?;
     if h.value_bytes == 4 {
         data.extend(
             body.chunks_exact(4)
@@ -154,8 +158,8 @@ pub fn read_f32_2d_bounded(
     let h = read_header(r)?;
     if h.rows > max_rows || h.cols > max_cols {
         return Err(format!(
-            "array is {}x{} (rows x cols), larger than its camera's {max_rows}x{max_cols} (refused before reading it)",
-            h.rows, h.cols
+            "array of shape ({}, {}) is {}x{} (WxH), larger than its camera's {max_cols}x{max_rows}; a depth .npy's shape is (H, W), here at most ({max_rows}, {max_cols}) (refused before reading it)",
+            h.rows, h.cols, h.cols, h.rows
         ));
     }
     let expected = (h.data_offset as u64).saturating_add(h.data_bytes as u64);

@@ -52,12 +52,21 @@ impl VerifyReport {
 }
 
 /// Verifies the bank in `bank`. I/O errors and an unreadable index are errors; format
-/// violations are collected in the report. Each shard is read once.
+/// violations are collected in the report. Each shard is read once. A shard that cannot be
+/// read or parsed is reported once (with its size and digest against the index) and the
+/// checks that would need its contents are skipped instead of reported as more problems: its
+/// frames are taken as the index lists them for the frame accounting, and the index's
+/// coverage summary is not recomputed.
 pub fn verify_bank(bank: &Path) -> Result<VerifyReport> {
     let index = read_index(bank)?;
     let mut report = VerifyReport::default();
     let mut coverage_all = Vec::new();
     let mut indices_all: Vec<i64> = Vec::new();
+    let mut unreadable = 0usize;
+    let layout = ShardLayout::new(
+        index.config.frames_per_shard as usize,
+        index.manifest_frames,
+    );
     for entry in &index.shards {
         let mut problems = Vec::new();
         let seen = (&mut coverage_all, &mut indices_all);
@@ -65,17 +74,37 @@ pub fn verify_bank(bank: &Path) -> Result<VerifyReport> {
             report.shards += 1;
             report.frames += frames;
             report.views += frames * index.views as usize;
+        } else {
+            unreadable += 1;
+            if let Some(last) = problems.last_mut() {
+                last.push_str(
+                    "; its frames are not checked (and the index's coverage summary is not recomputed)",
+                );
+            }
+            indices_all.extend(listed_frames(&index, &layout, entry));
         }
         let file = &entry.file;
         report
             .problems
             .extend(problems.into_iter().map(|p| format!("{file}: {p}")));
     }
-    report
-        .problems
-        .extend(index_problems(&index, &coverage_all));
+    let coverage = (unreadable == 0).then_some(&coverage_all[..]);
+    report.problems.extend(index_problems(&index, coverage));
     report.problems.extend(cover_problems(&index, indices_all));
     Ok(report)
+}
+
+/// The manifest frames the index credits an unreadable shard with: its range less the frames
+/// recorded as failed.
+fn listed_frames(index: &BankIndex, layout: &ShardLayout, entry: &ShardEntry) -> Vec<i64> {
+    let fps = (index.config.frames_per_shard as usize).max(1);
+    let range = layout.frames(entry.first_frame_index / fps);
+    let failed: std::collections::HashSet<usize> =
+        index.failed.iter().map(|f| f.frame_index).collect();
+    range
+        .filter(|fi| !failed.contains(fi))
+        .map(|fi| fi as i64)
+        .collect()
 }
 
 /// Every manifest frame is in exactly one place: written once in some shard, or recorded as
@@ -185,8 +214,9 @@ fn verify_shard(
     Ok(Some(frames))
 }
 
-/// The index's own totals against the shards.
-fn index_problems(index: &BankIndex, coverage_all: &[f32]) -> Vec<String> {
+/// The index's own totals against the shards (the coverage summary only when every shard's
+/// coverage could be read).
+fn index_problems(index: &BankIndex, coverage_all: Option<&[f32]>) -> Vec<String> {
     let mut p = Vec::new();
     if index.views != index.config.views {
         p.push(format!(
@@ -220,7 +250,9 @@ fn index_problems(index: &BankIndex, coverage_all: &[f32]) -> Vec<String> {
             index.shards.len()
         ));
     }
-    if coverage_summary(coverage_all) != index.coverage {
+    if let Some(all) = coverage_all
+        && coverage_summary(all) != index.coverage
+    {
         p.push("index.json: coverage summary does not match the shards".into());
     }
     p

@@ -667,7 +667,7 @@ fn issue12_depth_files_are_checked_from_their_header() {
         (
             "depth/ep1_000.npy",
             npy_claiming("(100000, 100000)", 64),
-            "array is 100000x100000 (rows x cols), larger than its camera's 72x96",
+            "array of shape (100000, 100000) is 100000x100000 (WxH), larger than its camera's 96x72",
         ),
         (
             "depth/ep1_000.npy",
