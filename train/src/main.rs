@@ -21,7 +21,7 @@ fn main() -> ExitCode {
             }) {
                 return ExitCode::SUCCESS;
             }
-            eprintln!("viewbank-train: error: {e:#}");
+            eprintln!("viewbank-train: error: {}", chain_message(&e));
             let usage = e.chain().any(|c| {
                 c.downcast_ref::<viewbank_train::TrainError>()
                     .is_some_and(|t| t.is_usage())
@@ -29,4 +29,21 @@ fn main() -> ExitCode {
             ExitCode::from(if usage { 2 } else { 1 })
         }
     }
+}
+
+/// The error and its causes joined by ": ", each cause once: a cause whose text its parent
+/// already shows (`{op} failed: {source}: path`) is not printed again.
+fn chain_message(err: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in err.chain() {
+        let text = cause.to_string();
+        if out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
 }
