@@ -4,8 +4,14 @@
 //! break parsers and numbers, truncation), runs the binary and asserts: no panic, an exit code
 //! in {0, 1, 2, 3}, and nothing under a final name that `verify` rejects.
 //!
-//! The case count is fixed (`FUZZ_CASES`, default 24 per input), so the suite stays bounded; set
-//! `VIEWBANK_FUZZ_CASES` for a longer run. proptest's seed is fixed per test by its persistence
+//! Issue #23 adds the LeRobot inputs: `meta/info.json` (v3.0 and v2.1) and v2.1's
+//! `episodes.jsonl` by the same byte mutations, and the rows of v3.0's episodes parquet by
+//! setting the columns viewbank reads (lengths, index ranges, file indices, video spans) to
+//! values that break them; there each case must also end within a minute (no hang) and an
+//! error must be one line.
+//!
+//! The case count is fixed (`FUZZ_CASES`, default 24 per input, 12 per LeRobot input), so the
+//! suite stays bounded; set `VIEWBANK_FUZZ_CASES` for a longer run. proptest's seed is fixed per test by its persistence
 //! file being off; failures print the minimal mutation.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -278,4 +284,223 @@ fn fuzz_a_shard_header() {
 #[test]
 fn fuzz_index_json() {
     fuzz_bank_file("index.json", |b| 0..b.len());
+}
+
+// ---- LeRobot inputs (issue #23): info.json and the episode metadata ----
+
+/// Cases per LeRobot input (each is a `generate` with the test model): `VIEWBANK_FUZZ_CASES`
+/// or 12.
+fn lerobot_cases() -> u32 {
+    std::env::var("VIEWBANK_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(12)
+}
+
+fn lerobot_runner() -> TestRunner {
+    TestRunner::new(Config {
+        cases: lerobot_cases(),
+        failure_persistence: None,
+        max_shrink_iters: 16,
+        ..Config::default()
+    })
+}
+
+fn lerobot_fixture(version: &str) -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("fixtures/lerobot")
+        .join(version)
+}
+
+/// `generate` on a LeRobot dataset with the table calibration and the constant-depth test
+/// model, killed (and the case failed) if it runs for more than a minute.
+fn generate_lerobot_bounded(ds: &Path, bank: &Path) -> Result<Run, TestCaseError> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut child = std::process::Command::new(BIN)
+        .arg("generate")
+        .arg(ds)
+        .arg("--out")
+        .arg(bank)
+        .arg("--calibration")
+        .arg(root.join("fixtures/lerobot/cameras.json"))
+        .arg("--model")
+        .arg(root.join("fixtures/models/plane.onnx"))
+        .args([
+            "--views",
+            "2",
+            "--min-coverage",
+            "0.05",
+            "--frames-per-shard",
+            "8",
+        ])
+        .arg("--quiet")
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let start = std::time::Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if start.elapsed() > std::time::Duration::from_secs(60) {
+            child.kill().unwrap();
+            child.wait().unwrap();
+            return Err(TestCaseError::fail(format!(
+                "generate on {} hung",
+                ds.display()
+            )));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let out = child.wait_with_output().unwrap();
+    Ok(Run {
+        code: out.status.code().unwrap_or(-1),
+        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
+        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+    })
+}
+
+/// The contract for a mutated LeRobot dataset: no panic, no hang, exit 0–3, an error is one
+/// line, no temporary file, and whatever was written verifies.
+fn check_lerobot_case(what: &str, ds: &Path, bank: &Path) -> Result<(), TestCaseError> {
+    let run = generate_lerobot_bounded(ds, bank)?;
+    check_run(what, &run)?;
+    if run.code != 0 {
+        prop_assert_eq!(
+            run.stderr_lines().len(),
+            1,
+            "{}: not one line: {}",
+            what,
+            run.stderr
+        );
+    }
+    assert_no_temp_files(bank);
+    check_bank(bank)
+}
+
+#[test]
+fn fuzz_lerobot_info_json() {
+    for version in ["v30", "v21"] {
+        let original = std::fs::read(lerobot_fixture(version).join("meta/info.json")).unwrap();
+        lerobot_runner()
+            .run(&prop::collection::vec(mutation(), 1..4), |ms| {
+                let tmp = tempfile::tempdir().unwrap();
+                let ds = tmp.path().join("ds");
+                copy_dir(&lerobot_fixture(version), &ds);
+                std::fs::write(
+                    ds.join("meta/info.json"),
+                    mutate(&original, 0..original.len(), &ms),
+                )
+                .unwrap();
+                check_lerobot_case(
+                    &format!("{version} info.json mutated"),
+                    &ds,
+                    &tmp.path().join("bank"),
+                )
+            })
+            .unwrap();
+    }
+}
+
+#[test]
+fn fuzz_lerobot_v21_episodes_jsonl() {
+    let original = std::fs::read(lerobot_fixture("v21").join("meta/episodes.jsonl")).unwrap();
+    lerobot_runner()
+        .run(&prop::collection::vec(mutation(), 1..4), |ms| {
+            let tmp = tempfile::tempdir().unwrap();
+            let ds = tmp.path().join("ds");
+            copy_dir(&lerobot_fixture("v21"), &ds);
+            std::fs::write(
+                ds.join("meta/episodes.jsonl"),
+                mutate(&original, 0..original.len(), &ms),
+            )
+            .unwrap();
+            check_lerobot_case("v21 episodes.jsonl mutated", &ds, &tmp.path().join("bank"))
+        })
+        .unwrap();
+}
+
+/// The scalar columns of a v3.0 episodes row that viewbank reads.
+const EPISODE_INT_COLUMNS: &[&str] = &[
+    "episode_index",
+    "length",
+    "dataset_from_index",
+    "dataset_to_index",
+    "data/chunk_index",
+    "data/file_index",
+    "videos/observation.images.front/chunk_index",
+    "videos/observation.images.front/file_index",
+];
+const EPISODE_TIME_COLUMNS: &[&str] = &[
+    "videos/observation.images.front/from_timestamp",
+    "videos/observation.images.front/to_timestamp",
+];
+/// Integers that break lengths, ranges and file indices.
+const INTS: &[i64] = &[
+    0,
+    1,
+    2,
+    3,
+    7,
+    8,
+    9,
+    10,
+    11,
+    17,
+    18,
+    19,
+    -1,
+    1_000_000_000,
+    i64::MAX,
+    i64::MIN,
+];
+/// Times that break video spans.
+const TIMES: &[f64] = &[
+    0.0,
+    -0.0,
+    0.5,
+    0.8,
+    1.0,
+    1.8,
+    2.0,
+    -1.0,
+    1e300,
+    f64::NAN,
+    f64::INFINITY,
+    f64::NEG_INFINITY,
+];
+
+/// One edit of the v3.0 episodes parquet: row, column (ints then times), value.
+fn episode_edit() -> impl Strategy<Value = (usize, usize, usize)> {
+    (
+        0usize..2,
+        0..EPISODE_INT_COLUMNS.len() + EPISODE_TIME_COLUMNS.len(),
+        0..INTS.len().max(TIMES.len()),
+    )
+}
+
+#[test]
+fn fuzz_lerobot_v30_episode_rows() {
+    lerobot_runner()
+        .run(&prop::collection::vec(episode_edit(), 1..4), |edits| {
+            let tmp = tempfile::tempdir().unwrap();
+            let ds = tmp.path().join("ds");
+            copy_dir(&lerobot_fixture("v30"), &ds);
+            let file = ds.join("meta/episodes/chunk-000/file-000.parquet");
+            for &(row, col, value) in &edits {
+                if let Some(c) = EPISODE_INT_COLUMNS.get(col) {
+                    let v = INTS[value % INTS.len()];
+                    common::pq::set_i64(&file, c, row, |_| v);
+                } else {
+                    let c = EPISODE_TIME_COLUMNS[col - EPISODE_INT_COLUMNS.len()];
+                    let v = TIMES[value % TIMES.len()];
+                    common::pq::set_f64(&file, c, row, |_| v);
+                }
+            }
+            check_lerobot_case(
+                &format!("v30 episodes edited {edits:?}"),
+                &ds,
+                &tmp.path().join("bank"),
+            )
+        })
+        .unwrap();
 }
