@@ -1,4 +1,5 @@
-//! Kernel benchmarks: unproject, one view's splat and a 10-view splat (640×480 source),
+//! Kernel benchmarks: unproject, one view's splat and a 10-view splat (640×480 source), the
+//! same 10 views through the mesh renderer,
 //! coverage, resize and shard encode. Run: `cargo bench -p viewbank --bench kernels`.
 //! Throughput is reported in points (or point-views, or pixels) per second; criterion prints
 //! time per iteration, so ns per point = time / elements.
@@ -9,6 +10,7 @@ use std::borrow::Cow;
 use std::hint::black_box;
 use viewbank::camera::Intrinsics;
 use viewbank::imageio::{Rgb8, resize_rgb};
+use viewbank::mesh::{MeshParams, MeshScratch, MeshSurface, render_mesh_view};
 use viewbank::perturb::{PerturbationBounds, frame_rng};
 use viewbank::schema::{ShardDims, shard_tensors};
 use viewbank::splat::{PointCloud, SplatScratch, coverage, splat_view};
@@ -85,6 +87,28 @@ fn benches(c: &mut Criterion) {
                     W,
                     H,
                     &mut scratch,
+                    &mut out,
+                    &mut mask,
+                ));
+            }
+        })
+    });
+
+    // The same 10 views through the mesh (same frame, same output size, one core).
+    let surface = MeshSurface::from_depth(&depth, &rgb, W, H, &k);
+    let params = MeshParams::default();
+    let mut mesh_scratch = MeshScratch::default();
+    g.bench_function("mesh_10_views_640x480_one_core", |b| {
+        b.iter(|| {
+            for v in &views {
+                black_box(render_mesh_view(
+                    &surface,
+                    v,
+                    &k,
+                    W,
+                    H,
+                    &params,
+                    &mut mesh_scratch,
                     &mut out,
                     &mut mask,
                 ));

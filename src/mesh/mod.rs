@@ -389,13 +389,12 @@ impl View {
 }
 
 /// Projects every vertex of `surface` into `scratch.vx / vy / viz`.
+#[inline(never)]
 fn project_vertices(surface: &MeshSurface, view: &View, scratch: &mut MeshScratch) {
     let n = surface.z.len();
-    for v in [&mut scratch.vx, &mut scratch.vy] {
-        v.clear();
-        v.resize(n, 0);
-    }
-    scratch.viz.clear();
+    // Every entry is overwritten below: only the length needs setting.
+    scratch.vx.resize(n, 0);
+    scratch.vy.resize(n, 0);
     scratch.viz.resize(n, 0.0);
     let it = surface
         .x
@@ -455,56 +454,75 @@ pub(crate) fn draw_triangle(
     iz: [f32; 3],
     shade: Shade,
 ) {
-    let area = raster::area2(v);
-    if area <= 0 {
-        return;
+    if let Some(bx) = raster::sample_box(v, view.width, view.height) {
+        draw_in_box(target, view.width, v, iz, shade, &bx);
     }
-    let inv_area = 1.0 / area as f32;
-    let colours = match shade {
-        Shade::Smooth(c) => c,
-        Shade::Flat(c) => [c; 3],
-    };
-    let unpack = |c: u32| {
-        let b = c.to_le_bytes();
-        [f32::from(b[0]), f32::from(b[1]), f32::from(b[2])]
-    };
-    let izc: [[f32; 3]; 3] = std::array::from_fn(|i| {
-        let c = unpack(colours[i]);
-        [c[0] * iz[i], c[1] * iz[i], c[2] * iz[i]]
+}
+
+/// [`draw_triangle`] over the samples of `bx` (see [`raster::raster_in_box`]).
+#[inline(always)]
+pub(crate) fn draw_in_box(
+    target: &mut Target<'_>,
+    width: u32,
+    v: &[Fixed; 3],
+    iz: [f32; 3],
+    shade: Shade,
+    bx: &raster::SampleBox,
+) {
+    raster::raster_in_box(v, bx, width, |idx, e| {
+        target.sample(idx, e, iz, shade);
     });
-    let flat = matches!(shade, Shade::Flat(_));
-    raster::raster_triangle(v, view.width, view.height, |idx, e| {
+}
+
+impl Target<'_> {
+    /// Shades sample `idx` of a triangle with barycentric weights `e` (the edge functions
+    /// opposite each vertex, ≥ 0, summing to twice the area) and depth-tests it: 1/z is
+    /// interpolated linearly in the image, colour as c/z over 1/z (perspective-correct). Every
+    /// path of the renderer shades through this one function, so a sample's bits do not depend
+    /// on which path drew it.
+    #[inline(always)]
+    pub(crate) fn sample(&mut self, idx: usize, e: [i64; 3], iz: [f32; 3], shade: Shade) {
         #[cfg(test)]
         {
-            target.hits[idx] += 1;
+            self.hits[idx] += 1;
         }
-        let w = [
-            e[0] as f32 * inv_area,
-            e[1] as f32 * inv_area,
-            e[2] as f32 * inv_area,
+        let a = [
+            e[0] as f32 * iz[0],
+            e[1] as f32 * iz[1],
+            e[2] as f32 * iz[2],
         ];
-        let z_inv = w[0] * iz[0] + w[1] * iz[1] + w[2] * iz[2];
+        let sum = a[0] + a[1] + a[2];
+        let area = (e[0] + e[1] + e[2]) as f32;
+        // One division for both quotients: 1/z = sum / area, colour = Σ a·c / sum.
+        let d = 1.0 / (sum * area);
+        let z_inv = sum * sum * d;
         let depth_key = u64::from(u32::MAX.saturating_sub(z_inv.to_bits())) << 32;
-        let slot = &mut target.keys[idx];
+        let slot = &mut self.keys[idx];
         if depth_key >= (*slot & DEPTH_HALF) {
             return;
         }
-        let rgb = if flat {
-            colours[0]
-        } else {
-            let r = 1.0 / z_inv;
-            let ch = |c: usize| {
-                let val = (w[0] * izc[0][c] + w[1] * izc[1][c] + w[2] * izc[2][c]) * r;
-                u32::from((val + 0.5) as u8)
-            };
-            ch(0) | ch(1) << 8 | ch(2) << 16
+        let rgb = match shade {
+            Shade::Flat(c) => c,
+            Shade::Smooth(c) => {
+                let r = area * d;
+                let b = [c[0].to_le_bytes(), c[1].to_le_bytes(), c[2].to_le_bytes()];
+                let ch = |k: usize| {
+                    let val = (a[0] * f32::from(b[0][k])
+                        + a[1] * f32::from(b[1][k])
+                        + a[2] * f32::from(b[2][k]))
+                        * r;
+                    u32::from((val + 0.5) as u8)
+                };
+                ch(0) | ch(1) << 8 | ch(2) << 16
+            }
         };
         *slot = depth_key | u64::from(rgb);
-    });
+    }
 }
 
 /// Writes the output from the z-buffer (box-averaging `sx × sy` subsamples per pixel) and
 /// resets every key to [`EMPTY`]. Returns the number of valid pixels.
+#[inline(never)]
 fn resolve(
     keys: &mut [u64],
     sx: u32,

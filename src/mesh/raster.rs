@@ -45,38 +45,69 @@ pub(crate) fn bias(a: Fixed, b: Fixed) -> i64 {
 }
 
 /// Twice the signed area (fixed point squared).
-#[inline(always)]
+#[cfg(test)]
 pub(crate) fn area2(v: &[Fixed; 3]) -> i64 {
     edge(v[0], v[1], v[2])
+}
+
+/// The samples `[c0, c1] × [r0, r1]` (inclusive, clipped to the grid) inside the bounding box
+/// of some fixed-point points.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct SampleBox {
+    pub(crate) c0: i64,
+    pub(crate) c1: i64,
+    pub(crate) r0: i64,
+    pub(crate) r1: i64,
+}
+
+/// The [`SampleBox`] of `pts` on a `width × height` grid, or `None` when it holds no sample.
+#[inline(always)]
+pub(crate) fn sample_box(pts: &[Fixed], width: u32, height: u32) -> Option<SampleBox> {
+    let (mut min_x, mut max_x, mut min_y, mut max_y) = (i64::MAX, i64::MIN, i64::MAX, i64::MIN);
+    for p in pts {
+        min_x = min_x.min(p.0);
+        max_x = max_x.max(p.0);
+        min_y = min_y.min(p.1);
+        max_y = max_y.max(p.1);
+    }
+    // Samples inside: ceil(min / SUB) ..= floor(max / SUB), clipped.
+    let b = SampleBox {
+        c0: ((min_x + SUB - 1) >> SUB_BITS).max(0),
+        c1: (max_x >> SUB_BITS).min(i64::from(width) - 1),
+        r0: ((min_y + SUB - 1) >> SUB_BITS).max(0),
+        r1: (max_y >> SUB_BITS).min(i64::from(height) - 1),
+    };
+    (b.c0 <= b.c1 && b.r0 <= b.r1).then_some(b)
 }
 
 /// Calls `sample(index, [w0, w1, w2])` for every sample `(col, row)` of a `width × height` grid
 /// (sample at fixed point `(col·SUB, row·SUB)`, `index = row·width + col`) that the triangle
 /// covers under the top-left rule. `w_i` is the (unnormalized) barycentric weight of vertex i:
 /// the edge function of the edge opposite it, ≥ 0, and `w0 + w1 + w2 = area2(v) > 0`.
-/// Samples are visited row by row, left to right.
-#[inline(always)]
+/// Samples are visited row by row, left to right. (The renderer calls [`raster_in_box`] with
+/// the box it has already computed; this is the single-triangle form the tests use.)
+#[cfg(test)]
 pub(crate) fn raster_triangle<F: FnMut(usize, [i64; 3])>(
     v: &[Fixed; 3],
     width: u32,
     height: u32,
+    sample: F,
+) {
+    if let Some(b) = sample_box(v, width, height) {
+        raster_in_box(v, &b, width, sample);
+    }
+}
+
+/// [`raster_triangle`] over the samples of `bx`, which must hold every covered sample of the
+/// grid (the triangle's own [`sample_box`], or a larger one such as its quad's).
+#[inline(always)]
+pub(crate) fn raster_in_box<F: FnMut(usize, [i64; 3])>(
+    v: &[Fixed; 3],
+    bx: &SampleBox,
+    width: u32,
     mut sample: F,
 ) {
-    if width == 0 || height == 0 {
-        return;
-    }
-    let min_x = v[0].0.min(v[1].0).min(v[2].0);
-    let max_x = v[0].0.max(v[1].0).max(v[2].0);
-    let min_y = v[0].1.min(v[1].1).min(v[2].1);
-    let max_y = v[0].1.max(v[1].1).max(v[2].1);
-    // Samples inside the bounding box: ceil(min / SUB) ..= floor(max / SUB), clipped.
-    let c0 = ((min_x + SUB - 1) >> SUB_BITS).max(0);
-    let c1 = (max_x >> SUB_BITS).min(i64::from(width) - 1);
-    let r0 = ((min_y + SUB - 1) >> SUB_BITS).max(0);
-    let r1 = (max_y >> SUB_BITS).min(i64::from(height) - 1);
-    if c0 > c1 || r0 > r1 {
-        return;
-    }
+    let SampleBox { c0, c1, r0, r1 } = *bx;
     // Weight of vertex i = edge function of the edge opposite it.
     let pairs = [(v[1], v[2]), (v[2], v[0]), (v[0], v[1])];
     let p0 = (c0 << SUB_BITS, r0 << SUB_BITS);

@@ -3,7 +3,7 @@
 //! covers (see the module doc of [`super`]).
 
 use super::{MeshSurface, Projected, Shade, Target, View, draw_triangle};
-use crate::mesh::raster::Fixed;
+use crate::mesh::raster::{Fixed, SUB_BITS, bias, edge};
 
 /// Corner offsets (col, row) within a quad: a (top-left), b (top-right), c (bottom-left),
 /// d (bottom-right).
@@ -56,6 +56,9 @@ pub(super) fn draw(
     target: &mut Target<'_>,
 ) {
     let (w, h) = (i64::from(surface.width), i64::from(surface.height));
+    if w == 0 || h == 0 {
+        return;
+    }
     let ctx = Ctx {
         s: surface,
         verts,
@@ -63,8 +66,14 @@ pub(super) fn draw(
         threshold,
     };
     for qr in -1..h {
-        for qc in -1..w {
-            ctx.quad(qc, qr, target);
+        if qr < 0 || qr >= h - 1 {
+            for qc in -1..w {
+                ctx.quad(qc, qr, target);
+            }
+        } else {
+            ctx.quad(-1, qr, target);
+            ctx.interior_row(qr as usize, target);
+            ctx.quad(w - 1, qr, target);
         }
     }
 }
@@ -88,6 +97,104 @@ struct Quad {
 }
 
 impl Ctx<'_> {
+    /// The quads `(0..w−1, qr)`, all four corners inside the image: the common case (all
+    /// valid, both triangles kept) inline, anything else through [`Ctx::quad`].
+    fn interior_row(&self, qr: usize, target: &mut Target<'_>) {
+        let w = self.s.width as usize;
+        let (top, bottom) = (qr * w, (qr + 1) * w);
+        let z = &self.s.z;
+        // Classification first, in a branch-free pass over chunks of the row (it vectorizes).
+        const CHUNK: usize = 256;
+        let mut full = [false; CHUNK];
+        let mut bc = [false; CHUNK];
+        let mut start = 0;
+        while start < w - 1 {
+            let n = CHUNK.min(w - 1 - start);
+            let (zt, zb) = (
+                &z[top + start..top + start + n + 1],
+                &z[bottom + start..bottom + start + n + 1],
+            );
+            for i in 0..n {
+                let (za, zb_, zc, zd) = (zt[i], zt[i + 1], zb[i], zb[i + 1]);
+                let split_bc = (zb_ - zc).abs() < (za - zd).abs();
+                let valid = za > 0.0 && zb_ > 0.0 && zc > 0.0 && zd > 0.0;
+                // Both triangles kept ⇔ each connected: for split a–d the triangles are abd
+                // and adc; for b–c, abc and bdc.
+                let (p, q) = if split_bc { (zb_, zc) } else { (za, zd) };
+                let (r, s) = if split_bc { (za, zd) } else { (zb_, zc) };
+                let ok1 = !cut([p, q, r], self.threshold);
+                let ok2 = !cut([p, q, s], self.threshold);
+                full[i] = valid & ok1 & ok2;
+                bc[i] = split_bc;
+            }
+            for i in 0..n {
+                let qc = start + i;
+                if full[i] {
+                    let idx = [top + qc, top + qc + 1, bottom + qc, bottom + qc + 1];
+                    self.full_quad(&idx, &TRIS[usize::from(bc[i])], target);
+                } else {
+                    self.quad(qc as i64, qr as i64, target);
+                }
+            }
+            start += n;
+        }
+    }
+
+    /// Both triangles of a quad whose four corners are valid and connected.
+    #[inline(always)]
+    fn full_quad(&self, idx: &[usize; 4], tris: &[[usize; 3]; 2], target: &mut Target<'_>) {
+        let (Some(a), Some(b), Some(c), Some(d)) = (
+            self.verts.get(idx[0]),
+            self.verts.get(idx[1]),
+            self.verts.get(idx[2]),
+            self.verts.get(idx[3]),
+        ) else {
+            return;
+        };
+        let p = [a, b, c, d];
+        let (width, height) = (self.view.width, self.view.height);
+        // One box for both triangles: most quads near the source resolution hold one or two
+        // samples, or none.
+        let Some(bx) = super::raster::sample_box(&[a.0, b.0, c.0, d.0], width, height) else {
+            return;
+        };
+        let rgb = &self.s.rgb;
+        if bx.c1 - bx.c0 <= 1 && bx.r1 - bx.r0 <= 1 {
+            // At most 2×2 samples: test each against the two triangles directly (the same
+            // edge functions and shading as the general path, without its set-up).
+            let w = width as usize;
+            for row in bx.r0..=bx.r1 {
+                for col in bx.c0..=bx.c1 {
+                    let pt = (col << SUB_BITS, row << SUB_BITS);
+                    for tri in tris {
+                        let (v0, v1, v2) = (p[tri[0]].0, p[tri[1]].0, p[tri[2]].0);
+                        let e = [edge(v1, v2, pt), edge(v2, v0, pt), edge(v0, v1, pt)];
+                        let inside =
+                            (e[0] + bias(v1, v2)) | (e[1] + bias(v2, v0)) | (e[2] + bias(v0, v1));
+                        if inside >= 0 {
+                            let shade = Shade::Smooth([
+                                rgb[idx[tri[0]]],
+                                rgb[idx[tri[1]]],
+                                rgb[idx[tri[2]]],
+                            ]);
+                            let iz = [p[tri[0]].1, p[tri[1]].1, p[tri[2]].1];
+                            target.sample(row as usize * w + col as usize, e, iz, shade);
+                            // A sample lies in at most one of the two triangles.
+                            break;
+                        }
+                    }
+                }
+            }
+            return;
+        }
+        for tri in tris {
+            let v = [p[tri[0]].0, p[tri[1]].0, p[tri[2]].0];
+            let iz = [p[tri[0]].1, p[tri[1]].1, p[tri[2]].1];
+            let shade = Shade::Smooth([rgb[idx[tri[0]]], rgb[idx[tri[1]]], rgb[idx[tri[2]]]]);
+            draw_triangle(target, self.view, &v, iz, shade);
+        }
+    }
+
     fn quad(&self, qc: i64, qr: i64, target: &mut Target<'_>) {
         let (w, h) = (i64::from(self.s.width), i64::from(self.s.height));
         let mut q = Quad {
@@ -133,6 +240,7 @@ impl Ctx<'_> {
     }
 
     /// One of the quad's two triangles, colour interpolated.
+    #[inline(never)]
     fn smooth(&self, q: &Quad, tri: &[usize; 3], target: &mut Target<'_>) {
         let (Some(a), Some(b), Some(c)) = (
             self.verts.get(q.idx[tri[0]]),
@@ -166,6 +274,7 @@ impl Ctx<'_> {
     }
 
     /// Patches for the half-cells of valid corners that no emitted triangle covers.
+    #[inline(never)]
     fn patches(&self, q: &Quad, target: &mut Target<'_>) {
         let th = self.threshold;
         let conn = |i: usize, j: usize| q.valid[i] && q.valid[j] && connected(q.z[i], q.z[j], th);
