@@ -39,9 +39,12 @@
 //! ring outside it) count their outside corners as invalid.
 //!
 //! # Rasterization
-//! Vertices are projected in f64 into fixed point with 8 sub-pixel bits (round to nearest) and
-//! rasterized with integer edge functions and the top-left fill rule ([`raster`]): triangles
-//! that share an edge cover every sample exactly once. Depth (1/z) and colour (c/z) are
+//! Vertices are projected (f32, as the splat) into fixed point with 8 sub-pixel bits (round to
+//! nearest) and rasterized with integer edge functions and the top-left fill rule
+//! ([`raster`]): triangles that share an edge cover every sample exactly once. A quad whose
+//! corners are all valid and connected and whose samples fit a 2×2 box (nearly every quad near
+//! the source resolution) takes a fast path with the same edge functions and shading, so the
+//! bytes do not depend on the path. Depth (1/z) and colour (c/z) are
 //! interpolated perspective-correctly; the nearest sample wins, and on an exact depth tie the
 //! triangle drawn first (quads in row-major order from the ring's top-left, in a quad its
 //! triangles before its patches). Culling: a triangle with a vertex at view depth ≤
@@ -275,6 +278,9 @@ pub struct MeshScratch {
     /// Test builds: how many triangles covered each sample (before the depth test).
     #[cfg(test)]
     hits: Vec<u32>,
+    /// Test builds: draw every quad through the general per-triangle raster.
+    #[cfg(test)]
+    general_only: bool,
 }
 
 const EMPTY: u64 = u64::MAX;
@@ -338,6 +344,8 @@ pub fn render_mesh_view(
             keys: &mut scratch.keys,
             #[cfg(test)]
             hits: &mut scratch.hits,
+            #[cfg(test)]
+            general_only: scratch.general_only,
         };
         topology::draw(surface, &verts, &view, threshold, &mut target);
     }
@@ -346,9 +354,10 @@ pub fn render_mesh_view(
     valid
 }
 
-/// The view camera: `P = K · [R | t]` (3×4) and the (super)sample grid size.
+/// The view camera: `P = K · [R | t]` (3×4, f32 as in the splat) and the (super)sample grid
+/// size.
 pub(crate) struct View {
-    p: [[f64; 4]; 3],
+    p: [[f32; 4]; 3],
     pub(crate) width: u32,
     pub(crate) height: u32,
 }
@@ -358,34 +367,47 @@ impl View {
         let rt = cam_k_from_cam.fixed_view::<3, 4>(0, 0).into_owned();
         let p = k.matrix() * rt;
         View {
-            p: std::array::from_fn(|i| std::array::from_fn(|j| p[(i, j)])),
+            p: std::array::from_fn(|i| std::array::from_fn(|j| p[(i, j)] as f32)),
             width,
             height,
         }
     }
 
-    /// Projects a source-frame point: fixed-point (x, y) rounded to nearest, and 1/z; x is
+    /// Projects a source-frame point (f32, as the splat): fixed-point (x, y) rounded to
+    /// nearest, and 1/z; x is
     /// [`UNUSABLE`] when z ≤ the near plane, anything is not finite, or the point lands beyond
     /// the guard band. Branch-free (the vertex pass vectorizes), and the same arithmetic for
     /// every caller, so a point shared by two triangles projects to the same bits.
     #[inline(always)]
     pub(crate) fn project(&self, p: [f32; 3]) -> (i32, i32, f32) {
-        const SUBF: f64 = SUB as f64;
-        // floor(t + 0.5 + OFF) − OFF with OFF = 2^30: t + OFF is positive for |t| < 2^28
-        // (the guard band), so truncation is floor, and the result fits an i32.
-        const OFF: f64 = (1u64 << 30) as f64;
+        const SUBF: f32 = SUB as f32;
         let pm = &self.p;
-        let (x, y, z) = (f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+        let (x, y, z) = (p[0], p[1], p[2]);
         let zc = pm[2][0] * x + pm[2][1] * y + pm[2][2] * z + pm[2][3];
         let inv = 1.0 / zc;
         let u = (pm[0][0] * x + pm[0][1] * y + pm[0][2] * z + pm[0][3]) * inv;
         let v = (pm[1][0] * x + pm[1][1] * y + pm[1][2] * z + pm[1][3]) * inv;
-        let ok = zc > NEAR_PLANE_M && u.abs() < GUARD_PX && v.abs() < GUARD_PX;
+        let ok = zc > NEAR_PLANE_M as f32 && u.abs() < GUARD_PX && v.abs() < GUARD_PX;
         let (u, v) = if ok { (u, v) } else { (0.0, 0.0) };
-        let xi = ((u * SUBF + (0.5 + OFF)) as i32).wrapping_sub(OFF as i32);
-        let yi = ((v * SUBF + (0.5 + OFF)) as i32).wrapping_sub(OFF as i32);
-        (if ok { xi } else { UNUSABLE }, yi, inv as f32)
+        (
+            if ok {
+                round_nearest(u * SUBF)
+            } else {
+                UNUSABLE
+            },
+            round_nearest(v * SUBF),
+            inv,
+        )
     }
+}
+
+/// `x` rounded to the nearest integer (ties to even), for |x| < 2^31, without a libm call or a
+/// saturating conversion (so the vertex pass vectorizes): adding 1.5·2^52 in f64 leaves the
+/// rounded integer in the low mantissa bits, two's complement.
+#[inline(always)]
+fn round_nearest(x: f32) -> i32 {
+    const MAGIC: f64 = 6_755_399_441_055_744.0;
+    (f64::from(x) + MAGIC).to_bits() as i32
 }
 
 /// Projects every vertex of `surface` into `scratch.vx / vy / viz`.
@@ -427,6 +449,8 @@ pub(crate) struct Target<'a> {
     keys: &'a mut [u64],
     #[cfg(test)]
     hits: &'a mut [u32],
+    #[cfg(test)]
+    general_only: bool,
 }
 
 /// The projected vertices of a view.
@@ -470,7 +494,14 @@ pub(crate) fn draw_in_box(
     bx: &raster::SampleBox,
 ) {
     raster::raster_in_box(v, bx, width, |idx, e| {
-        target.sample(idx, e, iz, shade);
+        let area = (e[0] + e[1] + e[2]) as f32;
+        target.sample(
+            idx,
+            [e[0] as f32, e[1] as f32, e[2] as f32],
+            area,
+            iz,
+            shade,
+        );
     });
 }
 
@@ -481,18 +512,20 @@ impl Target<'_> {
     /// path of the renderer shades through this one function, so a sample's bits do not depend
     /// on which path drew it.
     #[inline(always)]
-    pub(crate) fn sample(&mut self, idx: usize, e: [i64; 3], iz: [f32; 3], shade: Shade) {
+    pub(crate) fn sample(
+        &mut self,
+        idx: usize,
+        e: [f32; 3],
+        area: f32,
+        iz: [f32; 3],
+        shade: Shade,
+    ) {
         #[cfg(test)]
         {
             self.hits[idx] += 1;
         }
-        let a = [
-            e[0] as f32 * iz[0],
-            e[1] as f32 * iz[1],
-            e[2] as f32 * iz[2],
-        ];
+        let a = [e[0] * iz[0], e[1] * iz[1], e[2] * iz[2]];
         let sum = a[0] + a[1] + a[2];
-        let area = (e[0] + e[1] + e[2]) as f32;
         // One division for both quotients: 1/z = sum / area, colour = Σ a·c / sum.
         let d = 1.0 / (sum * area);
         let z_inv = sum * sum * d;
@@ -511,7 +544,10 @@ impl Target<'_> {
                         + a[1] * f32::from(b[1][k])
                         + a[2] * f32::from(b[2][k]))
                         * r;
-                    u32::from((val + 0.5) as u8)
+                    // Round to nearest (even) by the 2^23 trick: val is in [0, 255] up to
+                    // rounding, so the low mantissa bits are the rounded value; out-of-range
+                    // junk from degenerate input stays junk, never a panic.
+                    (val + 8_388_608.0).to_bits() & 0xff
                 };
                 ch(0) | ch(1) << 8 | ch(2) << 16
             }

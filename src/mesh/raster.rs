@@ -24,7 +24,7 @@ pub(crate) const SUB_BITS: u32 = 8;
 pub(crate) const SUB: i64 = 1 << SUB_BITS;
 /// Largest |projected coordinate| (pixels) a vertex may have; beyond it the vertex is unusable
 /// and its triangles are culled (only triangles within millimetres of the camera get there).
-pub(crate) const GUARD_PX: f64 = (1u64 << 20) as f64;
+pub(crate) const GUARD_PX: f32 = (1u64 << 20) as f32;
 
 /// A fixed-point vertex.
 pub(crate) type Fixed = (i64, i64);
@@ -125,7 +125,7 @@ pub(crate) fn raster_in_box<F: FnMut(usize, [i64; 3])>(
     // Narrow boxes are scanned; wide ones get each row's span from the edge equations, so a
     // long thin triangle costs its rows plus its samples, not its bounding box.
     let solve_spans = c1 - c0 >= SPAN_MIN_WIDTH;
-    for row in r0..=r1 {
+    for row in r0..r1 + 1 {
         let base = row as usize * w;
         let (lo, hi) = if solve_spans {
             span(&row_e, &dx, &b, c1 - c0)
@@ -138,7 +138,7 @@ pub(crate) fn raster_in_box<F: FnMut(usize, [i64; 3])>(
                 row_e[1] + lo * dx[1],
                 row_e[2] + lo * dx[2],
             ];
-            for col in (c0 + lo)..=(c0 + hi) {
+            for col in (c0 + lo)..(c0 + hi + 1) {
                 if ((e[0] + b[0]) | (e[1] + b[1]) | (e[2] + b[2])) >= 0 {
                     sample(base + col as usize, e);
                 }
@@ -343,7 +343,7 @@ mod tests {
 
     #[test]
     fn extreme_coordinates_do_not_overflow() {
-        let g = (GUARD_PX * SUB as f64) as i64;
+        let g = (f64::from(GUARD_PX) * SUB as f64) as i64;
         let t = [(-g, -g), (g, -g), (0, g)];
         let mut n = 0u32;
         raster_triangle(&t, 16, 16, |_, e| {

@@ -193,6 +193,38 @@ proptest! {
     }
 }
 
+proptest! {
+    #[test]
+    fn the_quad_fast_path_gives_the_general_path_bytes(
+        seed in any::<u64>(), tx in -0.15f64..0.15, tz in -0.15f64..0.15, ry in -0.17f64..0.17,
+        scale in 0.3f64..2.2, skew in -0.3f64..0.3,
+    ) {
+        let (w, h) = (37u32, 29u32);
+        let mut kk = k(w, h);
+        kk.skew = skew;
+        let n = (w * h) as usize;
+        let mut next = xorshift(seed);
+        // Smooth surface with a few steps and holes.
+        let depth: Vec<f32> = (0..n).map(|i| {
+            let (c, r) = ((i % w as usize) as f32, (i / w as usize) as f32);
+            if next().is_multiple_of(40) { return 0.0; }
+            let step = if (c as u32 / 9 + r as u32 / 7).is_multiple_of(3) { -0.2 } else { 0.0 };
+            1.0 + 0.01 * r + 0.005 * c + step
+        }).collect();
+        let rgb: Vec<u8> = (0..3 * n).map(|_| next() as u8).collect();
+        let s = MeshSurface::from_depth(&depth, &rgb, w, h, &kk);
+        let (ow, oh) = ((w as f64 * scale) as u32 + 1, (h as f64 * scale) as u32 + 1);
+        let ko = kk.scaled(w, h, ow, oh);
+        let m = translation([tx, 0.02, tz]) * rot_y(ry);
+        let p = MeshParams::default();
+        let fast = render(&s, &m, &ko, ow, oh, &p, &mut MeshScratch::default(), 0);
+        let mut general = MeshScratch { general_only: true, ..MeshScratch::default() };
+        let slow = render(&s, &m, &ko, ow, oh, &p, &mut general, 0);
+        prop_assert_eq!(fast.valid, slow.valid);
+        prop_assert!(fast.rgb == slow.rgb && fast.mask == slow.mask);
+    }
+}
+
 /// A far plane (blue, `z_far`) with a foreground square (red, `z_near`) in
 /// `[c0, c1) × [r0, r1)`.
 fn square_scene(w: u32, h: u32, z_near: f32, z_far: f32) -> (Vec<f32>, Vec<u8>) {
@@ -276,6 +308,7 @@ fn every_sample_depth_is_one_of_the_two_surfaces() {
     let mut target = Target {
         keys: &mut scratch.keys,
         hits: &mut scratch.hits,
+        general_only: false,
     };
     let threshold = MeshParams::default().relative_threshold(s.focal_px());
     topology::draw(&s, &verts, &view, threshold, &mut target);

@@ -2,8 +2,8 @@
 //! validity and discontinuity cut) and the boundary patches of the half-cells no triangle
 //! covers (see the module doc of [`super`]).
 
-use super::{MeshSurface, Projected, Shade, Target, View, draw_triangle};
-use crate::mesh::raster::{Fixed, SUB_BITS, bias, edge};
+use super::{MeshSurface, Projected, Shade, Target, UNUSABLE, View, draw_triangle};
+use crate::mesh::raster::{Fixed, SUB, SUB_BITS};
 
 /// Corner offsets (col, row) within a quad: a (top-left), b (top-right), c (bottom-left),
 /// d (bottom-right).
@@ -11,6 +11,9 @@ const OFFS: [(i64, i64); 4] = [(0, 0), (1, 0), (0, 1), (1, 1)];
 /// The two triangles of each split (0: diagonal a–d, 1: diagonal b–c), as corner triples
 /// positively oriented in the source image.
 const TRIS: [[[usize; 3]; 2]; 2] = [[[0, 1, 3], [0, 3, 2]], [[0, 1, 2], [1, 3, 2]]];
+/// The diagonal of each split, directed as it runs in the split's second triangle (a → d in
+/// a, d, c; c → b in b, d, c): a sample on its inner side can only be in that triangle.
+const DIAG_IN_SECOND: [(usize, usize); 2] = [(0, 3), (2, 1)];
 /// The diagonal of each split.
 const DIAG: [(usize, usize); 2] = [(0, 3), (1, 2)];
 /// Per split and corner: which of the split's two triangles holds the corner's horizontal and
@@ -25,18 +28,36 @@ const NV: [usize; 4] = [2, 3, 0, 1];
 /// Offset (pixels) from each corner to the quad centre.
 const TOWARD: [(f64, f64); 4] = [(0.5, 0.5), (-0.5, 0.5), (0.5, -0.5), (-0.5, -0.5)];
 
+/// [`crate::mesh::raster::edge`] for small relative coordinates.
+#[inline(always)]
+fn edge32(a: (i32, i32), b: (i32, i32), p: (i32, i32)) -> i32 {
+    (b.0 - a.0) * (p.1 - a.1) - (b.1 - a.1) * (p.0 - a.0)
+}
+
+/// [`crate::mesh::raster::bias`] for small relative coordinates.
+#[inline(always)]
+fn bias32(a: (i32, i32), b: (i32, i32)) -> i32 {
+    let top = a.1 == b.1 && b.0 > a.0;
+    let left = b.1 < a.1;
+    if top || left { 0 } else { -1 }
+}
+
 /// Whether a triangle with these source depths spans a discontinuity.
 #[inline(always)]
 fn cut(z: [f32; 3], threshold: f32) -> bool {
-    let lo = z[0].min(z[1]).min(z[2]);
-    let hi = z[0].max(z[1]).max(z[2]);
+    // Depths are finite and ≥ 0 (the surface stores 0 for invalid), so plain comparisons do
+    // (f32::min's NaN handling costs several instructions each).
+    let min = |a: f32, b: f32| if a < b { a } else { b };
+    let max = |a: f32, b: f32| if a > b { a } else { b };
+    let lo = min(min(z[0], z[1]), z[2]);
+    let hi = max(max(z[0], z[1]), z[2]);
     hi - lo > lo * threshold
 }
 
 /// The pairwise form of [`cut`]: whether two valid depths belong to one surface.
 #[inline(always)]
 fn connected(a: f32, b: f32, threshold: f32) -> bool {
-    (a - b).abs() <= a.min(b) * threshold
+    (a - b).abs() <= (if a < b { a } else { b }) * threshold
 }
 
 fn mid(p: [f32; 3], q: [f32; 3]) -> [f32; 3] {
@@ -98,7 +119,8 @@ struct Quad {
 
 impl Ctx<'_> {
     /// The quads `(0..w−1, qr)`, all four corners inside the image: the common case (all
-    /// valid, both triangles kept) inline, anything else through [`Ctx::quad`].
+    /// valid, both triangles kept, a sample box of at most 2×2) inline, anything else through
+    /// the general paths.
     fn interior_row(&self, qr: usize, target: &mut Target<'_>) {
         let w = self.s.width as usize;
         let (top, bottom) = (qr * w, (qr + 1) * w);
@@ -115,13 +137,13 @@ impl Ctx<'_> {
                 &z[bottom + start..bottom + start + n + 1],
             );
             for i in 0..n {
-                let (za, zb_, zc, zd) = (zt[i], zt[i + 1], zb[i], zb[i + 1]);
-                let split_bc = (zb_ - zc).abs() < (za - zd).abs();
-                let valid = za > 0.0 && zb_ > 0.0 && zc > 0.0 && zd > 0.0;
-                // Both triangles kept ⇔ each connected: for split a–d the triangles are abd
-                // and adc; for b–c, abc and bdc.
-                let (p, q) = if split_bc { (zb_, zc) } else { (za, zd) };
-                let (r, s) = if split_bc { (za, zd) } else { (zb_, zc) };
+                let (za, zbb, zc, zd) = (zt[i], zt[i + 1], zb[i], zb[i + 1]);
+                let split_bc = (zbb - zc).abs() < (za - zd).abs();
+                let valid = za > 0.0 && zbb > 0.0 && zc > 0.0 && zd > 0.0;
+                // Both triangles kept: split a–d keeps abd and adc, split b–c abc and bdc;
+                // each holds the diagonal (p, q) and one of the other corners (r, s).
+                let (p, q) = if split_bc { (zbb, zc) } else { (za, zd) };
+                let (r, s) = if split_bc { (za, zd) } else { (zbb, zc) };
                 let ok1 = !cut([p, q, r], self.threshold);
                 let ok2 = !cut([p, q, s], self.threshold);
                 full[i] = valid & ok1 & ok2;
@@ -129,9 +151,14 @@ impl Ctx<'_> {
             }
             for i in 0..n {
                 let qc = start + i;
+                let idx = [top + qc, top + qc + 1, bottom + qc, bottom + qc + 1];
+                #[cfg(test)]
+                if target.general_only {
+                    self.quad(qc as i64, qr as i64, target);
+                    continue;
+                }
                 if full[i] {
-                    let idx = [top + qc, top + qc + 1, bottom + qc, bottom + qc + 1];
-                    self.full_quad(&idx, &TRIS[usize::from(bc[i])], target);
+                    self.full_quad(&idx, usize::from(bc[i]), target);
                 } else {
                     self.quad(qc as i64, qr as i64, target);
                 }
@@ -142,56 +169,70 @@ impl Ctx<'_> {
 
     /// Both triangles of a quad whose four corners are valid and connected.
     #[inline(always)]
-    fn full_quad(&self, idx: &[usize; 4], tris: &[[usize; 3]; 2], target: &mut Target<'_>) {
-        let (Some(a), Some(b), Some(c), Some(d)) = (
-            self.verts.get(idx[0]),
-            self.verts.get(idx[1]),
-            self.verts.get(idx[2]),
-            self.verts.get(idx[3]),
-        ) else {
-            return;
-        };
-        let p = [a, b, c, d];
-        let (width, height) = (self.view.width, self.view.height);
-        // One box for both triangles: most quads near the source resolution hold one or two
-        // samples, or none.
-        let Some(bx) = super::raster::sample_box(&[a.0, b.0, c.0, d.0], width, height) else {
-            return;
-        };
-        let rgb = &self.s.rgb;
-        if bx.c1 - bx.c0 <= 1 && bx.r1 - bx.r0 <= 1 {
-            // At most 2×2 samples: test each against the two triangles directly (the same
-            // edge functions and shading as the general path, without its set-up).
-            let w = width as usize;
-            for row in bx.r0..=bx.r1 {
-                for col in bx.c0..=bx.c1 {
-                    let pt = (col << SUB_BITS, row << SUB_BITS);
-                    for tri in tris {
-                        let (v0, v1, v2) = (p[tri[0]].0, p[tri[1]].0, p[tri[2]].0);
-                        let e = [edge(v1, v2, pt), edge(v2, v0, pt), edge(v0, v1, pt)];
-                        let inside =
-                            (e[0] + bias(v1, v2)) | (e[1] + bias(v2, v0)) | (e[2] + bias(v0, v1));
-                        if inside >= 0 {
-                            let shade = Shade::Smooth([
-                                rgb[idx[tri[0]]],
-                                rgb[idx[tri[1]]],
-                                rgb[idx[tri[2]]],
-                            ]);
-                            let iz = [p[tri[0]].1, p[tri[1]].1, p[tri[2]].1];
-                            target.sample(row as usize * w + col as usize, e, iz, shade);
-                            // A sample lies in at most one of the two triangles.
-                            break;
-                        }
-                    }
-                }
+    fn full_quad(&self, idx: &[usize; 4], split: usize, target: &mut Target<'_>) {
+        let (vx, vy) = (self.verts.x, self.verts.y);
+        let xs = [vx[idx[0]], vx[idx[1]], vx[idx[2]], vx[idx[3]]];
+        let ys = [vy[idx[0]], vy[idx[1]], vy[idx[2]], vy[idx[3]]];
+        if xs.contains(&UNUSABLE) {
+            // Near plane or guard band: each triangle is culled on its own vertices.
+            for tri in &TRIS[split] {
+                self.smooth(idx, tri, target);
             }
             return;
         }
-        for tri in tris {
-            let v = [p[tri[0]].0, p[tri[1]].0, p[tri[2]].0];
-            let iz = [p[tri[0]].1, p[tri[1]].1, p[tri[2]].1];
-            let shade = Shade::Smooth([rgb[idx[tri[0]]], rgb[idx[tri[1]]], rgb[idx[tri[2]]]]);
-            draw_triangle(target, self.view, &v, iz, shade);
+        let (width, height) = (self.view.width as i32, self.view.height as i32);
+        // One box for both triangles: most quads near the source resolution hold one or two
+        // samples, or none. Coordinates are below 2^28 (the guard band), so i32 is enough.
+        let min_x = xs[0].min(xs[1]).min(xs[2].min(xs[3]));
+        let max_x = xs[0].max(xs[1]).max(xs[2].max(xs[3]));
+        let min_y = ys[0].min(ys[1]).min(ys[2].min(ys[3]));
+        let max_y = ys[0].max(ys[1]).max(ys[2].max(ys[3]));
+        let sub = SUB as i32;
+        let c0 = ((min_x + sub - 1) >> SUB_BITS).max(0);
+        let c1 = (max_x >> SUB_BITS).min(width - 1);
+        let r0 = ((min_y + sub - 1) >> SUB_BITS).max(0);
+        let r1 = (max_y >> SUB_BITS).min(height - 1);
+        if c0 > c1 || r0 > r1 {
+            return;
+        }
+        if c1 - c0 > 1 || r1 - r0 > 1 {
+            for tri in &TRIS[split] {
+                self.smooth(idx, tri, target);
+            }
+            return;
+        }
+        // At most 2×2 samples. Relative to the first one the coordinates are below 2^11, so
+        // the edge functions fit i32 (and f32, exactly): the same values as the general path.
+        // The diagonal's edge function picks the one triangle a sample can be in, then that
+        // triangle's edge test.
+        let (ox, oy) = (c0 << SUB_BITS, r0 << SUB_BITS);
+        let p: [(i32, i32); 4] = std::array::from_fn(|j| (xs[j] - ox, ys[j] - oy));
+        let tris = &TRIS[split];
+        let (dp, dq) = DIAG_IN_SECOND[split];
+        let (pd, qd) = (p[dp], p[dq]);
+        let bias_d = bias32(pd, qd);
+        let w = self.view.width as usize;
+        for row in 0..(r1 - r0 + 1) {
+            for col in 0..(c1 - c0 + 1) {
+                let pt = (col << SUB_BITS, row << SUB_BITS);
+                let second = edge32(pd, qd, pt) + bias_d >= 0;
+                let tri = &tris[usize::from(second)];
+                let (v0, v1, v2) = (p[tri[0]], p[tri[1]], p[tri[2]]);
+                let e = [edge32(v1, v2, pt), edge32(v2, v0, pt), edge32(v0, v1, pt)];
+                let inside =
+                    (e[0] + bias32(v1, v2)) | (e[1] + bias32(v2, v0)) | (e[2] + bias32(v0, v1));
+                if inside >= 0 {
+                    let (ia, ib, ic) = (idx[tri[0]], idx[tri[1]], idx[tri[2]]);
+                    let (rgb, iz) = (&self.s.rgb, &self.verts.iz);
+                    target.sample(
+                        (r0 + row) as usize * w + (c0 + col) as usize,
+                        [e[0] as f32, e[1] as f32, e[2] as f32],
+                        (e[0] + e[1] + e[2]) as f32,
+                        [iz[ia], iz[ib], iz[ic]],
+                        Shade::Smooth([rgb[ia], rgb[ib], rgb[ic]]),
+                    );
+                }
+            }
         }
     }
 
@@ -231,7 +272,7 @@ impl Ctx<'_> {
                 && !cut([q.z[tri[0]], q.z[tri[1]], q.z[tri[2]]], self.threshold);
             q.emitted[t] = ok;
             if ok {
-                self.smooth(&q, tri, target);
+                self.smooth(&q.idx, tri, target);
             }
         }
         if !(q.emitted[0] && q.emitted[1]) {
@@ -241,11 +282,11 @@ impl Ctx<'_> {
 
     /// One of the quad's two triangles, colour interpolated.
     #[inline(never)]
-    fn smooth(&self, q: &Quad, tri: &[usize; 3], target: &mut Target<'_>) {
+    fn smooth(&self, idx: &[usize; 4], tri: &[usize; 3], target: &mut Target<'_>) {
         let (Some(a), Some(b), Some(c)) = (
-            self.verts.get(q.idx[tri[0]]),
-            self.verts.get(q.idx[tri[1]]),
-            self.verts.get(q.idx[tri[2]]),
+            self.verts.get(idx[tri[0]]),
+            self.verts.get(idx[tri[1]]),
+            self.verts.get(idx[tri[2]]),
         ) else {
             return;
         };
@@ -255,7 +296,7 @@ impl Ctx<'_> {
             self.view,
             &[a.0, b.0, c.0],
             [a.1, b.1, c.1],
-            Shade::Smooth([rgb[q.idx[tri[0]]], rgb[q.idx[tri[1]]], rgb[q.idx[tri[2]]]]),
+            Shade::Smooth([rgb[idx[tri[0]]], rgb[idx[tri[1]]], rgb[idx[tri[2]]]]),
         );
     }
 
@@ -336,7 +377,7 @@ impl Ctx<'_> {
                     self.offset(point(v), 0.0, tr)
                 };
                 let (pm, pc) = (self.view.project(m), self.view.project(centre(v)));
-                if pm.0 == super::UNUSABLE || pc.0 == super::UNUSABLE {
+                if pm.0 == UNUSABLE || pc.0 == UNUSABLE {
                     continue;
                 }
                 let fm: Fixed = (i64::from(pm.0), i64::from(pm.1));
