@@ -85,9 +85,12 @@ pub struct MeshParams {
     pub footprint_k: f32,
 }
 
-/// Default τ (MoGe's edge rtol is 0.04; see docs/FIDELITY.md for the choice).
+/// Default τ, MoGe's rtol 0.04, kept by the benchmark (docs/FIDELITY.md): smaller values cut
+/// continuous surfaces seen at grazing angles (interior cracks 0.27 % at τ = 0.01), larger ones
+/// start to connect real steps and smear foreground (unseen drawn +40 % at τ = 0.08).
 pub const DEFAULT_DEPTH_RTOL: f32 = 0.04;
-/// Default k (MVE's footprint factor is 5; see docs/FIDELITY.md).
+/// Default k, MVE's footprint factor 5 (docs/FIDELITY.md): it binds only for source focal
+/// lengths below k / τ = 125 px, where it keeps surfaces up to about 79° incidence connected.
 pub const DEFAULT_FOOTPRINT_K: f32 = 5.0;
 /// Triangles with a vertex at or in front of this view depth (metres) are dropped.
 pub const NEAR_PLANE_M: f64 = 1e-3;
