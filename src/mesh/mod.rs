@@ -39,9 +39,12 @@
 //! ring outside it) count their outside corners as invalid.
 //!
 //! # Rasterization
-//! Vertices are projected in f64 into fixed point with 8 sub-pixel bits (round to nearest) and
-//! rasterized with integer edge functions and the top-left fill rule ([`raster`]): triangles
-//! that share an edge cover every sample exactly once. Depth (1/z) and colour (c/z) are
+//! Vertices are projected (f32, as the splat) into fixed point with 8 sub-pixel bits (round to
+//! nearest) and rasterized with integer edge functions and the top-left fill rule
+//! ([`raster`]): triangles that share an edge cover every sample exactly once. A quad whose
+//! corners are all valid and connected and whose samples fit a 2×2 box (nearly every quad near
+//! the source resolution) takes a fast path with the same edge functions and shading, so the
+//! bytes do not depend on the path. Depth (1/z) and colour (c/z) are
 //! interpolated perspective-correctly; the nearest sample wins, and on an exact depth tie the
 //! triangle drawn first (quads in row-major order from the ring's top-left, in a quad its
 //! triangles before its patches). Culling: a triangle with a vertex at view depth ≤
@@ -82,9 +85,12 @@ pub struct MeshParams {
     pub footprint_k: f32,
 }
 
-/// Default τ (MoGe's edge rtol is 0.04; see docs/FIDELITY.md for the choice).
+/// Default τ, MoGe's rtol 0.04, kept by the benchmark (docs/FIDELITY.md): smaller values cut
+/// continuous surfaces seen at grazing angles (interior cracks 0.27 % at τ = 0.01), larger ones
+/// start to connect real steps and smear foreground (unseen drawn +40 % at τ = 0.08).
 pub const DEFAULT_DEPTH_RTOL: f32 = 0.04;
-/// Default k (MVE's footprint factor is 5; see docs/FIDELITY.md).
+/// Default k, MVE's footprint factor 5 (docs/FIDELITY.md): it binds only for source focal
+/// lengths below k / τ = 125 px, where it keeps surfaces up to about 79° incidence connected.
 pub const DEFAULT_FOOTPRINT_K: f32 = 5.0;
 /// Triangles with a vertex at or in front of this view depth (metres) are dropped.
 pub const NEAR_PLANE_M: f64 = 1e-3;
@@ -275,6 +281,9 @@ pub struct MeshScratch {
     /// Test builds: how many triangles covered each sample (before the depth test).
     #[cfg(test)]
     hits: Vec<u32>,
+    /// Test builds: draw every quad through the general per-triangle raster.
+    #[cfg(test)]
+    general_only: bool,
 }
 
 const EMPTY: u64 = u64::MAX;
@@ -338,6 +347,8 @@ pub fn render_mesh_view(
             keys: &mut scratch.keys,
             #[cfg(test)]
             hits: &mut scratch.hits,
+            #[cfg(test)]
+            general_only: scratch.general_only,
         };
         topology::draw(surface, &verts, &view, threshold, &mut target);
     }
@@ -346,9 +357,10 @@ pub fn render_mesh_view(
     valid
 }
 
-/// The view camera: `P = K · [R | t]` (3×4) and the (super)sample grid size.
+/// The view camera: `P = K · [R | t]` (3×4, f32 as in the splat) and the (super)sample grid
+/// size.
 pub(crate) struct View {
-    p: [[f64; 4]; 3],
+    p: [[f32; 4]; 3],
     pub(crate) width: u32,
     pub(crate) height: u32,
 }
@@ -358,44 +370,56 @@ impl View {
         let rt = cam_k_from_cam.fixed_view::<3, 4>(0, 0).into_owned();
         let p = k.matrix() * rt;
         View {
-            p: std::array::from_fn(|i| std::array::from_fn(|j| p[(i, j)])),
+            p: std::array::from_fn(|i| std::array::from_fn(|j| p[(i, j)] as f32)),
             width,
             height,
         }
     }
 
-    /// Projects a source-frame point: fixed-point (x, y) rounded to nearest, and 1/z; x is
+    /// Projects a source-frame point (f32, as the splat): fixed-point (x, y) rounded to
+    /// nearest, and 1/z; x is
     /// [`UNUSABLE`] when z ≤ the near plane, anything is not finite, or the point lands beyond
     /// the guard band. Branch-free (the vertex pass vectorizes), and the same arithmetic for
     /// every caller, so a point shared by two triangles projects to the same bits.
     #[inline(always)]
     pub(crate) fn project(&self, p: [f32; 3]) -> (i32, i32, f32) {
-        const SUBF: f64 = SUB as f64;
-        // floor(t + 0.5 + OFF) − OFF with OFF = 2^30: t + OFF is positive for |t| < 2^28
-        // (the guard band), so truncation is floor, and the result fits an i32.
-        const OFF: f64 = (1u64 << 30) as f64;
+        const SUBF: f32 = SUB as f32;
         let pm = &self.p;
-        let (x, y, z) = (f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+        let (x, y, z) = (p[0], p[1], p[2]);
         let zc = pm[2][0] * x + pm[2][1] * y + pm[2][2] * z + pm[2][3];
         let inv = 1.0 / zc;
         let u = (pm[0][0] * x + pm[0][1] * y + pm[0][2] * z + pm[0][3]) * inv;
         let v = (pm[1][0] * x + pm[1][1] * y + pm[1][2] * z + pm[1][3]) * inv;
-        let ok = zc > NEAR_PLANE_M && u.abs() < GUARD_PX && v.abs() < GUARD_PX;
+        let ok = zc > NEAR_PLANE_M as f32 && u.abs() < GUARD_PX && v.abs() < GUARD_PX;
         let (u, v) = if ok { (u, v) } else { (0.0, 0.0) };
-        let xi = ((u * SUBF + (0.5 + OFF)) as i32).wrapping_sub(OFF as i32);
-        let yi = ((v * SUBF + (0.5 + OFF)) as i32).wrapping_sub(OFF as i32);
-        (if ok { xi } else { UNUSABLE }, yi, inv as f32)
+        (
+            if ok {
+                round_nearest(u * SUBF)
+            } else {
+                UNUSABLE
+            },
+            round_nearest(v * SUBF),
+            inv,
+        )
     }
 }
 
+/// `x` rounded to the nearest integer (ties to even), for |x| < 2^31, without a libm call or a
+/// saturating conversion (so the vertex pass vectorizes): adding 1.5·2^52 in f64 leaves the
+/// rounded integer in the low mantissa bits, two's complement.
+#[inline(always)]
+fn round_nearest(x: f32) -> i32 {
+    const MAGIC: f64 = 6_755_399_441_055_744.0;
+    (f64::from(x) + MAGIC).to_bits() as i32
+}
+
 /// Projects every vertex of `surface` into `scratch.vx / vy / viz`.
+#[inline(never)]
 fn project_vertices(surface: &MeshSurface, view: &View, scratch: &mut MeshScratch) {
     let n = surface.z.len();
-    for v in [&mut scratch.vx, &mut scratch.vy] {
-        v.clear();
-        v.resize(n, 0);
-    }
-    scratch.viz.clear();
+    // Every entry is overwritten below: only the length needs setting.
+    scratch.vx.resize(n, 0);
+    scratch.vy.resize(n, 0);
     scratch.viz.resize(n, 0.0);
     let it = surface
         .x
@@ -428,6 +452,8 @@ pub(crate) struct Target<'a> {
     keys: &'a mut [u64],
     #[cfg(test)]
     hits: &'a mut [u32],
+    #[cfg(test)]
+    general_only: bool,
 }
 
 /// The projected vertices of a view.
@@ -455,56 +481,87 @@ pub(crate) fn draw_triangle(
     iz: [f32; 3],
     shade: Shade,
 ) {
-    let area = raster::area2(v);
-    if area <= 0 {
-        return;
+    if let Some(bx) = raster::sample_box(v, view.width, view.height) {
+        draw_in_box(target, view.width, v, iz, shade, &bx);
     }
-    let inv_area = 1.0 / area as f32;
-    let colours = match shade {
-        Shade::Smooth(c) => c,
-        Shade::Flat(c) => [c; 3],
-    };
-    let unpack = |c: u32| {
-        let b = c.to_le_bytes();
-        [f32::from(b[0]), f32::from(b[1]), f32::from(b[2])]
-    };
-    let izc: [[f32; 3]; 3] = std::array::from_fn(|i| {
-        let c = unpack(colours[i]);
-        [c[0] * iz[i], c[1] * iz[i], c[2] * iz[i]]
+}
+
+/// [`draw_triangle`] over the samples of `bx` (see [`raster::raster_in_box`]).
+#[inline(always)]
+pub(crate) fn draw_in_box(
+    target: &mut Target<'_>,
+    width: u32,
+    v: &[Fixed; 3],
+    iz: [f32; 3],
+    shade: Shade,
+    bx: &raster::SampleBox,
+) {
+    raster::raster_in_box(v, bx, width, |idx, e| {
+        let area = (e[0] + e[1] + e[2]) as f32;
+        target.sample(
+            idx,
+            [e[0] as f32, e[1] as f32, e[2] as f32],
+            area,
+            iz,
+            shade,
+        );
     });
-    let flat = matches!(shade, Shade::Flat(_));
-    raster::raster_triangle(v, view.width, view.height, |idx, e| {
+}
+
+impl Target<'_> {
+    /// Shades sample `idx` of a triangle with barycentric weights `e` (the edge functions
+    /// opposite each vertex, ≥ 0, summing to twice the area) and depth-tests it: 1/z is
+    /// interpolated linearly in the image, colour as c/z over 1/z (perspective-correct). Every
+    /// path of the renderer shades through this one function, so a sample's bits do not depend
+    /// on which path drew it.
+    #[inline(always)]
+    pub(crate) fn sample(
+        &mut self,
+        idx: usize,
+        e: [f32; 3],
+        area: f32,
+        iz: [f32; 3],
+        shade: Shade,
+    ) {
         #[cfg(test)]
         {
-            target.hits[idx] += 1;
+            self.hits[idx] += 1;
         }
-        let w = [
-            e[0] as f32 * inv_area,
-            e[1] as f32 * inv_area,
-            e[2] as f32 * inv_area,
-        ];
-        let z_inv = w[0] * iz[0] + w[1] * iz[1] + w[2] * iz[2];
+        let a = [e[0] * iz[0], e[1] * iz[1], e[2] * iz[2]];
+        let sum = a[0] + a[1] + a[2];
+        // One division for both quotients: 1/z = sum / area, colour = Σ a·c / sum.
+        let d = 1.0 / (sum * area);
+        let z_inv = sum * sum * d;
         let depth_key = u64::from(u32::MAX.saturating_sub(z_inv.to_bits())) << 32;
-        let slot = &mut target.keys[idx];
+        let slot = &mut self.keys[idx];
         if depth_key >= (*slot & DEPTH_HALF) {
             return;
         }
-        let rgb = if flat {
-            colours[0]
-        } else {
-            let r = 1.0 / z_inv;
-            let ch = |c: usize| {
-                let val = (w[0] * izc[0][c] + w[1] * izc[1][c] + w[2] * izc[2][c]) * r;
-                u32::from((val + 0.5) as u8)
-            };
-            ch(0) | ch(1) << 8 | ch(2) << 16
+        let rgb = match shade {
+            Shade::Flat(c) => c,
+            Shade::Smooth(c) => {
+                let r = area * d;
+                let b = [c[0].to_le_bytes(), c[1].to_le_bytes(), c[2].to_le_bytes()];
+                let ch = |k: usize| {
+                    let val = (a[0] * f32::from(b[0][k])
+                        + a[1] * f32::from(b[1][k])
+                        + a[2] * f32::from(b[2][k]))
+                        * r;
+                    // Round to nearest (even) by the 2^23 trick: val is in [0, 255] up to
+                    // rounding, so the low mantissa bits are the rounded value; out-of-range
+                    // junk from degenerate input stays junk, never a panic.
+                    (val + 8_388_608.0).to_bits() & 0xff
+                };
+                ch(0) | ch(1) << 8 | ch(2) << 16
+            }
         };
         *slot = depth_key | u64::from(rgb);
-    });
+    }
 }
 
 /// Writes the output from the z-buffer (box-averaging `sx × sy` subsamples per pixel) and
 /// resets every key to [`EMPTY`]. Returns the number of valid pixels.
+#[inline(never)]
 fn resolve(
     keys: &mut [u64],
     sx: u32,

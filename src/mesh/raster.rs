@@ -24,7 +24,7 @@ pub(crate) const SUB_BITS: u32 = 8;
 pub(crate) const SUB: i64 = 1 << SUB_BITS;
 /// Largest |projected coordinate| (pixels) a vertex may have; beyond it the vertex is unusable
 /// and its triangles are culled (only triangles within millimetres of the camera get there).
-pub(crate) const GUARD_PX: f64 = (1u64 << 20) as f64;
+pub(crate) const GUARD_PX: f32 = (1u64 << 20) as f32;
 
 /// A fixed-point vertex.
 pub(crate) type Fixed = (i64, i64);
@@ -45,38 +45,69 @@ pub(crate) fn bias(a: Fixed, b: Fixed) -> i64 {
 }
 
 /// Twice the signed area (fixed point squared).
-#[inline(always)]
+#[cfg(test)]
 pub(crate) fn area2(v: &[Fixed; 3]) -> i64 {
     edge(v[0], v[1], v[2])
+}
+
+/// The samples `[c0, c1] × [r0, r1]` (inclusive, clipped to the grid) inside the bounding box
+/// of some fixed-point points.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct SampleBox {
+    pub(crate) c0: i64,
+    pub(crate) c1: i64,
+    pub(crate) r0: i64,
+    pub(crate) r1: i64,
+}
+
+/// The [`SampleBox`] of `pts` on a `width × height` grid, or `None` when it holds no sample.
+#[inline(always)]
+pub(crate) fn sample_box(pts: &[Fixed], width: u32, height: u32) -> Option<SampleBox> {
+    let (mut min_x, mut max_x, mut min_y, mut max_y) = (i64::MAX, i64::MIN, i64::MAX, i64::MIN);
+    for p in pts {
+        min_x = min_x.min(p.0);
+        max_x = max_x.max(p.0);
+        min_y = min_y.min(p.1);
+        max_y = max_y.max(p.1);
+    }
+    // Samples inside: ceil(min / SUB) ..= floor(max / SUB), clipped.
+    let b = SampleBox {
+        c0: ((min_x + SUB - 1) >> SUB_BITS).max(0),
+        c1: (max_x >> SUB_BITS).min(i64::from(width) - 1),
+        r0: ((min_y + SUB - 1) >> SUB_BITS).max(0),
+        r1: (max_y >> SUB_BITS).min(i64::from(height) - 1),
+    };
+    (b.c0 <= b.c1 && b.r0 <= b.r1).then_some(b)
 }
 
 /// Calls `sample(index, [w0, w1, w2])` for every sample `(col, row)` of a `width × height` grid
 /// (sample at fixed point `(col·SUB, row·SUB)`, `index = row·width + col`) that the triangle
 /// covers under the top-left rule. `w_i` is the (unnormalized) barycentric weight of vertex i:
 /// the edge function of the edge opposite it, ≥ 0, and `w0 + w1 + w2 = area2(v) > 0`.
-/// Samples are visited row by row, left to right.
-#[inline(always)]
+/// Samples are visited row by row, left to right. (The renderer calls [`raster_in_box`] with
+/// the box it has already computed; this is the single-triangle form the tests use.)
+#[cfg(test)]
 pub(crate) fn raster_triangle<F: FnMut(usize, [i64; 3])>(
     v: &[Fixed; 3],
     width: u32,
     height: u32,
+    sample: F,
+) {
+    if let Some(b) = sample_box(v, width, height) {
+        raster_in_box(v, &b, width, sample);
+    }
+}
+
+/// [`raster_triangle`] over the samples of `bx`, which must hold every covered sample of the
+/// grid (the triangle's own [`sample_box`], or a larger one such as its quad's).
+#[inline(always)]
+pub(crate) fn raster_in_box<F: FnMut(usize, [i64; 3])>(
+    v: &[Fixed; 3],
+    bx: &SampleBox,
+    width: u32,
     mut sample: F,
 ) {
-    if width == 0 || height == 0 {
-        return;
-    }
-    let min_x = v[0].0.min(v[1].0).min(v[2].0);
-    let max_x = v[0].0.max(v[1].0).max(v[2].0);
-    let min_y = v[0].1.min(v[1].1).min(v[2].1);
-    let max_y = v[0].1.max(v[1].1).max(v[2].1);
-    // Samples inside the bounding box: ceil(min / SUB) ..= floor(max / SUB), clipped.
-    let c0 = ((min_x + SUB - 1) >> SUB_BITS).max(0);
-    let c1 = (max_x >> SUB_BITS).min(i64::from(width) - 1);
-    let r0 = ((min_y + SUB - 1) >> SUB_BITS).max(0);
-    let r1 = (max_y >> SUB_BITS).min(i64::from(height) - 1);
-    if c0 > c1 || r0 > r1 {
-        return;
-    }
+    let SampleBox { c0, c1, r0, r1 } = *bx;
     // Weight of vertex i = edge function of the edge opposite it.
     let pairs = [(v[1], v[2]), (v[2], v[0]), (v[0], v[1])];
     let p0 = (c0 << SUB_BITS, r0 << SUB_BITS);
@@ -94,7 +125,7 @@ pub(crate) fn raster_triangle<F: FnMut(usize, [i64; 3])>(
     // Narrow boxes are scanned; wide ones get each row's span from the edge equations, so a
     // long thin triangle costs its rows plus its samples, not its bounding box.
     let solve_spans = c1 - c0 >= SPAN_MIN_WIDTH;
-    for row in r0..=r1 {
+    for row in r0..r1 + 1 {
         let base = row as usize * w;
         let (lo, hi) = if solve_spans {
             span(&row_e, &dx, &b, c1 - c0)
@@ -107,7 +138,7 @@ pub(crate) fn raster_triangle<F: FnMut(usize, [i64; 3])>(
                 row_e[1] + lo * dx[1],
                 row_e[2] + lo * dx[2],
             ];
-            for col in (c0 + lo)..=(c0 + hi) {
+            for col in (c0 + lo)..(c0 + hi + 1) {
                 if ((e[0] + b[0]) | (e[1] + b[1]) | (e[2] + b[2])) >= 0 {
                     sample(base + col as usize, e);
                 }
@@ -312,7 +343,7 @@ mod tests {
 
     #[test]
     fn extreme_coordinates_do_not_overflow() {
-        let g = (GUARD_PX * SUB as f64) as i64;
+        let g = (f64::from(GUARD_PX) * SUB as f64) as i64;
         let t = [(-g, -g), (g, -g), (0, g)];
         let mut n = 0u32;
         raster_triangle(&t, 16, 16, |_, e| {
