@@ -11,6 +11,9 @@
 # frame) to check that decode, splat and write hide behind inference. Runs the criterion kernel
 # benches, and writes everything to docs/PERFORMANCE.md with the machine and the command.
 set -euo pipefail
+# The renderer the whole-process figures use (RENDER=mesh for the mesh; the figures in
+# docs/PERFORMANCE.md are the point splat's, the renderer they were first measured with).
+RENDER=${RENDER:-points}
 cd "$(dirname "$0")/../.."
 FRAMES=${1:-100}
 RSS_CHECK=0
@@ -42,13 +45,13 @@ rm -rf "$WORK"/out-* "$WORK"/m-*.json
 # the same machine: on a VM, CPU and disk speeds drift by tens of per cent over minutes).
 for r in $(seq 1 "$REPEAT"); do
   echo "generate --threads 1 (run $r/$REPEAT)" >&2
-  measure "$VB" generate "$DS" --out "$WORK/out-t1" --threads 1 --quiet --json > "$WORK/m-t1-$r.json"
+  measure "$VB" generate "$DS" --render "$RENDER" --out "$WORK/out-t1" --threads 1 --quiet --json > "$WORK/m-t1-$r.json"
   rm -rf "$WORK/out-t1"
   echo "generate, default threads (run $r/$REPEAT)" >&2
-  measure "$VB" generate "$DS" --out "$WORK/out-tn" --quiet --json > "$WORK/m-tn-$r.json"
+  measure "$VB" generate "$DS" --render "$RENDER" --out "$WORK/out-tn" --quiet --json > "$WORK/m-tn-$r.json"
   rm -rf "$WORK/out-tn"
   echo "generate --threads $(nproc) (run $r/$REPEAT)" >&2
-  measure "$VB" generate "$DS" --out "$WORK/out-tn" --threads "$(nproc)" --quiet --json > "$WORK/m-tall-$r.json"
+  measure "$VB" generate "$DS" --render "$RENDER" --out "$WORK/out-tn" --threads "$(nproc)" --quiet --json > "$WORK/m-tall-$r.json"
   BYTES=$($PY -c "import json,sys; print(json.loads(json.load(open(sys.argv[1]))['stdout'])['bytes_written'])" "$WORK/m-tn-$r.json")
   SHARDS=$($PY -c "import json,sys; print(json.loads(json.load(open(sys.argv[1]))['stdout'])['shards_written'])" "$WORK/m-tn-$r.json")
   rm -rf "$WORK/out-tn"
@@ -63,12 +66,12 @@ RSS1000=""
 if [ "$RSS_CHECK" = 1 ]; then
   DS1000=$(dataset 1000)
   echo "generate 1000 frames (RSS check)" >&2
-  RSS1000=$(measure "$VB" generate "$DS1000" --out "$WORK/out-1000" --quiet --json)
+  RSS1000=$(measure "$VB" generate "$DS1000" --render "$RENDER" --out "$WORK/out-1000" --quiet --json)
 fi
 echo "slow model" >&2
 SLOWN=$FRAMES
 SLOWDS=$DS
-SM=$(measure "$VB" generate "$SLOWDS" --out "$WORK/out-slow" --model fixtures/models/slow_plane.onnx --intra-threads 1 --min-coverage 0 --quiet --json)
+SM=$(measure "$VB" generate "$SLOWDS" --render "$RENDER" --out "$WORK/out-slow" --model fixtures/models/slow_plane.onnx --intra-threads 1 --min-coverage 0 --quiet --json)
 echo "criterion kernels" >&2
 KERNELS=$(cargo bench -q -p viewbank --bench kernels -- --warm-up-time 1 --measurement-time 4 2>/dev/null | grep -E "^kernels/|time:|thrpt:" | grep -v "%" || true)
 rm -rf "$WORK"/out-*

@@ -2,7 +2,7 @@
 //! the alternative to the point splat of [`crate::splat`], which leaves one-pixel cracks
 //! wherever the moved camera magnifies the surface.
 //!
-//! # Conventions (docs/GEOMETRY.md)
+//! # Conventions (docs/FORMAT.md, "Conventions")
 //! - Camera frame OpenCV: x right, y down, z forward; depth is z, not ray length.
 //! - A transform `a_from_b` maps points in frame b into frame a; `cam_k_from_cam` maps the
 //!   source camera's points into view k's camera.
