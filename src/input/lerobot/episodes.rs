@@ -247,44 +247,7 @@ fn read_v30(root: &Path, info: &Info, video_keys: &[String]) -> Result<Meta> {
                     ("file_index", int("data/file_index")?),
                 ],
             )?;
-            let mut videos = BTreeMap::new();
-            for k in video_keys {
-                let video_path = info.video_path.as_deref().ok_or_else(|| {
-                    t.error(format!(
-                        "episode {index}: `{k}` is a video but info.json has no video_path"
-                    ))
-                })?;
-                let file = template(
-                    root,
-                    info,
-                    "video_path",
-                    video_path,
-                    &[("video_key", k)],
-                    &[
-                        ("chunk_index", int(&format!("videos/{k}/chunk_index"))?),
-                        ("file_index", int(&format!("videos/{k}/file_index"))?),
-                    ],
-                )?;
-                let time = |c: &str| {
-                    let c = format!("videos/{k}/{c}");
-                    get(row, &c)
-                        .and_then(as_f64)
-                        .filter(|x| x.is_finite() && *x >= 0.0)
-                        .ok_or_else(|| {
-                            t.error(format!(
-                                "episode {index}: `{c}` must be a non-negative number"
-                            ))
-                        })
-                };
-                videos.insert(
-                    k.clone(),
-                    VideoSpan {
-                        file,
-                        from_timestamp_s: time("from_timestamp")?,
-                        to_timestamp_s: time("to_timestamp")?,
-                    },
-                );
-            }
+            let videos = video_spans(root, info, video_keys, &t, row, index)?;
             episodes.push(Episode {
                 index,
                 length,
@@ -305,6 +268,63 @@ fn read_v30(root: &Path, info: &Info, video_keys: &[String]) -> Result<Meta> {
         tasks,
         files,
     })
+}
+
+/// An episode row's span of each camera's video (v3.0: `videos/<key>/{chunk,file}_index`,
+/// `from_timestamp`, `to_timestamp`).
+fn video_spans(
+    root: &Path,
+    info: &Info,
+    video_keys: &[String],
+    t: &Table,
+    row: &parquet::record::Row,
+    index: u64,
+) -> Result<BTreeMap<String, VideoSpan>> {
+    let int = |c: &str| {
+        get(row, c)
+            .and_then(as_i64)
+            .and_then(|x| u64::try_from(x).ok())
+            .ok_or_else(|| t.error(format!("episode row: `{c}` must be a non-negative integer")))
+    };
+    let mut videos = BTreeMap::new();
+    for k in video_keys {
+        let video_path = info.video_path.as_deref().ok_or_else(|| {
+            t.error(format!(
+                "episode {index}: `{k}` is a video but info.json has no video_path"
+            ))
+        })?;
+        let file = template(
+            root,
+            info,
+            "video_path",
+            video_path,
+            &[("video_key", k)],
+            &[
+                ("chunk_index", int(&format!("videos/{k}/chunk_index"))?),
+                ("file_index", int(&format!("videos/{k}/file_index"))?),
+            ],
+        )?;
+        let time = |c: &str| {
+            let c = format!("videos/{k}/{c}");
+            get(row, &c)
+                .and_then(as_f64)
+                .filter(|x| x.is_finite() && *x >= 0.0)
+                .ok_or_else(|| {
+                    t.error(format!(
+                        "episode {index}: `{c}` must be a non-negative number"
+                    ))
+                })
+        };
+        videos.insert(
+            k.clone(),
+            VideoSpan {
+                file,
+                from_timestamp_s: time("from_timestamp")?,
+                to_timestamp_s: time("to_timestamp")?,
+            },
+        );
+    }
+    Ok(videos)
 }
 
 fn read_tasks_parquet(path: &Path) -> Result<BTreeMap<i64, String>> {

@@ -42,33 +42,9 @@ impl Opened {
         let (k, cam_from_robot) = self
             .calibration(cam, row)
             .map_err(|m| err(m, &e.data_file))?;
-        let (image, image_at) = match e.videos.get(&cam.key) {
-            Some(v) => {
-                // A row's time must fall inside its episode's span of the video (its last
-                // frame starts a frame before the span's end), or it shows another episode.
-                let (t, span) = (
-                    f64::from(row.timestamp),
-                    v.to_timestamp_s - v.from_timestamp_s,
-                );
-                if !(t > -TOLERANCE_S && t < span - 0.5 / self.info.fps) {
-                    return Err(err(
-                        format!(
-                            "timestamp {t} s (row index {index}) is outside the episode's {span:.4} s span of its `{}` video",
-                            cam.key
-                        ),
-                        &e.data_file,
-                    ));
-                }
-                (v.file.clone(), ImageAt::VideoTime(v.from_timestamp_s + t))
-            }
-            None => (
-                e.data_file.clone(),
-                ImageAt::ParquetRow {
-                    column: cam.key.clone(),
-                    index,
-                },
-            ),
-        };
+        let (image, image_at) = self
+            .pixels_of(e, cam, row, index)
+            .map_err(|m| err(m, &e.data_file))?;
         let instruction = self
             .meta
             .tasks
@@ -116,6 +92,38 @@ impl Opened {
                 task_index: row.task_index,
             }),
         })
+    }
+
+    /// Where a row's image is: its time in the episode's span of the camera's video (which it
+    /// must fall inside, else it shows another episode), or the row's image column.
+    fn pixels_of(
+        &self,
+        e: &Episode,
+        cam: &CameraPlan,
+        row: &RowData,
+        index: u64,
+    ) -> std::result::Result<(std::path::PathBuf, ImageAt), String> {
+        let Some(v) = e.videos.get(&cam.key) else {
+            return Ok((
+                e.data_file.clone(),
+                ImageAt::ParquetRow {
+                    column: cam.key.clone(),
+                    index,
+                },
+            ));
+        };
+        // Its last frame starts a frame before the span's end.
+        let (t, span) = (
+            f64::from(row.timestamp),
+            v.to_timestamp_s - v.from_timestamp_s,
+        );
+        if !(t > -TOLERANCE_S && t < span - 0.5 / self.info.fps) {
+            return Err(format!(
+                "timestamp {t} s (row index {index}) is outside the episode's {span:.4} s span of its `{}` video",
+                cam.key
+            ));
+        }
+        Ok((v.file.clone(), ImageAt::VideoTime(v.from_timestamp_s + t)))
     }
 
     /// The `--chunk` actions of episode `e` from its frame `j` on (the last one repeated past
