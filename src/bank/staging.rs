@@ -105,3 +105,70 @@ pub fn existing_config(dir: &Path) -> Result<Option<(BankConfig, PathBuf)>> {
     }
     Ok(None)
 }
+
+/// Prepares the directory a run writes to: clears a staging directory that holds another
+/// config (an abandoned overwrite: nothing the user has; anywhere else another config is
+/// refused), and removes temporary files of the run's shards (`mine`) left by killed runs, and
+/// of `index.json` when the run is the only writer (`single`).
+pub fn prepare(
+    out: &Path,
+    config: &BankConfig,
+    staging: bool,
+    mine: impl Fn(usize) -> bool,
+    single: bool,
+) -> Result<()> {
+    if let Some((cfg, path)) = existing_config(out)?
+        && cfg != *config
+    {
+        if !staging {
+            // `staging::write_dir` refused or redirected this already.
+            return Err(Error::ConfigMismatch {
+                path,
+                diff: config.diff(&cfg),
+            });
+        }
+        for s in dir::shards_present(out)? {
+            dir::remove(&out.join(schema::shard_file_name(s)))?;
+        }
+        let index = out.join(schema::INDEX_FILE);
+        if index.exists() {
+            dir::remove(&index)?;
+        }
+    }
+    dir::remove_temps(out, |t| match t.shard {
+        Some(s) => mine(s),
+        None => t.is_index() && single,
+    })
+}
+
+/// The shard digests an `index.json` in the directory records (none when it is absent or
+/// unreadable: then the schema check is what a kept shard must pass).
+pub struct RecordedDigests(std::collections::BTreeMap<String, super::ShardEntry>);
+
+impl RecordedDigests {
+    pub fn read(out: &Path) -> RecordedDigests {
+        let entries = super::reader::read_index(out)
+            .map(|i| i.shards.into_iter().map(|e| (e.file.clone(), e)).collect())
+            .unwrap_or_default();
+        RecordedDigests(entries)
+    }
+
+    /// Whether shard `file` still has the bytes the index recorded (true when none is).
+    pub fn matches(&self, dir: &Path, file: &str) -> Result<bool> {
+        let Some(e) = self.0.get(file) else {
+            return Ok(true);
+        };
+        let path = dir.join(file);
+        Ok(match (&e.blake3, &e.sha256) {
+            (Some(b3), _) => {
+                *b3 == crate::digest::file_blake3_hex(&path)
+                    .map_err(|m| Error::shard_file(&path, m))?
+            }
+            (None, Some(sha)) => {
+                *sha == crate::digest::file_sha256_hex(&path)
+                    .map_err(|m| Error::shard_file(&path, m))?
+            }
+            (None, None) => true,
+        })
+    }
+}

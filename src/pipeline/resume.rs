@@ -8,7 +8,7 @@
 use super::plan::Plan;
 use crate::bank::lock::{BankLock, partition_lock_name};
 use crate::bank::reader::ShardFile;
-use crate::bank::{FailedFrame, dir};
+use crate::bank::{FailedFrame, dir, staging};
 use crate::error::{Error, Result};
 use crate::schema;
 
@@ -49,7 +49,7 @@ pub(crate) fn resume(plan: &Plan<'_>) -> Result<ResumeState> {
         &partition_lock_name(p.index, p.count),
         &format!("partition {}/{}", p.index, p.count),
     )?;
-    dir::prepare(
+    staging::prepare(
         out,
         &plan.config,
         plan.staging,
@@ -59,7 +59,7 @@ pub(crate) fn resume(plan: &Plan<'_>) -> Result<ResumeState> {
     // `--overwrite` rebuilds every shard of a bank; shards already staged by an interrupted
     // overwrite with this config are its own, and kept.
     let keep_complete = !plan.opts.overwrite || plan.staging;
-    let recorded = dir::RecordedDigests::read(out);
+    let recorded = staging::RecordedDigests::read(out);
     let candidates: Vec<(usize, Candidate)> = mine
         .iter()
         .map(|&s| {
@@ -135,7 +135,7 @@ enum Candidate {
 fn check_candidates(
     plan: &Plan<'_>,
     candidates: Vec<(usize, Candidate)>,
-    recorded: &dir::RecordedDigests,
+    recorded: &staging::RecordedDigests,
 ) -> Result<Vec<(usize, Kept)>> {
     use rayon::prelude::*;
     let pool = plan.budget.worker_pool()?;
