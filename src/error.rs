@@ -96,6 +96,9 @@ pub enum Error {
     /// The geometry source failed for a frame.
     #[error("frame {frame_id}: geometry: {msg}")]
     Geometry { frame_id: String, msg: String },
+    /// An export could not be written (a bank that cannot be exported, ffmpeg failing).
+    #[error("export: {msg}")]
+    Export { msg: String },
     /// An allocation failed (exit code 1): what was being allocated, and how much.
     #[error("out of memory: cannot allocate {bytes} bytes for {what}")]
     OutOfMemory { what: String, bytes: u64 },

@@ -19,6 +19,7 @@ pub mod camera;
 pub mod config;
 pub mod digest;
 pub mod error;
+pub mod export;
 pub mod fsio;
 pub mod geometry;
 pub mod imageio;

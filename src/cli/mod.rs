@@ -4,6 +4,7 @@
 //! settings); 3 finished, but some frames failed (recorded in the bank and the summary).
 
 mod doctor;
+mod export;
 mod generate;
 mod geometry;
 mod index;
@@ -46,6 +47,7 @@ enum Command {
     Geometry(geometry::GeometryArgs),
     Doctor(doctor::DoctorArgs),
     Preview(preview::PreviewArgs),
+    Export(export::ExportArgs),
 }
 
 /// Parses the command line, runs the subcommand and maps the outcome to an exit code.
@@ -66,6 +68,7 @@ pub fn main() -> ExitCode {
         Command::Geometry(a) => a.run(),
         Command::Doctor(a) => a.run(),
         Command::Preview(a) => a.run(),
+        Command::Export(a) => a.run(),
     };
     match result {
         Ok(code) => ExitCode::from(code),

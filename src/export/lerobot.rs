@@ -1,0 +1,660 @@
+//! Writes a LeRobot v3.0 dataset (docs/EXPORT.md): the original episodes, then for each view
+//! slot k one copy of every episode whose camera frames are view k. The bank is read once per
+//! copy (one shard in memory); one video encoder per camera at a time; data and video files
+//! roll over at lerobot's size limits, at episode boundaries.
+
+use super::ffmpeg::Encoder;
+use super::plan::{EpisodePlan, ExportPlan};
+use super::rows::{Row, Rows};
+use super::stats::{FeatureStats, ImageStats, StatShape, ValueStats, aggregate};
+use super::table::{Col, ParquetOut, Table, write_table};
+use crate::error::{Error, Result};
+use crate::progress::Progress;
+use serde_json::{Value, json};
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+/// Files per chunk directory (lerobot's `chunks_size`).
+pub const CHUNKS_SIZE: usize = 1000;
+/// A data parquet file is closed once it holds this many MB (lerobot's default).
+pub const DATA_FILES_SIZE_MB: u64 = 100;
+/// A video file is closed once it holds this many MB (lerobot's default).
+pub const VIDEO_FILES_SIZE_MB: u64 = 200;
+
+/// Rows buffered before they go to the data parquet as a batch.
+const BATCH_ROWS: usize = 1024;
+
+/// The kind of a numeric (non-video) feature.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Kind {
+    Int,
+    F32Scalar,
+    Vector(usize),
+    Matrix(usize, usize),
+}
+
+/// A numeric feature: its key, kind and the per-episode statistics collector.
+struct Numeric {
+    key: String,
+    kind: Kind,
+    stats: ValueStats,
+}
+
+impl Numeric {
+    fn new(key: impl Into<String>, kind: Kind) -> Self {
+        let (shape, slots) = match kind {
+            Kind::Int => (StatShape::Int, 1),
+            Kind::F32Scalar => (StatShape::Vector, 1),
+            Kind::Vector(n) => (StatShape::Vector, n),
+            Kind::Matrix(_, c) => (StatShape::Vector, c),
+        };
+        Numeric {
+            key: key.into(),
+            kind,
+            stats: ValueStats::new(shape, slots),
+        }
+    }
+
+    fn info(&self) -> Value {
+        match self.kind {
+            Kind::Int => json!({"dtype": "int64", "shape": [1], "names": null}),
+            Kind::F32Scalar => json!({"dtype": "float32", "shape": [1], "names": null}),
+            Kind::Vector(n) => json!({"dtype": "float32", "shape": [n],
+                "names": (0..n).map(|i| format!("{}_{i}", self.key.rsplit('.').next().unwrap_or("v"))).collect::<Vec<_>>()}),
+            Kind::Matrix(r, c) => {
+                json!({"dtype": "float32", "shape": [r, c], "names": ["row", "col"]})
+            }
+        }
+    }
+
+    fn hf(&self) -> Value {
+        match self.kind {
+            Kind::Int => json!({"dtype": "int64", "_type": "Value"}),
+            Kind::F32Scalar => json!({"dtype": "float32", "_type": "Value"}),
+            Kind::Vector(n) => {
+                json!({"feature": {"dtype": "float32", "_type": "Value"}, "length": n, "_type": "List"})
+            }
+            Kind::Matrix(r, c) => json!({"shape": [r, c], "dtype": "float32", "_type": "Array2D"}),
+        }
+    }
+}
+
+/// One row's values of the numeric features, in feature order.
+type RowValues = Vec<Vec<f64>>;
+
+/// Column buffers of the data parquet.
+struct DataBuffer {
+    values: Vec<Vec<f64>>,
+}
+
+/// A camera's current video file.
+struct Video {
+    key: String,
+    encoder: Option<Encoder>,
+    file_seq: usize,
+    frames_in_file: u64,
+    stats: ImageStats,
+    files: usize,
+}
+
+/// What one exported episode's metadata row holds.
+struct EpisodeMeta {
+    episode_index: i64,
+    tasks: Vec<String>,
+    length: usize,
+    data_seq: usize,
+    from_index: i64,
+    videos: Vec<(usize, f64, f64)>,
+    stats: Vec<FeatureStats>,
+}
+
+/// The writer of one export.
+pub struct LeRobotWriter<'a> {
+    root: PathBuf,
+    plan: &'a ExportPlan,
+    bank: PathBuf,
+    encoder: &'static str,
+    numerics: Vec<Numeric>,
+    videos: Vec<Video>,
+    data: Option<ParquetOut>,
+    data_seq: usize,
+    data_files: usize,
+    buffer: DataBuffer,
+    index: i64,
+    current: Option<EpisodeMeta>,
+    episodes: Vec<EpisodeMeta>,
+    task_index: BTreeMap<String, i64>,
+    progress: &'a dyn Progress,
+}
+
+/// Files written by an export, by kind.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct WrittenFiles {
+    /// Data parquet files.
+    pub data: usize,
+    /// MP4 files, all cameras together.
+    pub videos: usize,
+}
+
+fn seq_path(seq: usize) -> String {
+    format!(
+        "chunk-{:03}/file-{:03}",
+        seq / CHUNKS_SIZE,
+        seq % CHUNKS_SIZE
+    )
+}
+
+impl<'a> LeRobotWriter<'a> {
+    /// A writer of `plan` into the (empty, temporary) directory `root`.
+    pub fn new(
+        root: &Path,
+        bank: &Path,
+        plan: &'a ExportPlan,
+        encoder: &'static str,
+        progress: &'a dyn Progress,
+    ) -> Self {
+        let mut numerics = Vec::new();
+        if let Some(s) = plan.state_len {
+            numerics.push(Numeric::new("observation.state", Kind::Vector(s)));
+        }
+        if let Some(d) = plan.action_len {
+            numerics.push(Numeric::new("action", Kind::Vector(d)));
+        }
+        for (_, cam) in &plan.cameras {
+            numerics.push(Numeric::new(
+                format!("viewbank.{cam}.cam_from_robot"),
+                Kind::Matrix(4, 4),
+            ));
+            numerics.push(Numeric::new(
+                format!("viewbank.{cam}.intrinsics"),
+                Kind::Matrix(3, 3),
+            ));
+        }
+        numerics.push(Numeric::new("viewbank.view", Kind::Int));
+        numerics.push(Numeric::new("viewbank.source_episode_index", Kind::Int));
+        numerics.push(Numeric::new("timestamp", Kind::F32Scalar));
+        for k in ["frame_index", "episode_index", "index", "task_index"] {
+            numerics.push(Numeric::new(k, Kind::Int));
+        }
+        let videos = plan
+            .cameras
+            .iter()
+            .map(|(_, key)| Video {
+                key: key.clone(),
+                encoder: None,
+                file_seq: 0,
+                frames_in_file: 0,
+                stats: ImageStats::default(),
+                files: 0,
+            })
+            .collect();
+        let task_index = plan.tasks.iter().map(|(i, t)| (t.clone(), *i)).collect();
+        let n = numerics.len();
+        LeRobotWriter {
+            root: root.to_path_buf(),
+            plan,
+            bank: bank.to_path_buf(),
+            encoder,
+            numerics,
+            videos,
+            data: None,
+            data_seq: 0,
+            data_files: 0,
+            buffer: DataBuffer {
+                values: vec![Vec::new(); n],
+            },
+            index: 0,
+            current: None,
+            episodes: Vec::new(),
+            task_index,
+            progress,
+        }
+    }
+
+    /// Writes every copy, then the metadata. Returns the files written.
+    pub fn write(mut self) -> Result<WrittenFiles> {
+        for copy in 0..=self.plan.views {
+            let rows = Rows::open(&self.bank, self.plan.source.clone())?;
+            for row in rows {
+                let row = row?;
+                let Some(pos) = self.plan.position(row.episode) else {
+                    continue; // a dropped episode
+                };
+                let starts = self
+                    .current
+                    .as_ref()
+                    .is_none_or(|c| c.episode_index != self.episode_index(copy, pos));
+                if starts {
+                    self.end_episode()?;
+                    self.begin_episode(copy, pos)?;
+                }
+                self.write_row(copy, &row)?;
+                self.progress.frame_done(1, false);
+            }
+        }
+        self.end_episode()?;
+        self.flush_data()?;
+        if let Some(d) = self.data.take() {
+            d.close()?;
+        }
+        for v in &mut self.videos {
+            if let Some(e) = v.encoder.take() {
+                e.finish()?;
+            }
+        }
+        self.write_meta()?;
+        Ok(WrittenFiles {
+            data: self.data_files,
+            videos: self.videos.iter().map(|v| v.files).sum(),
+        })
+    }
+
+    fn episode_index(&self, copy: usize, pos: usize) -> i64 {
+        (copy * self.plan.episodes.len() + pos) as i64
+    }
+
+    fn begin_episode(&mut self, copy: usize, pos: usize) -> Result<()> {
+        let ep: &EpisodePlan = &self.plan.episodes[pos];
+        // Roll the data file over at the size limit (between episodes, as lerobot does).
+        if self
+            .data
+            .as_ref()
+            .is_some_and(|d| d.bytes() as u64 + self.buffered_bytes() >= DATA_FILES_SIZE_MB << 20)
+        {
+            self.flush_data()?;
+            if let Some(d) = self.data.take() {
+                d.close()?;
+            }
+            self.data_seq += 1;
+        }
+        let mut videos = Vec::with_capacity(self.videos.len());
+        for v in &mut self.videos {
+            let full = v
+                .encoder
+                .as_ref()
+                .is_some_and(|e| e.bytes_so_far() >= VIDEO_FILES_SIZE_MB << 20);
+            if full {
+                if let Some(e) = v.encoder.take() {
+                    e.finish()?;
+                }
+                v.file_seq += 1;
+                v.frames_in_file = 0;
+            }
+            if v.encoder.is_none() {
+                let path = self
+                    .root
+                    .join("videos")
+                    .join(&v.key)
+                    .join(format!("{}.mp4", seq_path(v.file_seq)));
+                if let Some(dir) = path.parent() {
+                    std::fs::create_dir_all(dir).map_err(|e| Error::io("creating", dir, e))?;
+                }
+                v.encoder = Some(Encoder::start(
+                    self.encoder,
+                    &path,
+                    self.plan.width,
+                    self.plan.height,
+                    self.plan.fps,
+                )?);
+                v.files += 1;
+            }
+            let from = v.frames_in_file as f64 / self.plan.fps as f64;
+            let to = from + ep.rows as f64 / self.plan.fps as f64;
+            videos.push((v.file_seq, from, to));
+        }
+        self.current = Some(EpisodeMeta {
+            episode_index: self.episode_index(copy, pos),
+            tasks: ep.tasks.clone(),
+            length: 0,
+            data_seq: self.data_seq,
+            from_index: self.index,
+            videos,
+            stats: Vec::new(),
+        });
+        Ok(())
+    }
+
+    fn buffered_bytes(&self) -> u64 {
+        self.buffer.values.iter().map(|v| v.len() as u64 * 4).sum()
+    }
+
+    fn write_row(&mut self, copy: usize, row: &Row) -> Result<()> {
+        let fps = self.plan.fps as f64;
+        let cur = self
+            .current
+            .as_mut()
+            .ok_or_else(|| Error::Internal("a row outside an episode".into()))?;
+        let frame_in_episode = cur.length as i64;
+        let timestamp = match row.timestamp {
+            Some(t) => {
+                if (t as f64 - frame_in_episode as f64 / fps).abs() > 1e-4 {
+                    return Err(Error::Export {
+                        msg: format!(
+                            "{}: frame {}: timestamp {t} s is not frame {frame_in_episode} at {fps} fps; the exported video has one frame per 1/fps",
+                            self.bank.display(),
+                            row.frames[0].id
+                        ),
+                    });
+                }
+                t
+            }
+            None => (frame_in_episode as f64 / fps) as f32,
+        };
+        let episode_index = cur.episode_index;
+        cur.length += 1;
+        let mut values: RowValues = Vec::with_capacity(self.numerics.len());
+        let first = &row.frames[0].record;
+        if self.plan.state_len.is_some() {
+            values.push(f64s(first.state.as_deref().unwrap_or_default()));
+        }
+        if let Some(d) = self.plan.action_len {
+            let a = first.actions.as_deref().unwrap_or_default();
+            values.push(f64s(&a[..d.min(a.len())]));
+        }
+        for (vi, (pos, _)) in self.plan.cameras.iter().enumerate() {
+            let rec = &row.frames[*pos].record;
+            let (rgb, cam_from_robot) = if copy == 0 {
+                (&rec.source_image, rec.cam_from_robot)
+            } else {
+                (&rec.views[copy - 1], rec.cam_k_from_robot[copy - 1])
+            };
+            let v = &mut self.videos[vi];
+            v.stats.push(rgb);
+            if let Some(e) = v.encoder.as_mut() {
+                e.push(rgb)?;
+            }
+            v.frames_in_file += 1;
+            let m: Vec<f64> = (0..16).map(|i| cam_from_robot[(i / 4, i % 4)]).collect();
+            values.push(m);
+            let k = rec.intrinsics.matrix();
+            values.push((0..9).map(|i| k[(i / 3, i % 3)]).collect());
+        }
+        let source_episode = match &self.plan.source {
+            super::rows::RowSource::LeRobot { .. } => row.episode,
+            super::rows::RowSource::Dir => row.episode,
+        };
+        let task = *self.task_index.get(&row.task).unwrap_or(&0);
+        values.push(vec![copy as f64]);
+        values.push(vec![source_episode as f64]);
+        values.push(vec![timestamp as f64]);
+        values.push(vec![frame_in_episode as f64]);
+        values.push(vec![episode_index as f64]);
+        values.push(vec![self.index as f64]);
+        values.push(vec![task as f64]);
+        for (n, v) in self.numerics.iter_mut().zip(&values) {
+            n.stats.push(v);
+        }
+        for (b, v) in self.buffer.values.iter_mut().zip(values) {
+            b.extend(v);
+        }
+        self.index += 1;
+        if self.buffer.values.last().map_or(0, Vec::len) >= BATCH_ROWS {
+            self.flush_data()?;
+        }
+        Ok(())
+    }
+
+    fn end_episode(&mut self) -> Result<()> {
+        let Some(mut cur) = self.current.take() else {
+            return Ok(());
+        };
+        for v in &mut self.videos {
+            cur.stats.push(v.stats.take());
+        }
+        for n in &mut self.numerics {
+            cur.stats.push(n.stats.take());
+        }
+        self.episodes.push(cur);
+        Ok(())
+    }
+
+    fn flush_data(&mut self) -> Result<()> {
+        let rows = self.buffer.values.last().map_or(0, Vec::len);
+        if rows == 0 {
+            return Ok(());
+        }
+        let mut table = Table::default();
+        for (n, vals) in self.numerics.iter().zip(&mut self.buffer.values) {
+            let v = std::mem::take(vals);
+            let col = match n.kind {
+                Kind::Int => Col::I64(v.iter().map(|&x| x as i64).collect()),
+                Kind::F32Scalar => Col::F32(v.iter().map(|&x| x as f32).collect()),
+                Kind::Vector(k) => Col::FixedF32 {
+                    n: k,
+                    values: v.iter().map(|&x| x as f32).collect(),
+                },
+                Kind::Matrix(r, c) => Col::Array2dF32 {
+                    rows: r,
+                    cols: c,
+                    values: v.iter().map(|&x| x as f32).collect(),
+                },
+            };
+            table.push(n.key.clone(), col);
+        }
+        if self.data.is_none() {
+            let path = self
+                .root
+                .join("data")
+                .join(format!("{}.parquet", seq_path(self.data_seq)));
+            self.data = Some(ParquetOut::new(&path, self.hf_metadata()));
+            self.data_files += 1;
+        }
+        if let Some(d) = self.data.as_mut() {
+            d.write(&table)?;
+        }
+        Ok(())
+    }
+
+    fn hf_metadata(&self) -> HashMap<String, String> {
+        let features: serde_json::Map<String, Value> = self
+            .numerics
+            .iter()
+            .map(|n| (n.key.clone(), n.hf()))
+            .collect();
+        let hf = json!({"info": {"features": features}});
+        HashMap::from([("huggingface".to_string(), hf.to_string())])
+    }
+
+    /// Feature keys in stats order: the cameras, then the numeric features.
+    fn stat_keys(&self) -> Vec<String> {
+        self.videos
+            .iter()
+            .map(|v| v.key.clone())
+            .chain(self.numerics.iter().map(|n| n.key.clone()))
+            .collect()
+    }
+
+    fn write_meta(&self) -> Result<()> {
+        let meta = self.root.join("meta");
+        std::fs::create_dir_all(&meta).map_err(|e| Error::io("creating", &meta, e))?;
+        let keys = self.stat_keys();
+        // stats.json
+        let mut stats = serde_json::Map::new();
+        for (i, key) in keys.iter().enumerate() {
+            let parts: Vec<FeatureStats> =
+                self.episodes.iter().map(|e| e.stats[i].clone()).collect();
+            if let Some(agg) = aggregate(&parts) {
+                stats.insert(key.clone(), agg.to_json());
+            }
+        }
+        write_json(&meta.join("stats.json"), &Value::Object(stats))?;
+        write_json(&meta.join("info.json"), &self.info())?;
+        self.write_tasks(&meta)?;
+        self.write_episodes(&meta, &keys)
+    }
+
+    fn info(&self) -> Value {
+        let mut features = serde_json::Map::new();
+        for v in &self.videos {
+            features.insert(
+                v.key.clone(),
+                json!({
+                    "dtype": "video",
+                    "shape": [self.plan.height, self.plan.width, 3],
+                    "names": ["height", "width", "channels"],
+                    "info": {
+                        "video.height": self.plan.height,
+                        "video.width": self.plan.width,
+                        "video.codec": codec_name(self.encoder),
+                        "video.pix_fmt": "yuv420p",
+                        "video.is_depth_map": false,
+                        "video.fps": self.plan.fps,
+                        "video.channels": 3,
+                        "has_audio": false
+                    }
+                }),
+            );
+        }
+        for n in &self.numerics {
+            features.insert(n.key.clone(), n.info());
+        }
+        json!({
+            "codebase_version": "v3.0",
+            "robot_type": null,
+            "total_episodes": self.episodes.len(),
+            "total_frames": self.index,
+            "total_tasks": self.plan.tasks.len(),
+            "chunks_size": CHUNKS_SIZE,
+            "data_files_size_in_mb": DATA_FILES_SIZE_MB,
+            "video_files_size_in_mb": VIDEO_FILES_SIZE_MB,
+            "fps": self.plan.fps,
+            "splits": {"train": format!("0:{}", self.episodes.len())},
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+            "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+            "features": features,
+        })
+    }
+
+    fn write_tasks(&self, meta: &Path) -> Result<()> {
+        let mut t = Table::default();
+        t.push(
+            "task_index",
+            Col::I64(self.plan.tasks.keys().copied().collect()),
+        );
+        t.push(
+            "__index_level_0__",
+            Col::LargeStr(self.plan.tasks.values().cloned().collect()),
+        );
+        let pandas = json!({
+            "index_columns": ["__index_level_0__"],
+            "column_indexes": [{"name": null, "field_name": null, "pandas_type": "unicode", "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+            "columns": [
+                {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": null},
+                {"name": null, "field_name": "__index_level_0__", "pandas_type": "unicode", "numpy_type": "object", "metadata": null}
+            ],
+            "attributes": {},
+            "creator": {"library": "viewbank", "version": crate::TOOL_VERSION},
+            "pandas_version": "2.2.0"
+        });
+        write_table(
+            &meta.join("tasks.parquet"),
+            &t,
+            HashMap::from([("pandas".to_string(), pandas.to_string())]),
+        )
+    }
+
+    fn write_episodes(&self, meta: &Path, keys: &[String]) -> Result<()> {
+        let eps = &self.episodes;
+        let mut t = Table::default();
+        let ints = |f: &dyn Fn(&EpisodeMeta) -> i64| Col::I64(eps.iter().map(f).collect());
+        t.push("episode_index", ints(&|e| e.episode_index));
+        t.push(
+            "tasks",
+            Col::ListStr(eps.iter().map(|e| e.tasks.clone()).collect()),
+        );
+        t.push("length", ints(&|e| e.length as i64));
+        t.push(
+            "data/chunk_index",
+            ints(&|e| (e.data_seq / CHUNKS_SIZE) as i64),
+        );
+        t.push(
+            "data/file_index",
+            ints(&|e| (e.data_seq % CHUNKS_SIZE) as i64),
+        );
+        t.push("dataset_from_index", ints(&|e| e.from_index));
+        t.push(
+            "dataset_to_index",
+            ints(&|e| e.from_index + e.length as i64),
+        );
+        for (vi, v) in self.videos.iter().enumerate() {
+            let p = format!("videos/{}/", v.key);
+            t.push(
+                format!("{p}chunk_index"),
+                ints(&|e| (e.videos[vi].0 / CHUNKS_SIZE) as i64),
+            );
+            t.push(
+                format!("{p}file_index"),
+                ints(&|e| (e.videos[vi].0 % CHUNKS_SIZE) as i64),
+            );
+            t.push(
+                format!("{p}from_timestamp"),
+                Col::F64(eps.iter().map(|e| e.videos[vi].1).collect()),
+            );
+            t.push(
+                format!("{p}to_timestamp"),
+                Col::F64(eps.iter().map(|e| e.videos[vi].2).collect()),
+            );
+        }
+        for (i, key) in keys.iter().enumerate() {
+            let s = |e: &EpisodeMeta| e.stats[i].clone();
+            let shape = eps.first().map(|e| e.stats[i].shape);
+            let col = |f: &dyn Fn(&FeatureStats) -> Vec<f64>| -> Col {
+                let rows: Vec<Vec<f64>> = eps.iter().map(|e| f(&s(e))).collect();
+                match shape {
+                    Some(StatShape::Image) => Col::ChannelsF64(rows),
+                    _ => Col::ListF64(rows),
+                }
+            };
+            let ext = |f: &dyn Fn(&FeatureStats) -> Vec<f64>| -> Col {
+                match shape {
+                    Some(StatShape::Int) => Col::ListI64(
+                        eps.iter()
+                            .map(|e| f(&s(e)).iter().map(|&x| x as i64).collect())
+                            .collect(),
+                    ),
+                    _ => col(f),
+                }
+            };
+            let p = format!("stats/{key}/");
+            t.push(format!("{p}min"), ext(&|s| s.min.clone()));
+            t.push(format!("{p}max"), ext(&|s| s.max.clone()));
+            t.push(format!("{p}mean"), col(&|s| s.mean.clone()));
+            t.push(format!("{p}std"), col(&|s| s.std.clone()));
+            t.push(
+                format!("{p}count"),
+                Col::ListI64(eps.iter().map(|e| vec![e.stats[i].count as i64]).collect()),
+            );
+            for (q, (name, _)) in super::stats::QUANTILES.iter().enumerate() {
+                t.push(format!("{p}{name}"), col(&|s| s.quantiles[q].clone()));
+            }
+        }
+        t.push("meta/episodes/chunk_index", ints(&|_| 0));
+        t.push("meta/episodes/file_index", ints(&|_| 0));
+        write_table(
+            &meta
+                .join("episodes")
+                .join("chunk-000")
+                .join("file-000.parquet"),
+            &t,
+            HashMap::new(),
+        )
+    }
+}
+
+fn f64s(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&x| x as f64).collect()
+}
+
+fn codec_name(encoder: &str) -> &'static str {
+    match encoder {
+        "libx264" => "h264",
+        _ => "av1",
+    }
+}
+
+fn write_json(path: &Path, v: &Value) -> Result<()> {
+    let mut text = serde_json::to_string_pretty(v)
+        .map_err(|e| Error::Internal(format!("serializing {}: {e}", path.display())))?;
+    text.push('\n');
+    std::fs::write(path, text).map_err(|e| Error::io("writing", path, e))
+}

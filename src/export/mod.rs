@@ -1,0 +1,184 @@
+//! `viewbank export`: a bank back into the format users train from (docs/EXPORT.md). Today
+//! one target, a LeRobot v3.0 dataset: the original episodes and, per view slot k, one
+//! augmented copy of every episode whose camera frames are view k, with the robot-frame
+//! actions, state, timestamps and tasks copied and each camera's extrinsics and intrinsics as
+//! extra `viewbank.*` columns.
+//!
+//! Nothing half-written: the dataset is built in a temporary directory next to `--out` and
+//! renamed to it when complete; any error removes it.
+
+pub mod ffmpeg;
+pub mod lerobot;
+pub mod plan;
+pub mod rows;
+pub mod stats;
+pub mod table;
+
+use crate::error::{Error, Result};
+use crate::progress::Progress;
+pub use ffmpeg::VideoCodec;
+use std::path::{Path, PathBuf};
+
+/// The format an export writes (`--to`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ExportFormat {
+    /// A LeRobot v3.0 dataset (lerobot ≥ 0.4).
+    Lerobot,
+}
+
+/// What to export, and how.
+#[derive(Clone, Debug)]
+pub struct ExportOptions {
+    /// The bank directory.
+    pub bank: PathBuf,
+    /// The dataset directory to create (absent or empty).
+    pub out: PathBuf,
+    /// The target format.
+    pub format: ExportFormat,
+    /// View slots to export (the first N); `None` = all of the bank's.
+    pub views: Option<u32>,
+    /// The dataset's repo id (recorded in the summary; lerobot takes it when loading).
+    pub repo_id: String,
+    /// Frames per second (required for directory-format banks; LeRobot banks have theirs).
+    pub fps: Option<u32>,
+    /// Video codec.
+    pub vcodec: VideoCodec,
+    /// Cameras to export (feature keys); empty = every camera of the bank.
+    pub cameras: Vec<String>,
+    /// Leave out episodes the bank does not hold whole instead of refusing.
+    pub drop_incomplete: bool,
+}
+
+/// An episode left out of the export.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct DroppedEpisode {
+    /// Its name.
+    pub episode: String,
+    /// Why.
+    pub reason: String,
+}
+
+/// The machine-readable summary of an export (`--json`).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct ExportSummary {
+    /// The dataset written.
+    pub out: PathBuf,
+    /// `lerobot`.
+    pub format: ExportFormat,
+    /// `v3.0`.
+    pub codebase_version: &'static str,
+    /// The repo id to load it with.
+    pub repo_id: String,
+    /// Frames per second.
+    pub fps: u32,
+    /// Exported camera keys.
+    pub cameras: Vec<String>,
+    /// View slots exported (augmented copies of each episode).
+    pub views: usize,
+    /// Episodes of the bank exported (the original copy).
+    pub source_episodes: usize,
+    /// Episodes in the dataset (originals and copies).
+    pub episodes: usize,
+    /// Frames (rows) in the dataset.
+    pub frames: usize,
+    /// The ffmpeg encoder used.
+    pub encoder: &'static str,
+    /// Files written.
+    pub files: lerobot::WrittenFiles,
+    /// Episodes left out (`--drop-incomplete`).
+    pub dropped_episodes: Vec<DroppedEpisode>,
+}
+
+/// Checks that `out` may be created: absent, or an empty directory; its parent exists.
+fn check_out(out: &Path) -> Result<()> {
+    if out.exists() {
+        let empty = std::fs::read_dir(out)
+            .map(|mut d| d.next().is_none())
+            .unwrap_or(false);
+        if !out.is_dir() || !empty {
+            return Err(Error::Config(format!(
+                "--out {} exists and is not an empty directory; export creates a new dataset (remove it or pick another path)",
+                out.display()
+            )));
+        }
+    }
+    let parent = match out.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    if !parent.is_dir() {
+        return Err(Error::Config(format!(
+            "--out {}: the directory {} does not exist",
+            out.display(),
+            parent.display()
+        )));
+    }
+    Ok(())
+}
+
+/// The temporary directory an export of `out` builds in (a sibling, so the final rename
+/// stays on one file system).
+fn temp_dir(out: &Path) -> PathBuf {
+    let name = out
+        .file_name()
+        .map_or_else(|| "export".into(), |n| n.to_string_lossy().into_owned());
+    let parent = match out.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    parent.join(format!(".{name}.viewbank-export-{}", std::process::id()))
+}
+
+/// Runs an export (see the module doc).
+pub fn export(opts: &ExportOptions, progress: &dyn Progress) -> Result<ExportSummary> {
+    check_out(&opts.out)?;
+    let index = crate::bank::read_index(&opts.bank)?;
+    let encoder = ffmpeg::pick_encoder(opts.vcodec)?;
+    let plan = plan::plan(opts, &index)?;
+    let tmp = temp_dir(&opts.out);
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| Error::io("removing", &tmp, e))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(|e| Error::io("creating", &tmp, e))?;
+    progress.start((plan.rows() * (plan.views + 1)) as u64);
+    let written = lerobot::LeRobotWriter::new(&tmp, &opts.bank, &plan, encoder, progress).write();
+    let finished = written.and_then(|files| {
+        if opts.out.is_dir() {
+            std::fs::remove_dir(&opts.out).map_err(|e| Error::io("replacing", &opts.out, e))?;
+        }
+        std::fs::rename(&tmp, &opts.out).map_err(|e| Error::io("renaming into", &opts.out, e))?;
+        Ok(files)
+    });
+    progress.finish();
+    let files = match finished {
+        Ok(f) => f,
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(e);
+        }
+    };
+    let rows = plan.rows();
+    Ok(ExportSummary {
+        out: opts.out.clone(),
+        format: opts.format,
+        codebase_version: "v3.0",
+        repo_id: opts.repo_id.clone(),
+        fps: plan.fps,
+        cameras: plan.cameras.iter().map(|(_, c)| c.clone()).collect(),
+        views: plan.views,
+        source_episodes: plan.episodes.len(),
+        episodes: plan.episodes.len() * (plan.views + 1),
+        frames: rows * (plan.views + 1),
+        encoder,
+        files,
+        dropped_episodes: plan
+            .dropped
+            .iter()
+            .map(|e| DroppedEpisode {
+                episode: e.name.clone(),
+                reason: e.incomplete.clone().unwrap_or_default(),
+            })
+            .collect(),
+    })
+}
