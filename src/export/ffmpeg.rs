@@ -75,6 +75,11 @@ pub fn pick_encoder(codec: VideoCodec) -> Result<&'static str> {
         })
 }
 
+/// The constant rate factor of `encoder`.
+fn crf(encoder: &str) -> &'static str {
+    if encoder == "libx264" { "23" } else { "30" }
+}
+
 /// One MP4 being written: frames go to ffmpeg's stdin as raw RGB24.
 pub struct Encoder {
     child: Child,
@@ -85,7 +90,8 @@ pub struct Encoder {
 }
 
 impl Encoder {
-    /// Starts ffmpeg writing `path` (W×H RGB frames at `fps`, yuv420p, GOP 2, CRF 30).
+    /// Starts ffmpeg writing `path` (W×H RGB frames at `fps`, yuv420p, GOP 2, CRF 30 for AV1
+    /// as lerobot writes, 23 — x264's own default — for H.264).
     pub fn start(encoder: &str, path: &Path, width: u32, height: u32, fps: u32) -> Result<Self> {
         let program = crate::input::video::ffmpeg_program();
         let size = format!("{width}x{height}");
@@ -98,7 +104,16 @@ impl Encoder {
             .args([
                 "-i", "pipe:0", "-an", "-c:v", encoder, "-pix_fmt", "yuv420p",
             ])
-            .args(["-g", "2", "-crf", "30", "-r", &rate, "-fps_mode", "cfr"]);
+            .args([
+                "-g",
+                "2",
+                "-crf",
+                crf(encoder),
+                "-r",
+                &rate,
+                "-fps_mode",
+                "cfr",
+            ]);
         if encoder == "libsvtav1" {
             // Quiet, and deterministic: one thread pool size whatever the machine.
             cmd.args(["-svtav1-params", "lp=2"]);
