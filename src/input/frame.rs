@@ -6,6 +6,7 @@ use crate::camera::Intrinsics;
 use crate::error::{Error, Result};
 use nalgebra::Matrix4;
 use std::collections::BTreeMap;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 pub use crate::schema::LeRobotRow;
@@ -141,4 +142,14 @@ pub struct Dataset {
     pub manifest_path: PathBuf,
     /// The input's own settings for the bank config (`None` for the directory format).
     pub source: Option<serde_json::Value>,
+}
+
+/// The frames of one episode: a contiguous range of frame positions (`--perturb-per
+/// episode` needs each episode's frames together, and every frame in one).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct EpisodeSpan {
+    /// The episode's name, as the frames' `episode` (LeRobot: `ep{index:06}`).
+    pub episode: String,
+    /// Its frame positions, `0..total_frames` of the whole dataset.
+    pub frames: Range<usize>,
 }

@@ -23,7 +23,9 @@ pub mod lerobot;
 pub mod parquet;
 pub mod video;
 
-pub use frame::{Actions, Camera, DEFAULT_DEPTH_SCALE, Dataset, Frame, ImageAt, LeRobotRow};
+pub use frame::{
+    Actions, Camera, DEFAULT_DEPTH_SCALE, Dataset, EpisodeSpan, Frame, ImageAt, LeRobotRow,
+};
 
 use crate::error::Result;
 use std::ops::Range;
@@ -75,6 +77,10 @@ pub trait Input {
     fn total_frames(&self) -> usize;
     /// The frames `window` (positions `0..total_frames()`), checked, as a [`Dataset`].
     fn load(&self, window: Range<usize>) -> Result<Dataset>;
+    /// Every episode of the whole dataset as a contiguous range of frame positions, in order
+    /// (they tile `0..total_frames()`); a frame without an episode, or an episode whose frames
+    /// are not together, is a usage error (`--perturb-per episode`).
+    fn episode_spans(&self) -> Result<Vec<EpisodeSpan>>;
 }
 
 impl Input for dir::Opened {
@@ -87,6 +93,9 @@ impl Input for dir::Opened {
     fn load(&self, window: Range<usize>) -> Result<Dataset> {
         dir::Opened::load(self, window)
     }
+    fn episode_spans(&self) -> Result<Vec<EpisodeSpan>> {
+        dir::Opened::episode_spans(self)
+    }
 }
 
 impl Input for lerobot::Opened {
@@ -98,6 +107,9 @@ impl Input for lerobot::Opened {
     }
     fn load(&self, window: Range<usize>) -> Result<Dataset> {
         lerobot::Opened::load(self, window)
+    }
+    fn episode_spans(&self) -> Result<Vec<EpisodeSpan>> {
+        Ok(lerobot::Opened::episode_spans(self))
     }
 }
 

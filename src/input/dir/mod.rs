@@ -6,7 +6,7 @@
 
 use super::cameras::{check_keys, parse_cameras, pose_from, repeated_key};
 use super::confine::{Confinement, read_regular, resolve};
-use super::frame::{Actions, Camera, Dataset, Frame, ImageAt};
+use super::frame::{Actions, Camera, Dataset, EpisodeSpan, Frame, ImageAt};
 use crate::camera::Intrinsics;
 use crate::error::{Error, Result};
 use serde_json::Value;
@@ -130,6 +130,88 @@ impl Opened {
             manifest_path: frames_path.clone(),
             source: None,
         })
+    }
+}
+
+impl Opened {
+    /// Every episode of the manifest as a range of frame positions (`--perturb-per episode`):
+    /// one streaming pass over `frames.jsonl` reading only each line's `id` and `episode`
+    /// (memory: the episode names). A frame without an episode, or an episode whose lines are
+    /// not consecutive, is a usage error naming the frame.
+    pub fn episode_spans(&self) -> Result<Vec<EpisodeSpan>> {
+        use std::io::BufRead;
+        #[derive(serde::Deserialize)]
+        struct IdAndEpisode {
+            id: Option<Value>,
+            episode: Option<Value>,
+        }
+        let path = &self.frames_path;
+        let file = crate::fsio::open_regular(path).map_err(|msg| Error::Dataset {
+            msg: format!("manifest: {msg}"),
+            path: path.clone(),
+        })?;
+        let reader = std::io::BufReader::with_capacity(1 << 20, file);
+        let mut spans: Vec<EpisodeSpan> = Vec::new();
+        let mut seen: HashSet<String> = HashSet::new();
+        let mut pos = 0usize;
+        for (n, line) in reader.split(b'\n').enumerate() {
+            let line = line.map_err(|e| Error::io("reading manifest", path, e))?;
+            let line_no = n + 1;
+            let body = if n == 0 {
+                line.strip_prefix(b"\xef\xbb\xbf").unwrap_or(&line)
+            } else {
+                &line[..]
+            };
+            if body.iter().all(u8::is_ascii_whitespace) {
+                continue;
+            }
+            let bad = |msg: String, id: Option<String>| Error::Manifest {
+                line: line_no,
+                frame_id: id,
+                msg,
+                path: path.clone(),
+            };
+            let f: IdAndEpisode = serde_json::from_slice(body)
+                .map_err(|e| bad(format!("invalid JSON ({e})"), None))?;
+            let id = f.id.as_ref().and_then(Value::as_str).map(str::to_owned);
+            let episode = match f.episode {
+                Some(Value::String(e)) => e,
+                None | Some(Value::Null) => {
+                    return Err(Error::Config(format!(
+                        "frame {} (frames.jsonl line {line_no}) has no episode; --perturb-per episode needs an `episode` on every frame",
+                        id.as_deref().unwrap_or("?")
+                    )));
+                }
+                Some(v) => return Err(bad(format!("`episode` must be a string, found {v}"), id)),
+            };
+            match spans.last_mut() {
+                Some(last) if last.episode == episode => last.frames.end = pos + 1,
+                _ if seen.contains(&episode) => {
+                    return Err(Error::Config(format!(
+                        "frame {} (frames.jsonl line {line_no}) is in episode {episode}, whose earlier frames are not on the lines just before it; --perturb-per episode needs each episode's frames on consecutive lines",
+                        id.as_deref().unwrap_or("?")
+                    )));
+                }
+                _ => {
+                    seen.insert(episode.clone());
+                    spans.push(EpisodeSpan {
+                        episode,
+                        frames: pos..pos + 1,
+                    });
+                }
+            }
+            pos += 1;
+        }
+        if pos != self.total_frames() {
+            return Err(Error::Dataset {
+                msg: format!(
+                    "manifest changed while it was read ({pos} frames now, {} before)",
+                    self.total_frames()
+                ),
+                path: path.clone(),
+            });
+        }
+        Ok(spans)
     }
 }
 

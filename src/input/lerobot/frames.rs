@@ -79,7 +79,7 @@ impl Opened {
             k,
             cam_from_robot,
             depth_scale: crate::input::DEFAULT_DEPTH_SCALE,
-            episode: Some(format!("ep{:06}", e.index)),
+            episode: Some(super::episode_name(e.index)),
             instruction: Some(instruction),
             actions,
             action_valid,

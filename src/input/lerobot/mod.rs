@@ -26,7 +26,7 @@ pub use crate::input::calibration::{
 pub use options::{DEFAULT_CHUNK, EpisodeRange, LeRobotOptions};
 
 use crate::error::{Error, Result};
-use crate::input::frame::Dataset;
+use crate::input::frame::{Dataset, EpisodeSpan};
 use camera_plan::{CameraPlan, camera_plan};
 use episodes::Meta;
 use info::{Feature, Info};
@@ -36,6 +36,11 @@ use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 pub use crate::input::decode::TOLERANCE_S;
+
+/// A LeRobot episode's name in a bank (the frames' `episode`, the shards' `episodes`).
+pub fn episode_name(index: u64) -> String {
+    format!("ep{index:06}")
+}
 
 /// Whether `root` is a LeRobot dataset (has `meta/info.json`; whatever kind of file it is, so
 /// that a FIFO or directory there is refused as such instead of read as another format).
@@ -183,6 +188,21 @@ impl Opened {
     /// Frames in the whole selection (all tasks together).
     pub fn total_frames(&self) -> usize {
         (self.selection.rows as usize) * self.cameras.len()
+    }
+
+    /// Every selected episode as a range of frame positions: its selected rows times the
+    /// cameras (LeRobot episodes are contiguous in `index` order, so always together).
+    pub fn episode_spans(&self) -> Vec<EpisodeSpan> {
+        let nc = self.cameras.len();
+        let sel = &self.selection;
+        sel.episodes
+            .iter()
+            .zip(&sel.prefix)
+            .map(|(&(pos, rows), &before)| EpisodeSpan {
+                episode: episode_name(self.meta.episodes[pos].index),
+                frames: before as usize * nc..(before + rows) as usize * nc,
+            })
+            .collect()
     }
 
     /// Loads the frames `window` (positions in the selection) as a [`Dataset`].
