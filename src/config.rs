@@ -3,7 +3,7 @@
 //! `--overwrite` decisions compare it. Thread count and partitioning are not in it: they never
 //! change the bytes.
 
-use crate::perturb::PerturbationBounds;
+use crate::perturb::{PerturbPer, PerturbationBounds};
 use serde::{Deserialize, Serialize};
 
 /// Settings that determine a bank's content.
@@ -20,6 +20,10 @@ pub struct BankConfig {
     pub min_coverage: f64,
     /// Candidate perturbations drawn per frame before it fails (`--max-attempts`).
     pub max_attempts: u32,
+    /// What one sampled ΔT is shared by (`--perturb-per`): absent for `frame`, so banks keep
+    /// the bytes they had before the flag; `"episode"` otherwise.
+    #[serde(default, skip_serializing_if = "PerturbPer::is_frame")]
+    pub perturb_per: PerturbPer,
     /// Perturbation bounds (metres, degrees); serialized as four flat keys.
     #[serde(flatten)]
     pub bounds: PerturbationBounds,

@@ -1,7 +1,7 @@
 //! `inspect`: a summary of a bank — frames, shards, views, size, coverage histogram, failures.
 
 use crate::bank::index::read_coverage;
-use crate::bank::{BankIndex, CoverageSummary, FailedFrame, ShardFile};
+use crate::bank::{BankIndex, CoverageSummary, EpisodeViewsSummary, FailedFrame, ShardFile};
 use crate::error::Result;
 use serde::Serialize;
 use std::fmt::Write as _;
@@ -41,6 +41,9 @@ pub struct InspectReport {
     pub coverage_histogram: Vec<usize>,
     /// The failed frames with their reasons.
     pub failed: Vec<FailedFrame>,
+    /// `--perturb-per episode`: the episodes' kept slots (absent for banks made per frame).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub episode_views: Option<EpisodeViewsSummary>,
     /// The bank's config (every setting that affects its bytes).
     pub config: crate::config::BankConfig,
 }
@@ -71,6 +74,7 @@ pub fn inspect_bank(bank: &Path) -> Result<InspectReport> {
         coverage: index.coverage.clone(),
         coverage_histogram: hist,
         failed: index.failed.clone(),
+        episode_views: index.episode_views.clone(),
         config: index.config,
     })
 }
@@ -113,6 +117,23 @@ impl InspectReport {
         );
         if let Some(r) = &self.config.render {
             let _ = writeln!(s, "render        {}", r.describe());
+        }
+        if let Some(e) = &self.episode_views {
+            let _ = writeln!(
+                s,
+                "per episode   one ΔT per view slot of an episode: {} episodes, {} of {} slots reach the min coverage on every frame",
+                e.episodes, e.reached, e.slots
+            );
+            for b in &e.not_reached {
+                let min = b
+                    .min_coverage
+                    .map_or("none (no geometry)".into(), |m| format!("{m:.4}"));
+                let _ = writeln!(
+                    s,
+                    "  {} slot {}: kept attempt {}, min coverage {min}",
+                    b.episode, b.slot, b.attempt
+                );
+            }
         }
         if let Some(c) = &self.coverage {
             let _ = writeln!(

@@ -5,13 +5,53 @@
 //! direction uniform on the sphere — and `R` Haar-uniform restricted to the angle ball: axis uniform
 //! on the sphere, angle density ∝ `1 − cos θ`. `‖t‖` equals the camera-centre displacement.
 //!
-//! Per-frame randomness comes only from (global seed, frame id), see [`frame_rng`].
+//! Per-frame randomness comes only from (global seed, frame id), see [`frame_rng`]; with
+//! `--perturb-per episode` a view slot's randomness comes only from (global seed, episode id,
+//! slot), see [`episode_rng`].
 
 use nalgebra::{Matrix4, Rotation3, Unit, Vector3};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_chacha::rand_core::SeedableRng;
 use sha2::{Digest, Sha256};
+
+/// What one sampled ΔT is shared by (`--perturb-per`).
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum PerturbPer {
+    /// Each frame draws its own views (the default).
+    #[default]
+    Frame,
+    /// View slot k of every frame of an episode has one ΔT: a camera moved for the whole
+    /// recording.
+    Episode,
+}
+
+impl PerturbPer {
+    /// Whether this is the default (the bank config then leaves the key out, so banks keep
+    /// the bytes they had before the flag existed).
+    pub fn is_frame(&self) -> bool {
+        *self == PerturbPer::Frame
+    }
+
+    /// The flag's spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            PerturbPer::Frame => "frame",
+            PerturbPer::Episode => "episode",
+        }
+    }
+}
 
 /// Bounds of the perturbation set (metres and degrees).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -131,6 +171,19 @@ pub fn frame_rng(seed: u64, frame_id: &str) -> ChaCha8Rng {
     ChaCha8Rng::from_seed(h.finalize().into())
 }
 
+/// The random generator of view slot `slot` of an episode (`--perturb-per episode`): ChaCha8
+/// seeded with `sha256("viewbank/episode-rng/1" ‖ seed as u64 LE ‖ slot as u32 LE ‖ episode id
+/// UTF-8)`. Its n-th draw is the slot's attempt n, so the choice depends on (seed, episode id,
+/// slot) and the episode's own frames only.
+pub fn episode_rng(seed: u64, episode: &str, slot: u32) -> ChaCha8Rng {
+    let mut h = Sha256::new();
+    h.update(b"viewbank/episode-rng/1");
+    h.update(seed.to_le_bytes());
+    h.update(slot.to_le_bytes());
+    h.update(episode.as_bytes());
+    ChaCha8Rng::from_seed(h.finalize().into())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -199,5 +252,21 @@ mod tests {
         assert_eq!(a, b);
         assert_ne!(a, c);
         assert_ne!(a, d);
+    }
+
+    #[test]
+    fn episode_rng_depends_on_seed_episode_and_slot_only() {
+        let a: u64 = episode_rng(1, "ep0", 0).random();
+        assert_eq!(a, episode_rng(1, "ep0", 0).random::<u64>());
+        for other in [
+            episode_rng(2, "ep0", 0),
+            episode_rng(1, "ep1", 0),
+            episode_rng(1, "ep0", 1),
+        ] {
+            let mut other = other;
+            assert_ne!(a, other.random::<u64>());
+        }
+        // Not a frame generator of the same name.
+        assert_ne!(a, frame_rng(1, "ep0").random::<u64>());
     }
 }

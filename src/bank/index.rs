@@ -2,9 +2,11 @@
 //! partitions are merged). Built from the same function by `generate` and `viewbank index`, so
 //! N partition runs plus `index` give the same bytes as one single-process run.
 
+use super::episode_views::{self, EpisodeViews, EpisodeViewsSummary};
 use super::reader::{SchemaViolation, ShardFile, read_f32s, read_tensor};
 use crate::config::BankConfig;
 use crate::error::{Error, Result};
+use crate::perturb::PerturbPer;
 use crate::schema::ShardLayout;
 use crate::schema::{self, meta, tensor};
 use serde::{Deserialize, Serialize};
@@ -77,6 +79,10 @@ pub struct BankIndex {
     pub shards: Vec<ShardEntry>,
     /// Coverage over all kept views (`None` for a bank without views).
     pub coverage: Option<CoverageSummary>,
+    /// What `--perturb-per episode` kept: counts and the slots below the minimum coverage
+    /// (absent for banks made per frame, so they keep their bytes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episode_views: Option<EpisodeViewsSummary>,
 }
 
 impl BankIndex {
@@ -129,6 +135,8 @@ struct IndexedShard {
     manifest_frames: usize,
     failed: Vec<FailedFrame>,
     coverage: Vec<f32>,
+    /// Its `episode_views` records (`--perturb-per episode`).
+    episode_views: Vec<EpisodeViews>,
     /// Its frame ids (checked distinct across the bank).
     ids: Vec<String>,
     /// `(width, height)` of its source images.
@@ -199,6 +207,7 @@ fn index_shard(
         manifest_frames: shard.manifest_frames()?,
         failed: shard.failed()?,
         coverage,
+        episode_views: shard.episode_views()?.unwrap_or_default(),
         size,
         ids,
     })
@@ -327,6 +336,18 @@ pub fn build_index_with_hashes(
         .iter()
         .flat_map(|s| s.coverage.iter().copied())
         .collect();
+    let episode_views = match config.perturb_per {
+        PerturbPer::Frame => None,
+        PerturbPer::Episode => {
+            let records: Vec<(&str, &[EpisodeViews])> = shards
+                .iter()
+                .map(|s| (s.entry.file.as_str(), &s.episode_views[..]))
+                .collect();
+            Some(episode_views::summarize(&episode_views::merge(
+                bank, &records,
+            )?))
+        }
+    };
     Ok(BankIndex {
         format: schema::FORMAT.to_string(),
         tool_version: crate::TOOL_VERSION.to_string(),
@@ -342,6 +363,7 @@ pub fn build_index_with_hashes(
             .collect(),
         coverage: coverage_summary(&coverage),
         shards: shards.into_iter().map(|s| s.entry).collect(),
+        episode_views,
     })
 }
 

@@ -6,6 +6,8 @@
 
 /// The bank directory: shards and temporary files present, removing them.
 pub mod dir;
+/// What `--perturb-per episode` kept, per episode and view slot.
+pub mod episode_views;
 /// One way out of a bank: its frames in order, decoded, one shard at a time.
 pub mod frames;
 /// `index.json`.
@@ -19,6 +21,7 @@ pub mod shard;
 /// `--overwrite` through a staging directory, swapped in when complete.
 pub mod staging;
 
+pub use episode_views::{EpisodeViews, EpisodeViewsSummary, SlotChoice};
 pub use frames::{BankFrame, BankFrames, read_frames};
 pub use index::{BankIndex, CoverageSummary, FailedFrame, ShardEntry};
 pub use reader::{SchemaViolation, ShardData, ShardFile, TensorView, check_format, read_index};

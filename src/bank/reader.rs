@@ -9,6 +9,7 @@
 //! - [`ShardData`]: a shard's bytes (read once, or memory-mapped by the caller) with typed
 //!   little-endian [`TensorView`]s.
 
+use super::episode_views::EpisodeViews;
 use super::index::{BankIndex, FailedFrame};
 use super::shard::{ShardHeader, TensorInfo, parse_header_bytes, read_shard_header};
 use crate::config::BankConfig;
@@ -265,6 +266,15 @@ impl ShardFile {
     /// The frames recorded as failed in this shard's range.
     pub fn failed(&self) -> Result<Vec<FailedFrame>> {
         self.meta_json(meta::FAILED)
+    }
+
+    /// What `--perturb-per episode` kept for the episodes of the shard's range (`None` for a
+    /// bank made per frame).
+    pub fn episode_views(&self) -> Result<Option<Vec<EpisodeViews>>> {
+        match self.header.metadata.contains_key(meta::EPISODE_VIEWS) {
+            true => self.meta_json(meta::EPISODE_VIEWS).map(Some),
+            false => Ok(None),
+        }
     }
 
     /// The ids of the frames written, in order.

@@ -7,7 +7,7 @@ use clap::Args;
 use std::path::PathBuf;
 use viewbank::geometry::{DepthFiles, GeometrySource};
 use viewbank::mesh::MeshParams;
-use viewbank::perturb::PerturbationBounds;
+use viewbank::perturb::{PerturbPer, PerturbationBounds};
 use viewbank::pipeline::{self, GenerateOptions, GeometryRequest, Partition, generate};
 use viewbank::render::Renderer;
 
@@ -56,9 +56,16 @@ pub struct GenerateArgs {
     /// Minimum coverage (valid pixels / all pixels, in [0, 1]) for a view to be kept.
     #[arg(long, default_value_t = pipeline::DEFAULT_MIN_COVERAGE, allow_negative_numbers = true)]
     pub min_coverage: f64,
-    /// Candidate draws per frame before it fails with reason "coverage".
+    /// Candidate draws per frame before it fails with reason "coverage" (with --perturb-per
+    /// episode: per view slot of an episode, before its best is kept).
     #[arg(long, default_value_t = pipeline::DEFAULT_MAX_ATTEMPTS)]
     pub max_attempts: u32,
+    /// What one sampled camera perturbation is shared by: `frame` (each frame draws its own
+    /// views) or `episode` (view slot k of every frame of an episode uses one ΔT, a camera
+    /// moved for the whole recording: the first draw that reaches --min-coverage on every
+    /// frame of the episode, else the episode's best; every frame needs an episode).
+    #[arg(long, value_enum, default_value_t = PerturbPer::Frame)]
+    pub perturb_per: PerturbPer,
     /// Maximum camera translation, metres (the norm of cam_k_from_cam's t).
     #[arg(long, default_value_t = pipeline::DEFAULT_MAX_TRANSLATION_M, allow_negative_numbers = true)]
     pub max_translation: f64,
@@ -165,6 +172,7 @@ impl GenerateArgs {
             views: self.views,
             min_coverage: self.min_coverage,
             max_attempts: self.max_attempts,
+            perturb_per: self.perturb_per,
             seed: self.seed,
             frames_per_shard: self.frames_per_shard,
             resize: self.resize,

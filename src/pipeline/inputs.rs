@@ -12,6 +12,10 @@
 //! A file that many frames share (a video, a LeRobot data parquet holding PNG bytes) is hashed
 //! once per run; a per-frame image or depth file is hashed each time it is needed, so the
 //! cache stays small however many frames the dataset has.
+//!
+//! With `--perturb-per episode` a shard's views depend on every frame of its episodes, so its
+//! digest covers those: the digest of each of its episodes (the frames' fields as above,
+//! computed once per run and cached by episode name, 32 bytes each), in order.
 
 use crate::digest::file_blake3;
 use crate::error::{Error, Result};
@@ -24,6 +28,8 @@ use std::sync::Mutex;
 #[derive(Default)]
 pub(crate) struct InputDigests {
     shared: Mutex<HashMap<PathBuf, [u8; 32]>>,
+    /// Digests of whole episodes (`--perturb-per episode`), by episode name.
+    episodes: Mutex<HashMap<String, [u8; 32]>>,
 }
 
 impl InputDigests {
@@ -33,6 +39,40 @@ impl InputDigests {
         field(&mut h, b"viewbank inputs/1");
         for f in frames {
             self.frame(&mut h, root, f)?;
+        }
+        Ok(h.finalize().to_hex().to_string())
+    }
+
+    /// The digest of a shard whose views depend on whole episodes (`--perturb-per
+    /// episode`): each episode's name and the digest of its frames, in order; an episode's
+    /// digest is computed once per run.
+    pub fn shard_of_episodes(&self, root: &Path, episodes: &[(&str, &[Frame])]) -> Result<String> {
+        let mut h = blake3::Hasher::new();
+        field(&mut h, b"viewbank inputs/episodes/1");
+        for &(name, frames) in episodes {
+            let cached = self
+                .episodes
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .get(name)
+                .copied();
+            let d = match cached {
+                Some(d) => d,
+                None => {
+                    let mut e = blake3::Hasher::new();
+                    for f in frames {
+                        self.frame(&mut e, root, f)?;
+                    }
+                    let d: [u8; 32] = e.finalize().into();
+                    self.episodes
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .insert(name.to_string(), d);
+                    d
+                }
+            };
+            field(&mut h, name.as_bytes());
+            field(&mut h, &d);
         }
         Ok(h.finalize().to_hex().to_string())
     }

@@ -16,10 +16,12 @@
 //! thread count, partitioning or scheduling: a frame's randomness is
 //! [`crate::perturb::frame_rng`]`(seed, frame id)`, view selection takes, in draw order, the
 //! first `views` candidates whose coverage reaches the minimum, and frames reach the writer in
-//! manifest order. docs/ARCHITECTURE.md describes the stages and who owns what.
+//! manifest order. With `--perturb-per episode` the ΔTs are chosen per episode first, from
+//! (seed, episode, slot) and the episode's own frames (`episodes.rs`). docs/ARCHITECTURE.md describes the stages and who owns what.
 //!
 //! [`BankConfig`]: crate::config::BankConfig
 
+mod episodes;
 mod inputs;
 mod options;
 mod partition;
@@ -57,9 +59,10 @@ pub fn generate(
     progress: &dyn Progress,
 ) -> Result<GenerateSummary> {
     let started = Instant::now();
-    let plan = Plan::new(opts, geometry)?;
+    let mut plan = Plan::new(opts, geometry)?;
     let resume = resume::resume(&plan)?;
     check_inputs(&plan, &resume.todo, geometry)?;
+    plan.choices = episodes::choose(&plan, &resume.todo, geometry, progress)?;
     for &s in &resume.kept {
         progress.shard_done(&schema::shard_file_name(s), 0, true);
     }
@@ -81,9 +84,9 @@ pub fn generate(
 }
 
 /// Checks, before any work, that every frame of the shards to do can get geometry and that
-/// its files exist.
+/// its files exist (with `--perturb-per episode`, every frame of their episodes).
 fn check_inputs(plan: &Plan<'_>, todo: &[usize], geometry: &dyn GeometrySource) -> Result<()> {
-    for frame in todo.iter().flat_map(|&s| plan.shard_frames(s)) {
+    for frame in episodes::frames_read(plan, todo) {
         geometry.check_frame(frame)?;
         for p in std::iter::once(&frame.image).chain(frame.depth.as_ref()) {
             let problem = match std::fs::metadata(p) {

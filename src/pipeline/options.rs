@@ -5,7 +5,7 @@ use super::partition::Partition;
 use crate::error::{Error, Result};
 use crate::geometry::GeometryKind;
 use crate::input::{InputFormat, InputOptions, dir::LoadOptions, lerobot::LeRobotOptions};
-use crate::perturb::PerturbationBounds;
+use crate::perturb::{PerturbPer, PerturbationBounds};
 use crate::render::Renderer;
 use std::path::PathBuf;
 
@@ -42,8 +42,11 @@ pub struct GenerateOptions {
     pub min_coverage: f64,
     /// Candidate draws per frame before the frame fails with reason `coverage`.
     pub max_attempts: u32,
-    /// Global seed; a frame's randomness is seeded from (seed, frame id) only.
+    /// Global seed; a frame's randomness is seeded from (seed, frame id) only (with
+    /// `--perturb-per episode`, a slot's from (seed, episode id, slot)).
     pub seed: u64,
+    /// What one sampled ΔT is shared by: each frame (default) or every frame of an episode.
+    pub perturb_per: PerturbPer,
     /// Frames per shard F: shard s covers manifest frames `[s·F, (s+1)·F)`.
     pub frames_per_shard: u32,
     /// `(W, H)` in pixels to render at (K is scaled); `None` = the frames' own size.
@@ -92,6 +95,7 @@ impl GenerateOptions {
             min_coverage: DEFAULT_MIN_COVERAGE,
             max_attempts: DEFAULT_MAX_ATTEMPTS,
             seed: DEFAULT_SEED,
+            perturb_per: PerturbPer::Frame,
             frames_per_shard: DEFAULT_FRAMES_PER_SHARD,
             resize: None,
             partition: Partition::ALL,

@@ -2,6 +2,7 @@
 //! shard holds ([`ShardLayout`], the one range formula) and how many threads, frames in flight
 //! and recycled buffers the run uses ([`Budget`]).
 
+use super::episodes::{self, Choices, SlotView};
 use super::inputs::InputDigests;
 use super::options::CheckedOptions;
 use super::pool::Buffers;
@@ -9,7 +10,8 @@ use crate::bank::shard::MAX_HEADER_BYTES;
 use crate::config::BankConfig;
 use crate::error::{Error, Result};
 use crate::geometry::GeometrySource;
-use crate::input::{Dataset, Frame};
+use crate::input::{Dataset, EpisodeSpan, Frame};
+use crate::perturb::PerturbPer;
 pub use crate::schema::ShardLayout;
 use crate::schema::{self, ShardDims};
 use std::collections::HashSet;
@@ -156,6 +158,12 @@ pub(crate) struct Plan<'a> {
     pub inputs: InputDigests,
     /// How the shard header's size limit is shared among frames.
     pub header: HeaderBudget,
+    /// `--perturb-per episode`: the episodes of the loaded frames, in order (the window is
+    /// widened to whole episodes, see `episodes.rs`); empty per frame.
+    pub episodes: Vec<EpisodeSpan>,
+    /// `--perturb-per episode`: the ΔT kept per slot of each episode a shard to do holds,
+    /// set by `episodes::choose` after resume; empty per frame.
+    pub choices: Choices,
 }
 
 /// The shard header's size limit ([`MAX_HEADER_BYTES`], the same constant the reader
@@ -175,6 +183,13 @@ pub struct HeaderBudget {
 /// Header bytes kept for everything but the frames' own metadata, besides the config.
 const HEADER_FIXED_BYTES: usize = 64 * 1024;
 
+/// Header bytes of an `episode_views` record besides its name and slots (keys, braces), as
+/// escaped in the header; generous.
+const EPISODE_RECORD_BYTES: usize = 48;
+/// Header bytes of one slot entry, `{\"attempt\":4294967295,\"min_coverage\":...,\"reached\":false}`
+/// escaped: at most ~90; generous.
+const SLOT_RECORD_BYTES: usize = 112;
+
 /// Bytes a string takes in the header: JSON-escaped as an element of a metadata array, and
 /// that array escaped again as the metadata's string value; plus a separator.
 fn header_bytes_of(s: &str) -> usize {
@@ -185,11 +200,16 @@ fn header_bytes_of(s: &str) -> usize {
 impl HeaderBudget {
     /// Shares the header limit of a bank with `config` among `frames_per_shard` frames; a
     /// frame that could not even be recorded as failed (its id alone is too long) is an error.
+    ///
+    /// With `--perturb-per episode` each frame's share also pays for its episode's
+    /// `episode_views` record (the name and `views` slot entries), as if every frame were an
+    /// episode of its own: a bound that depends only on the frame and the config.
     pub fn new(
         config: &BankConfig,
         frames_per_shard: usize,
         frames: &[Frame],
     ) -> Result<HeaderBudget> {
+        let per_episode = config.perturb_per == PerturbPer::Episode;
         let fixed = header_bytes_of(&config.canonical_json()) + HEADER_FIXED_BYTES;
         let limit = MAX_HEADER_BYTES as usize;
         let per_frame = limit.saturating_sub(fixed) / frames_per_shard.max(1);
@@ -208,9 +228,13 @@ impl HeaderBudget {
                     path: f.image.clone(),
                 });
             }
-            let written = id
-                + f.episode.as_deref().map_or(5, header_bytes_of)
-                + f.instruction.as_deref().map_or(5, header_bytes_of);
+            let episode = f.episode.as_deref().map_or(5, header_bytes_of);
+            let record = match per_episode {
+                true => episode + EPISODE_RECORD_BYTES + config.views as usize * SLOT_RECORD_BYTES,
+                false => 0,
+            };
+            let written =
+                id + episode + f.instruction.as_deref().map_or(5, header_bytes_of) + record;
             if written > per_frame {
                 oversize.insert(f.index);
             }
@@ -225,7 +249,7 @@ impl HeaderBudget {
 impl<'a> Plan<'a> {
     /// Loads the dataset and settles the output size, the config, the layout and the budget.
     pub fn new(opts: &'a CheckedOptions, geometry: &dyn GeometrySource) -> Result<Plan<'a>> {
-        let dataset = load_window(opts)?;
+        let (dataset, episodes) = load_window_with_episodes(opts)?;
         let (out_w, out_h) = output_size(&dataset, opts.resize)?;
         let config = BankConfig {
             format: schema::FORMAT.to_string(),
@@ -233,6 +257,7 @@ impl<'a> Plan<'a> {
             views: opts.views,
             min_coverage: opts.min_coverage,
             max_attempts: opts.max_attempts,
+            perturb_per: opts.perturb_per,
             bounds: opts.bounds,
             seed: opts.seed,
             frames_per_shard: opts.frames_per_shard,
@@ -279,6 +304,8 @@ impl<'a> Plan<'a> {
             budget,
             inputs: InputDigests::default(),
             header,
+            episodes,
+            choices: Choices::new(),
         })
     }
 
@@ -299,9 +326,41 @@ impl<'a> Plan<'a> {
         &self.dataset.frames[index - self.dataset.first_frame]
     }
 
-    /// The digest of shard `s`'s inputs as they are now (see `inputs.rs`).
+    /// The loaded frames at manifest positions `range`.
+    pub fn frames_at(&self, range: std::ops::Range<usize>) -> &[Frame] {
+        let first = self.dataset.first_frame;
+        &self.dataset.frames[range.start - first..range.end - first]
+    }
+
+    /// The digest of shard `s`'s inputs as they are now (see `inputs.rs`). With
+    /// `--perturb-per episode` a shard's views depend on every frame of its episodes, so it
+    /// covers those frames.
     pub fn shard_inputs(&self, s: usize) -> Result<String> {
-        self.inputs.shard(&self.dataset.root, self.shard_frames(s))
+        if self.config.perturb_per == PerturbPer::Frame {
+            return self.inputs.shard(&self.dataset.root, self.shard_frames(s));
+        }
+        let episodes: Vec<(&str, &[Frame])> =
+            episodes::episodes_in(&self.episodes, &self.layout.frames(s))
+                .iter()
+                .map(|e| (e.episode.as_str(), self.frames_at(e.frames.clone())))
+                .collect();
+        self.inputs.shard_of_episodes(&self.dataset.root, &episodes)
+    }
+
+    /// `--perturb-per episode`: the kept ΔT of each slot of `frame`'s episode (`None` per
+    /// frame). A frame whose episode was not chosen is a bug.
+    pub fn episode_views(&self, frame: &Frame) -> Result<Option<&[SlotView]>> {
+        if self.config.perturb_per == PerturbPer::Frame {
+            return Ok(None);
+        }
+        frame
+            .episode
+            .as_deref()
+            .and_then(|e| self.choices.get(e))
+            .map(|v| Some(&v[..]))
+            .ok_or_else(|| {
+                Error::Internal(format!("frame {}: no ΔT chosen for its episode", frame.id))
+            })
     }
 
     /// Tensor shapes of a shard of `frames` frames.
@@ -374,8 +433,15 @@ fn preflight_memory(
 
 /// Loads the frames this partition's shards hold, from whatever format the dataset is in (a
 /// LeRobot dataset reads only those rows, viewbank's directory format parses only those
-/// manifest lines).
+/// manifest lines). With `--perturb-per episode` the window is widened to whole episodes (an
+/// episode's choice needs all its frames).
 pub fn load_window(opts: &CheckedOptions) -> Result<Dataset> {
+    load_window_with_episodes(opts).map(|(dataset, _)| dataset)
+}
+
+/// [`load_window`], with the spans of the loaded episodes (`--perturb-per episode`; none
+/// per frame).
+fn load_window_with_episodes(opts: &CheckedOptions) -> Result<(Dataset, Vec<EpisodeSpan>)> {
     let input = crate::input::open_input(&opts.dataset, &opts.input_options())?;
     let layout = ShardLayout::new(opts.frames_per_shard as usize, input.total_frames());
     let shards = opts.partition.shards(layout.shards());
@@ -384,7 +450,13 @@ pub fn load_window(opts: &CheckedOptions) -> Result<Dataset> {
     } else {
         layout.frames(shards.start).start..layout.frames(shards.end - 1).end
     };
-    input.load(window)
+    if opts.perturb_per == PerturbPer::Frame {
+        return Ok((input.load(window)?, Vec::new()));
+    }
+    let (window, spans) = episodes::widen(input.episode_spans()?, window);
+    let dataset = input.load(window)?;
+    episodes::check_loaded(&dataset, &spans)?;
+    Ok((dataset, spans))
 }
 
 /// The bank's image size: `--resize`, or the one size all frames share.

@@ -7,8 +7,9 @@
 //! the first `views` whose coverage reaches the minimum are kept.
 
 use super::plan::Plan;
-use super::pool::ViewBuffers;
+use super::pool::{PooledCloud, ViewBuffers};
 use crate::bank::FailedFrame;
+use crate::camera::Intrinsics;
 use crate::error::{Error, Result};
 use crate::imageio::{DepthMap, Rgb8, resize_rgb};
 use crate::input::Frame;
@@ -66,13 +67,13 @@ pub(crate) enum FrameOutcome {
 }
 
 /// One rendered candidate view.
-struct Candidate {
+pub(crate) struct Candidate {
     /// The sampled perturbation ΔT.
-    cam_k_from_cam: Matrix4<f64>,
+    pub cam_k_from_cam: Matrix4<f64>,
     /// Its RGB and mask.
-    buffers: ViewBuffers,
+    pub buffers: ViewBuffers,
     /// Valid pixels / all pixels.
-    coverage: f32,
+    pub coverage: f32,
 }
 
 /// Samples perturbations and renders one frame's views from its image and metric depth.
@@ -91,26 +92,26 @@ pub(crate) fn render_frame(
     if plan.header.oversize.contains(&frame.index) {
         return failed(FailReason::MetadataTooLarge);
     }
-    let (ow, oh) = (plan.out_w, plan.out_h);
-    let k_out = frame.k.scaled(frame.width, frame.height, ow, oh);
-    let Prepared { image, depth } = prepared;
-    // At the output size the source image is moved, not copied, into the record.
-    let (source_full, source_out) = if (image.width, image.height) == (ow, oh) {
-        (None, image)
-    } else {
-        let resized = resize_rgb(&image, ow, oh);
-        (Some(image), resized)
-    };
-    let mut cloud = plan.buffers.cloud();
-    let full = source_full.as_ref().unwrap_or(&source_out);
-    fill_cloud(&mut cloud, frame, full, &source_out, &depth, (ow, oh))?;
-    drop((source_full, depth));
-    if cloud.is_empty() {
+    let Some(FrameSurface {
+        cloud,
+        source_out,
+        k_out,
+    }) = frame_surface(plan, frame, prepared)?
+    else {
         return failed(FailReason::NoGeometry);
-    }
-    let Some(kept) = select_views(plan, frame, &cloud, &k_out)? else {
-        return failed(FailReason::Coverage);
     };
+    let kept = match plan.episode_views(frame)? {
+        // `--perturb-per episode`: the episode's ΔT per slot, whatever its coverage here.
+        Some(slots) => {
+            let deltas: Vec<Matrix4<f64>> = slots.iter().map(|v| v.cam_k_from_cam).collect();
+            render_candidates(plan, &cloud, &k_out, deltas, &mut Vec::new())?
+        }
+        None => match select_views(plan, frame, &cloud, &k_out)? {
+            Some(kept) => kept,
+            None => return failed(FailReason::Coverage),
+        },
+    };
+    drop(cloud);
     let views = kept.len();
     let mut record = FrameRecord {
         frame_index: frame.index,
@@ -146,6 +147,84 @@ pub(crate) fn render_frame(
         record.cam_k_from_cam.push(c.cam_k_from_cam);
     }
     Ok(FrameOutcome::Written(Box::new(record)))
+}
+
+/// A frame's surface to render views from, with its stored image and K at the output size.
+pub(crate) struct FrameSurface<'p> {
+    /// The point cloud or mesh of the frame's depth.
+    pub cloud: PooledCloud<'p>,
+    /// The source image at the output size.
+    pub source_out: Rgb8,
+    /// K at the output size.
+    pub k_out: Intrinsics,
+}
+
+/// Builds the frame's surface from its decoded image and depth (`None`: no valid depth at all).
+pub(crate) fn frame_surface<'p>(
+    plan: &'p Plan<'_>,
+    frame: &Frame,
+    prepared: Prepared,
+) -> Result<Option<FrameSurface<'p>>> {
+    let (ow, oh) = (plan.out_w, plan.out_h);
+    let k_out = frame.k.scaled(frame.width, frame.height, ow, oh);
+    let Prepared { image, depth } = prepared;
+    // At the output size the source image is moved, not copied, into the record.
+    let (source_full, source_out) = if (image.width, image.height) == (ow, oh) {
+        (None, image)
+    } else {
+        let resized = resize_rgb(&image, ow, oh);
+        (Some(image), resized)
+    };
+    let mut cloud = plan.buffers.cloud();
+    let full = source_full.as_ref().unwrap_or(&source_out);
+    fill_cloud(&mut cloud, frame, full, &source_out, &depth, (ow, oh))?;
+    if cloud.is_empty() {
+        return Ok(None);
+    }
+    Ok(Some(FrameSurface {
+        cloud,
+        source_out,
+        k_out,
+    }))
+}
+
+/// Renders one view per ΔT of `deltas`, in parallel, in their order (buffers from `spare`
+/// first, then the pool).
+pub(crate) fn render_candidates(
+    plan: &Plan<'_>,
+    cloud: &Surface,
+    k_out: &Intrinsics,
+    deltas: Vec<Matrix4<f64>>,
+    spare: &mut Vec<ViewBuffers>,
+) -> Result<Vec<Candidate>> {
+    let (ow, oh) = (plan.out_w, plan.out_h);
+    let draws: Vec<(Matrix4<f64>, ViewBuffers)> = deltas
+        .into_iter()
+        .map(|d| {
+            let bufs = match spare.pop() {
+                Some(b) => b,
+                None => plan.buffers.view_buffers()?,
+            };
+            Ok((d, bufs))
+        })
+        .collect::<Result<_>>()?;
+    Ok(draws
+        .into_par_iter()
+        .map(|(cam_k_from_cam, mut buffers)| {
+            let valid = cloud.render(
+                &cam_k_from_cam,
+                k_out,
+                (ow, oh),
+                &mut buffers.rgb,
+                &mut buffers.mask,
+            );
+            Candidate {
+                cam_k_from_cam,
+                buffers,
+                coverage: coverage(valid, ow, oh),
+            }
+        })
+        .collect())
 }
 
 /// Unprojects the frame's depth into `cloud`: at the source size with the source K, at the
@@ -184,10 +263,9 @@ fn select_views(
     plan: &Plan<'_>,
     frame: &Frame,
     cloud: &Surface,
-    k_out: &crate::camera::Intrinsics,
+    k_out: &Intrinsics,
 ) -> Result<Option<Vec<Candidate>>> {
     let cfg = &plan.config;
-    let (ow, oh) = (plan.out_w, plan.out_h);
     let views = cfg.views as usize;
     let mut rng = frame_rng(cfg.seed, &frame.id);
     let mut kept: Vec<Candidate> = Vec::with_capacity(views);
@@ -196,33 +274,9 @@ fn select_views(
     let mut attempts = 0u32;
     while kept.len() < views && attempts < cfg.max_attempts {
         let batch = ((views - kept.len()) as u32).min(cfg.max_attempts - attempts);
-        let draws: Vec<(Matrix4<f64>, ViewBuffers)> = (0..batch)
-            .map(|_| {
-                let bufs = match spare.pop() {
-                    Some(b) => b,
-                    None => plan.buffers.view_buffers()?,
-                };
-                Ok((cfg.bounds.sample(&mut rng), bufs))
-            })
-            .collect::<Result<_>>()?;
+        let deltas = (0..batch).map(|_| cfg.bounds.sample(&mut rng)).collect();
         attempts += batch;
-        let rendered: Vec<Candidate> = draws
-            .into_par_iter()
-            .map(|(cam_k_from_cam, mut buffers)| {
-                let valid = cloud.render(
-                    &cam_k_from_cam,
-                    k_out,
-                    (ow, oh),
-                    &mut buffers.rgb,
-                    &mut buffers.mask,
-                );
-                Candidate {
-                    cam_k_from_cam,
-                    buffers,
-                    coverage: coverage(valid, ow, oh),
-                }
-            })
-            .collect();
+        let rendered = render_candidates(plan, cloud, k_out, deltas, &mut spare)?;
         for c in rendered {
             if f64::from(c.coverage) >= cfg.min_coverage && kept.len() < views {
                 kept.push(c);

@@ -18,6 +18,7 @@ use crate::bank::FailedFrame;
 use crate::bank::shard::{PendingShard, ShardStream, TensorData, write_shard_unsynced};
 use crate::error::{Error, Result};
 use crate::input::Frame;
+use crate::perturb::PerturbPer;
 use crate::schema::{self, FrameRecord, meta, tensor};
 use std::borrow::Cow;
 use std::collections::BTreeMap;
@@ -258,6 +259,15 @@ fn shard_metadata(
     if written.iter().any(|f| f.instruction.is_some()) {
         let v: Vec<_> = written.iter().map(|f| f.instruction.clone()).collect();
         put(meta::INSTRUCTIONS, json(serde_json::json!(v)));
+    }
+    // Every episode with a frame in the shard's range (failed frames included), so that the
+    // record does not depend on which frames failed.
+    if plan.config.perturb_per == PerturbPer::Episode {
+        let records = super::episodes::records_of(plan, &plan.layout.frames(shard));
+        put(
+            meta::EPISODE_VIEWS,
+            json(serde_json::to_value(records).unwrap_or_default()),
+        );
     }
     metadata
 }

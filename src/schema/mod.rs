@@ -79,6 +79,9 @@ pub mod meta {
     pub const MANIFEST_FRAMES: &str = "manifest_frames";
     /// JSON array of `{"id", "frame_index", "reason"}` for the shard's failed frames.
     pub const FAILED: &str = "failed";
+    /// JSON array of `{"episode", "slots": [{"attempt", "min_coverage", "reached"}, ...]}` for
+    /// the episodes with a frame in the shard's range; only with `--perturb-per episode`.
+    pub const EPISODE_VIEWS: &str = "episode_views";
     /// BLAKE3 (hex) of what the shard was made from: its frames' image and depth file bytes,
     /// the calibration they used and the values passed through (docs/FORMAT.md). Resuming
     /// rebuilds a shard whose inputs no longer match.

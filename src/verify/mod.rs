@@ -8,6 +8,11 @@
 //! config's translation and rotation bounds; `cam_k_from_robot = cam_k_from_cam ·
 //! cam_from_robot`; coverage equals the mask mean and reaches the minimum; masks are 0/1 and
 //! invalid pixels are black. Then the index's totals and coverage summary are recomputed.
+//! A bank made with `--perturb-per episode` also gets the checks of `episodes.rs` (one ΔT per
+//! episode and slot; a view may be below the minimum only in a slot recorded as not reaching
+//! it).
+
+mod episodes;
 
 use crate::bank::index::coverage_summary;
 use crate::bank::reader::{
@@ -15,6 +20,7 @@ use crate::bank::reader::{
 };
 use crate::bank::{BankIndex, ShardEntry};
 use crate::error::{Error, Result};
+use crate::perturb::PerturbPer;
 use crate::schema::ShardLayout;
 use crate::schema::{self, meta, tensor};
 use crate::splat::coverage;
@@ -65,6 +71,7 @@ pub fn verify_bank(bank: &Path) -> Result<VerifyReport> {
     let mut coverage_all = Vec::new();
     let mut indices_all: Vec<i64> = Vec::new();
     let mut unreadable = 0usize;
+    let mut per_episode = episodes::EpisodeCheck::default();
     let layout = ShardLayout::new(
         index.config.frames_per_shard as usize,
         index.manifest_frames,
@@ -72,7 +79,8 @@ pub fn verify_bank(bank: &Path) -> Result<VerifyReport> {
     for entry in &index.shards {
         let mut problems = Vec::new();
         let seen = (&mut coverage_all, &mut indices_all);
-        if let Some(frames) = verify_shard(bank, &index, entry, &mut problems, seen)? {
+        let found = verify_shard(bank, &index, entry, &mut problems, seen, &mut per_episode)?;
+        if let Some(frames) = found {
             report.shards += 1;
             report.frames += frames;
             report.views += frames * index.views as usize;
@@ -92,6 +100,11 @@ pub fn verify_bank(bank: &Path) -> Result<VerifyReport> {
     }
     let coverage = (unreadable == 0).then_some(&coverage_all[..]);
     report.problems.extend(index_problems(&index, coverage));
+    if index.config.perturb_per == PerturbPer::Episode {
+        report
+            .problems
+            .extend(per_episode.finish(&index, unreadable == 0));
+    }
     report.problems.extend(cover_problems(&index, indices_all));
     Ok(report)
 }
@@ -148,6 +161,7 @@ fn verify_shard(
     entry: &ShardEntry,
     problems: &mut Vec<String>,
     (coverage_all, indices_all): (&mut Vec<f32>, &mut Vec<i64>),
+    per_episode: &mut episodes::EpisodeCheck,
 ) -> Result<Option<usize>> {
     let path = bank.join(&entry.file);
     let read = crate::fsio::open_regular(&path).and_then(|mut f| {
@@ -199,12 +213,7 @@ fn verify_shard(
             return Ok(None);
         }
     };
-    problems.extend(check_shard(
-        index,
-        entry.first_frame_index,
-        &shard,
-        coverage_all,
-    ));
+    problems.extend(check_shard(index, entry, &shard, coverage_all, per_episode));
     indices_all.extend(read_i64s(shard.tensor_bytes(tensor::FRAME_INDEX)));
     let frames = shard.file.frames();
     if frames != entry.frames {
@@ -264,10 +273,12 @@ fn index_problems(index: &BankIndex, coverage_all: Option<&[f32]>) -> Vec<String
 /// indices, intrinsics, poses and pixels.
 fn check_shard(
     index: &BankIndex,
-    first: usize,
+    entry: &ShardEntry,
     shard: &ShardData<Vec<u8>>,
     coverage_all: &mut Vec<f32>,
+    per_episode: &mut episodes::EpisodeCheck,
 ) -> Vec<String> {
+    let first = entry.first_frame_index;
     let mut p = check_metadata(index, &shard.file);
     let dims = shard.file.dims(
         index.views as usize,
@@ -290,7 +301,15 @@ fn check_shard(
     p.extend(check_intrinsics(shard, f, &id));
     p.extend(check_poses(index, shard, f, &id));
     let cov = read_f32s(shard.tensor_bytes(tensor::COVERAGE));
-    p.extend(check_pixels(index, shard, &cov, f, &id));
+    let below_allowed = match index.config.perturb_per {
+        PerturbPer::Frame => Vec::new(),
+        PerturbPer::Episode => {
+            let (problems, allowed) = per_episode.shard(index, &entry.file, shard, &cov, &id);
+            p.extend(problems);
+            allowed
+        }
+    };
+    p.extend(check_pixels(index, shard, &cov, f, &id, &below_allowed));
     coverage_all.extend_from_slice(&cov);
     p
 }
@@ -439,13 +458,15 @@ fn check_poses(
     p
 }
 
-/// Masks are 0/1, invalid pixels black, coverage = mask mean ≥ the minimum.
+/// Masks are 0/1, invalid pixels black, coverage = mask mean ≥ the minimum (except where
+/// `below_allowed[frame][view]`: an episode's slot recorded as not reaching it).
 fn check_pixels(
     index: &BankIndex,
     shard: &ShardData<Vec<u8>>,
     cov: &[f32],
     frames: usize,
     id: &dyn Fn(usize) -> String,
+    below_allowed: &episodes::BelowAllowed,
 ) -> Vec<String> {
     let masks = shard.tensor_bytes(tensor::MASKS);
     let views = shard.tensor_bytes(tensor::VIEWS);
@@ -482,7 +503,12 @@ fn check_pixels(
                 cov[j]
             ));
         }
-        if f64::from(cov[j]) < index.config.min_coverage {
+        let allowed = below_allowed
+            .get(j / k)
+            .and_then(|a| a.get(v))
+            .copied()
+            .unwrap_or(false);
+        if f64::from(cov[j]) < index.config.min_coverage && !allowed {
             p.push(format!(
                 "frame {frame_id} view {v}: coverage {} below the minimum {}",
                 cov[j], index.config.min_coverage
