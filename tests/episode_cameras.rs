@@ -426,3 +426,31 @@ fn an_edit_to_one_frame_rebuilds_every_shard_of_its_episode() {
     assert_verifies(&bank);
     assert_one_delta_per_episode_and_slot(&bank);
 }
+
+/// The header budget holds with episode records: a frame whose episode name does not fit its
+/// share fails `metadata too large` and brings no record; the rest verify.
+#[test]
+fn an_episode_name_too_long_for_the_header_fails_its_frame_only() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = copy_fixtures(tmp.path());
+    let long = format!("ep2-{}", "x".repeat(20_000));
+    edit_frame(&ds, 5, |f| {
+        f.insert("episode".into(), Value::String(long.clone()));
+    });
+    let bank = tmp.path().join("bank");
+    // 10000 frames a shard: each frame's share of the header is about 10 kB.
+    let run = generate(&ds, &bank, &args(&["--frames-per-shard", "10000"]));
+    run.expect_code(3);
+    let index = read_index(&bank);
+    assert_eq!(index["failed"][0]["id"], "ep1/002");
+    assert_eq!(index["failed"][0]["reason"], "metadata too large");
+    let records = Shard::of(&bank, 0).meta_json("episode_views");
+    let names: Vec<&str> = records
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["episode"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["ep0", "ep1"]);
+    assert_verifies(&bank);
+}

@@ -122,10 +122,16 @@ pub(crate) fn episodes_in<'p>(
     &episodes[a..b.max(a)]
 }
 
-/// The `episode_views` records of the episodes with a frame in `range` (a shard's).
+/// The `episode_views` records of the episodes with a frame in `range` (a shard's) whose
+/// metadata fits the header: a frame failing `metadata too large` has not paid for its
+/// episode's record (`HeaderBudget`), so it does not bring one.
 pub(crate) fn records_of(plan: &Plan<'_>, range: &Range<usize>) -> Vec<EpisodeViews> {
     episodes_in(&plan.episodes, range)
         .iter()
+        .filter(|e| {
+            (e.frames.start.max(range.start)..e.frames.end.min(range.end))
+                .any(|i| !plan.header.oversize.contains(&i))
+        })
         .filter_map(|e| {
             plan.choices.get(&e.episode).map(|slots| EpisodeViews {
                 episode: e.episode.clone(),
