@@ -8,12 +8,15 @@
 
 use crate::error::{Error, Result};
 use crate::imageio::{DepthMap, Rgb8};
-use crate::input::Frame;
+use crate::input::decode::FrameDecoder;
+use crate::input::{DepthAt, Frame};
+use std::sync::Mutex;
 
 /// Where a frame's metric depth comes from (`--geometry`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum GeometryKind {
-    /// The frame's `depth` file (16-bit PNG × depth_scale, or .npy metres).
+    /// The frame's `depth` file (16-bit PNG × depth_scale, or .npy metres), or a LeRobot
+    /// dataset's sensor depth (--depth-key).
     Depth,
     /// A MoGe-2 ONNX model (--model), with the calibrated K.
     Moge,
@@ -74,6 +77,45 @@ impl GeometrySource for DepthFiles {
         items
             .par_iter()
             .map(|(frame, _)| read_depth_file(frame))
+            .collect()
+    }
+}
+
+/// LeRobot sensor depth (`--depth-key`): each frame's depth video frame (12-bit codes →
+/// metres, lerobot's dequantization) or depth image, decoded in manifest order by one
+/// [`FrameDecoder`] (one `ffmpeg` per camera, reading forward, as for RGB video); a frame with
+/// a depth file reads it as [`DepthFiles`] does. The geometry stage calls it from one thread,
+/// so the lock is never contended.
+#[derive(Default)]
+pub struct SensorDepth {
+    decoder: Mutex<FrameDecoder>,
+}
+
+impl GeometrySource for SensorDepth {
+    fn describe(&self) -> serde_json::Value {
+        DepthFiles.describe()
+    }
+
+    fn check_frame(&self, frame: &Frame) -> Result<()> {
+        DepthFiles.check_frame(frame)
+    }
+
+    fn metric_depth_batch(
+        &self,
+        items: &[(&Frame, &Rgb8)],
+        _out_size: (u32, u32),
+    ) -> Result<Vec<DepthMap>> {
+        // A panic while decoding (a bug) leaves nothing half-updated that matters here.
+        let mut decoder = self.decoder.lock().unwrap_or_else(|e| e.into_inner());
+        items
+            .iter()
+            .map(|(frame, _)| match frame.depth_at {
+                DepthAt::File => read_depth_file(frame),
+                _ => {
+                    self.check_frame(frame)?;
+                    decoder.decode_depth(frame)
+                }
+            })
             .collect()
     }
 }

@@ -186,6 +186,52 @@ pub fn read_depth(
     Ok(map)
 }
 
+/// Decodes a 16-bit grey PNG (e.g. a depth image inside a LeRobot parquet) of at most
+/// `max_width`×`max_height` (refused from its header when larger) into metres, `depth_scale`
+/// metres per unit. Invalid values become 0.
+pub fn decode_depth_png(
+    bytes: &[u8],
+    depth_scale: f64,
+    max_width: u32,
+    max_height: u32,
+) -> Result<DepthMap, String> {
+    let reader = ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| format!("cannot read depth ({e})"))?;
+    let mut decoder = reader
+        .into_decoder()
+        .map_err(|e| format!("cannot read depth ({e})"))?;
+    let (w, h) = image::ImageDecoder::dimensions(&decoder);
+    if w > max_width || h > max_height {
+        return Err(format!(
+            "depth image is {w}x{h}, larger than its camera's {max_width}x{max_height} (refused before decoding)"
+        ));
+    }
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(max_width);
+    limits.max_image_height = Some(max_height);
+    image::ImageDecoder::set_limits(&mut decoder, limits)
+        .map_err(|e| format!("cannot read depth ({e})"))?;
+    let img =
+        DynamicImage::from_decoder(decoder).map_err(|e| format!("cannot decode depth ({e})"))?;
+    let DynamicImage::ImageLuma16(luma) = img else {
+        return Err(format!(
+            "depth image must be a 16-bit grey PNG or lerobot's one-channel TIFF, found {:?}",
+            img.color()
+        ));
+    };
+    Ok(DepthMap {
+        width: luma.width(),
+        height: luma.height(),
+        depth_m: luma
+            .as_raw()
+            .iter()
+            .map(|&d| (f64::from(d) * depth_scale) as f32)
+            .map(|d| if d.is_finite() && d > 0.0 { d } else { 0.0 })
+            .collect(),
+    })
+}
+
 /// Resizes RGB8 to `width×height` with a triangle (bilinear) filter.
 pub fn resize_rgb(img: &Rgb8, width: u32, height: u32) -> Rgb8 {
     if img.width == width && img.height == height {

@@ -5,7 +5,7 @@ use super::{EXIT_FRAMES_FAILED, EXIT_OK, print_json};
 use anyhow::Context;
 use clap::Args;
 use std::path::PathBuf;
-use viewbank::geometry::{DepthFiles, GeometrySource};
+use viewbank::geometry::{DepthFiles, GeometrySource, SensorDepth};
 use viewbank::mesh::MeshParams;
 use viewbank::perturb::PerturbationBounds;
 use viewbank::pipeline::{self, GenerateOptions, GeometryRequest, Partition, generate};
@@ -29,8 +29,9 @@ use viewbank::render::Renderer;
 ///
 /// A LeRobot dataset (v2.1 or v3.0) is read directly: parquet in Rust, video through the
 /// ffmpeg tool; give its calibration (--calibration, or --intrinsics-column with
-/// --pose-column) and --model. Example: viewbank generate fixtures/lerobot/v30 --out bank
-/// --calibration fixtures/lerobot/cameras.json --model fixtures/models/plane.onnx
+/// --pose-column) and --model, or its sensor depth with --depth-key (lerobot 0.6 depth
+/// features). Example: viewbank generate fixtures/lerobot/v30 --out bank --calibration
+/// fixtures/lerobot/cameras.json --model fixtures/models/plane.onnx
 ///
 /// Exit codes: 0 success, 1 error, 2 usage error, 3 finished but some frames failed.
 /// `--render`.
@@ -185,7 +186,9 @@ impl GenerateArgs {
         .checked()?;
         let kind = opts.geometry_kind().unwrap_or(GeometryKind::Depth);
         let moge;
+        let sensor = SensorDepth::default();
         let geometry: &dyn GeometrySource = match kind {
+            GeometryKind::Depth if !opts.lerobot.depth_keys.is_empty() => &sensor,
             GeometryKind::Depth => &DepthFiles,
             GeometryKind::Moge => {
                 moge = self

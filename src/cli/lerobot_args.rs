@@ -44,6 +44,12 @@ pub struct LeRobotArgs {
     /// episode (padded past its end by repeating the last action; action_valid marks it).
     #[arg(long, value_name = "T", default_value_t = DEFAULT_CHUNK)]
     pub chunk: usize,
+    /// The sensor depth of a camera: a depth feature (lerobot ≥ 0.6, info.is_depth_map: a
+    /// 12-bit HEVC video or a depth image), [CAMERA=]DEPTH_KEY, e.g.
+    /// observation.images.front=observation.images.front_depth (CAMERA= may be left out when
+    /// the run has one camera). Replaces --model; with it every camera of the run needs one.
+    #[arg(long, value_name = "[CAMERA=]DEPTH_KEY")]
+    pub depth_key: Vec<CameraColumn>,
 }
 
 impl LeRobotArgs {
@@ -59,6 +65,7 @@ impl LeRobotArgs {
             every: self.every,
             episodes: self.episodes,
             chunk: self.chunk,
+            depth_keys: self.depth_key.clone(),
         }
     }
 }

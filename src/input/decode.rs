@@ -1,12 +1,14 @@
 //! Decoding frames' images wherever they are: image files, video files (one `ffmpeg` per
-//! camera, reading forward, never a seek per frame) and PNG bytes inside a data parquet.
+//! camera, reading forward, never a seek per frame) and PNG bytes inside a data parquet; and
+//! LeRobot sensor depth the same ways (a 12-bit depth video, a depth image in the parquet).
 //! Used by the pipeline's geometry stage, which asks for frames in manifest order.
 
 use super::parquet::{Table, as_i64, get, image_bytes};
 use crate::error::{Error, Result};
-use crate::imageio::{Rgb8, decode_rgb_at_most, read_rgb_at_most};
-use crate::input::video::VideoDecoder;
-use crate::input::{Frame, ImageAt};
+use crate::imageio::{DepthMap, Rgb8, decode_rgb_at_most, read_rgb_at_most};
+use crate::input::tiff::{GraySamples, decode_gray_tiff, is_tiff};
+use crate::input::video::{VideoDecoder, VideoPixels};
+use crate::input::{DepthAt, Frame, ImageAt};
 use std::collections::HashMap;
 use std::path::PathBuf;
 
@@ -26,11 +28,14 @@ struct ImageRows {
     rows: HashMap<u64, Vec<u8>>,
 }
 
-/// Decodes frames' images; keeps one video decoder and one image-row cache per camera.
+/// Decodes frames' images (and LeRobot sensor depth); keeps one video decoder and one
+/// image-row cache per camera, for its images and for its depth.
 #[derive(Default)]
 pub struct FrameDecoder {
     videos: HashMap<String, VideoDecoder>,
     images: HashMap<String, ImageRows>,
+    depth_videos: HashMap<String, VideoDecoder>,
+    depth_images: HashMap<String, ImageRows>,
 }
 
 impl FrameDecoder {
@@ -51,9 +56,14 @@ impl FrameDecoder {
                 read_rgb_at_most(&frame.image, frame.width, frame.height).map_err(fail)?
             }
             ImageAt::VideoTime(t) => {
-                let rgb = self
-                    .video_frame(frame, *t)
-                    .map_err(|m| fail(episode_msg(frame, m)))?;
+                let rgb = video_frame(
+                    &mut self.videos,
+                    frame,
+                    &frame.image,
+                    *t,
+                    VideoPixels::Rgb24,
+                )
+                .map_err(|m| fail(episode_msg(frame, m)))?;
                 Rgb8 {
                     width: frame.width,
                     height: frame.height,
@@ -61,7 +71,7 @@ impl FrameDecoder {
                 }
             }
             ImageAt::ParquetRow { column, index } => {
-                let bytes = self.image_row(frame, column, *index)?;
+                let bytes = image_row(&mut self.images, frame, &frame.image, column, *index)?;
                 decode_rgb_at_most(&bytes, frame.width, frame.height)
                     .map_err(|m| fail(episode_msg(frame, format!("`{column}`: {m}"))))?
             }
@@ -70,68 +80,170 @@ impl FrameDecoder {
         Ok(image)
     }
 
-    fn video_frame(&mut self, frame: &Frame, time_s: f64) -> std::result::Result<Vec<u8>, String> {
-        let reuse = self.videos.get(&frame.camera).is_some_and(|d| {
-            d.path() == frame.image
-                && d.last_time_s()
-                    .is_none_or(|last| time_s > last - TOLERANCE_S && time_s - last < SEEK_GAP_S)
-        });
-        if !reuse {
-            let start = (time_s - SEEK_MARGIN_S).max(0.0);
-            let d = VideoDecoder::open(&frame.image, frame.width, frame.height, start)?;
-            self.videos.insert(frame.camera.clone(), d);
-        }
-        let d = self.videos.get_mut(&frame.camera).ok_or("no decoder")?;
-        d.frame_at(time_s, TOLERANCE_S)
-    }
-
-    fn image_row(&mut self, frame: &Frame, column: &str, index: u64) -> Result<Vec<u8>> {
-        let cached = self
-            .images
-            .get_mut(&frame.camera)
-            .filter(|c| c.file == frame.image && c.column == column);
-        if let Some(c) = cached
-            && let Some(b) = c.rows.remove(&index)
-        {
-            return Ok(b);
-        }
-        let t = Table::open(&frame.image)?;
-        let mut rows = HashMap::new();
-        t.for_each_row(&["index", column], Some(index..index + 1), |row| {
-            let i = get(row, "index").and_then(as_i64).and_then(|i| u64::try_from(i).ok());
-            match (i, get(row, column).and_then(image_bytes)) {
-                (Some(i), Some(b)) if i >= index => {
-                    rows.insert(i, b.to_vec());
-                }
-                (Some(_), Some(_)) => {}
-                (i, _) => {
-                    return Err(Error::Frame {
-                        frame_id: frame.id.clone(),
-                        msg: episode_msg(frame, format!(
-                            "row index {}: `{column}` holds no image bytes (expected struct<bytes, path>)",
-                            i.map_or("?".to_string(), |i| i.to_string())
-                        )),
-                        path: frame.image.clone(),
-                    });
-                }
-            }
-            Ok(true)
-        })?;
-        let bytes = rows.remove(&index).ok_or_else(|| Error::Frame {
+    /// A LeRobot frame's sensor depth in metres (`depth_at` a depth video or a parquet depth
+    /// image), checked against its camera's size; 0.0 where the depth is missing (docs/FORMAT.md).
+    pub fn decode_depth(&mut self, frame: &Frame) -> Result<DepthMap> {
+        let path = frame.depth.clone().unwrap_or_default();
+        let fail = |msg: String| Error::Frame {
             frame_id: frame.id.clone(),
-            msg: episode_msg(frame, format!("no row with index {index} in this file")),
-            path: frame.image.clone(),
-        })?;
-        self.images.insert(
-            frame.camera.clone(),
-            ImageRows {
-                file: frame.image.clone(),
-                column: column.to_string(),
-                rows,
-            },
-        );
-        Ok(bytes)
+            msg: episode_msg(frame, msg),
+            path: path.clone(),
+        };
+        let (w, h) = (frame.width, frame.height);
+        let depth_m = match &frame.depth_at {
+            DepthAt::File => {
+                return Err(fail(
+                    "has a depth file, not LeRobot sensor depth (an internal mix-up)".into(),
+                ));
+            }
+            DepthAt::VideoTime {
+                time_s,
+                quantization,
+            } => {
+                let bytes = video_frame(
+                    &mut self.depth_videos,
+                    frame,
+                    &path,
+                    *time_s,
+                    VideoPixels::Gray12le,
+                )
+                .map_err(&fail)?;
+                let codes: Vec<u16> = bytes
+                    .chunks_exact(2)
+                    .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                    .collect();
+                let mut out = Vec::with_capacity(codes.len());
+                quantization.metres(&codes, &mut out);
+                out
+            }
+            DepthAt::ParquetRow {
+                column,
+                index,
+                unit_m,
+            } => {
+                let bytes = image_row(&mut self.depth_images, frame, &path, column, *index)?;
+                let (size, mut m) = depth_image_metres(&bytes, *unit_m, w, h)
+                    .map_err(|m| fail(format!("`{column}`: {m}")))?;
+                frame.check_size("depth", size, &path)?;
+                for d in &mut m {
+                    if !(d.is_finite() && *d > 0.0) {
+                        *d = 0.0;
+                    }
+                }
+                m
+            }
+        };
+        Ok(DepthMap {
+            width: w,
+            height: h,
+            depth_m,
+        })
     }
+}
+
+/// The next frame at `time_s` of `path` from the camera's decoder in `videos`, (re)started when
+/// the file changes or the time jumps back or ahead by more than [`SEEK_GAP_S`].
+fn video_frame(
+    videos: &mut HashMap<String, VideoDecoder>,
+    frame: &Frame,
+    path: &std::path::Path,
+    time_s: f64,
+    pixels: VideoPixels,
+) -> std::result::Result<Vec<u8>, String> {
+    let reuse = videos.get(&frame.camera).is_some_and(|d| {
+        d.path() == path
+            && d.last_time_s()
+                .is_none_or(|last| time_s > last - TOLERANCE_S && time_s - last < SEEK_GAP_S)
+    });
+    if !reuse {
+        let start = (time_s - SEEK_MARGIN_S).max(0.0);
+        let d = VideoDecoder::open(path, frame.width, frame.height, start, pixels)?;
+        videos.insert(frame.camera.clone(), d);
+    }
+    let d = videos.get_mut(&frame.camera).ok_or("no decoder")?;
+    d.frame_at(time_s, TOLERANCE_S)
+}
+
+/// A depth image's size and metres: lerobot's one-channel TIFF (16-bit × `unit_m`, default
+/// millimetres; float × `unit_m`, default metres) or a 16-bit grey PNG (× `unit_m`, default
+/// millimetres), refused from its header when larger than `max_w`×`max_h`.
+fn depth_image_metres(
+    bytes: &[u8],
+    unit_m: Option<f64>,
+    max_w: u32,
+    max_h: u32,
+) -> std::result::Result<((u32, u32), Vec<f32>), String> {
+    if is_tiff(bytes) {
+        let t = decode_gray_tiff(bytes, max_w, max_h)?;
+        let m = match t.samples {
+            GraySamples::U16(v) => {
+                let s = unit_m.unwrap_or(0.001);
+                v.iter().map(|&x| (f64::from(x) * s) as f32).collect()
+            }
+            GraySamples::F32(v) => {
+                let s = unit_m.unwrap_or(1.0);
+                v.iter().map(|&x| (f64::from(x) * s) as f32).collect()
+            }
+        };
+        return Ok(((t.width, t.height), m));
+    }
+    let map = crate::imageio::decode_depth_png(bytes, unit_m.unwrap_or(0.001), max_w, max_h)?;
+    Ok(((map.width, map.height), map.depth_m))
+}
+
+/// The bytes of `column` at row `index` of the parquet `file`, through the camera's cache in
+/// `cache` (one row group read per miss).
+fn image_row(
+    cache: &mut HashMap<String, ImageRows>,
+    frame: &Frame,
+    file: &std::path::Path,
+    column: &str,
+    index: u64,
+) -> Result<Vec<u8>> {
+    let cached = cache
+        .get_mut(&frame.camera)
+        .filter(|c| c.file == file && c.column == column);
+    if let Some(c) = cached
+        && let Some(b) = c.rows.remove(&index)
+    {
+        return Ok(b);
+    }
+    let t = Table::open(file)?;
+    let mut rows = HashMap::new();
+    t.for_each_row(&["index", column], Some(index..index + 1), |row| {
+        let i = get(row, "index").and_then(as_i64).and_then(|i| u64::try_from(i).ok());
+        match (i, get(row, column).and_then(image_bytes)) {
+            (Some(i), Some(b)) if i >= index => {
+                rows.insert(i, b.to_vec());
+            }
+            (Some(_), Some(_)) => {}
+            (i, _) => {
+                return Err(Error::Frame {
+                    frame_id: frame.id.clone(),
+                    msg: episode_msg(frame, format!(
+                        "row index {}: `{column}` holds no image bytes (expected struct<bytes, path>)",
+                        i.map_or("?".to_string(), |i| i.to_string())
+                    )),
+                    path: file.to_path_buf(),
+                });
+            }
+        }
+        Ok(true)
+    })?;
+    let bytes = rows.remove(&index).ok_or_else(|| Error::Frame {
+        frame_id: frame.id.clone(),
+        msg: episode_msg(frame, format!("no row with index {index} in this file")),
+        path: file.to_path_buf(),
+    })?;
+    cache.insert(
+        frame.camera.clone(),
+        ImageRows {
+            file: file.to_path_buf(),
+            column: column.to_string(),
+            rows,
+        },
+    );
+    Ok(bytes)
 }
 
 fn episode_msg(frame: &Frame, msg: String) -> String {

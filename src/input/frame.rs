@@ -4,6 +4,7 @@
 
 use crate::camera::Intrinsics;
 use crate::error::{Error, Result};
+pub use crate::input::depth_codes::DepthQuantization;
 use nalgebra::Matrix4;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -45,8 +46,10 @@ pub struct Frame {
     pub image: PathBuf,
     /// Where in `image` the frame's pixels are.
     pub image_at: ImageAt,
-    /// Resolved depth path, if any.
+    /// Resolved depth path, if any: a depth file, a LeRobot depth video or data parquet.
     pub depth: Option<PathBuf>,
+    /// Where in `depth` the frame's depth is, and how its values become metres.
+    pub depth_at: DepthAt,
     /// Image width, pixels (the camera's).
     pub width: u32,
     /// Image height, pixels (the camera's).
@@ -55,7 +58,7 @@ pub struct Frame {
     pub k: Intrinsics,
     /// Extrinsics, robot frame → camera frame: the camera's, or the frame's override.
     pub cam_from_robot: Matrix4<f64>,
-    /// Metres per 16-bit PNG depth unit (the camera's).
+    /// Metres per 16-bit PNG depth unit (the camera's; unused by LeRobot depth).
     pub depth_scale: f64,
     /// Episode name, passed through to the bank.
     pub episode: Option<String>,
@@ -85,6 +88,33 @@ pub enum ImageAt {
         column: String,
         /// The row's global `index`.
         index: u64,
+    },
+}
+
+/// Where a frame's depth is inside its `depth` file.
+#[derive(Clone, Debug, PartialEq)]
+pub enum DepthAt {
+    /// The whole file: a 16-bit grey PNG × `depth_scale`, or `.npy` metres.
+    File,
+    /// The frame at this presentation time (seconds, the file's own clock) of a LeRobot depth
+    /// video, whose 12-bit codes become metres by `quantization`.
+    VideoTime {
+        /// Presentation time, seconds.
+        time_s: f64,
+        /// How the codes map to metres.
+        quantization: DepthQuantization,
+    },
+    /// The depth image (lerobot's one-channel TIFF, or a 16-bit grey PNG) in column `column`
+    /// of the data parquet row whose `index` is `index`.
+    ParquetRow {
+        /// The depth feature's column.
+        column: String,
+        /// The row's global `index`.
+        index: u64,
+        /// Metres per stored unit (`depth_unit`: "mm" 0.001, "m" 1); `None` when the feature
+        /// records none: then 16-bit samples are millimetres and float samples metres, the
+        /// units lerobot's writer infers from them.
+        unit_m: Option<f64>,
     },
 }
 

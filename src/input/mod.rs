@@ -17,13 +17,17 @@ pub mod calibration;
 pub mod cameras;
 pub mod confine;
 pub mod decode;
+pub mod depth_codes;
 pub mod dir;
 pub mod frame;
 pub mod lerobot;
 pub mod parquet;
+pub mod tiff;
 pub mod video;
 
-pub use frame::{Actions, Camera, DEFAULT_DEPTH_SCALE, Dataset, Frame, ImageAt, LeRobotRow};
+pub use frame::{
+    Actions, Camera, DEFAULT_DEPTH_SCALE, Dataset, DepthAt, Frame, ImageAt, LeRobotRow,
+};
 
 use crate::error::Result;
 use std::ops::Range;

@@ -1,7 +1,8 @@
 //! Video frames from the `ffmpeg` command-line tool (Debian package `ffmpeg`).
 //!
 //! One [`VideoDecoder`] is one `ffmpeg` process decoding one file once, in order, from an
-//! optional start time: raw RGB8 frames come over a pipe (`-f rawvideo -pix_fmt rgb24`), and each
+//! optional start time: raw frames come over a pipe (`-f rawvideo`, `-pix_fmt rgb24` for colour
+//! or `gray12le` for LeRobot's 12-bit depth, [`VideoPixels`]), and each
 //! frame's presentation time from the `showinfo` filter's log on stderr (integer `pts` in the
 //! stream's time base, so no precision is lost to printing). `-copyts` keeps the file's own
 //! timestamps, so a frame's time is the one LeRobot's decoders compare with
@@ -43,16 +44,44 @@ fn missing_ffmpeg(program: &Path, e: &std::io::Error) -> String {
     )
 }
 
+/// The raw pixel format ffmpeg writes to the pipe.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum VideoPixels {
+    /// `rgb24`: 3 bytes a pixel, R, G, B.
+    Rgb24,
+    /// `gray12le`: one 16-bit little-endian sample a pixel holding a 12-bit value (0..=4095),
+    /// the format of LeRobot's depth videos.
+    Gray12le,
+}
+
+impl VideoPixels {
+    /// ffmpeg's `-pix_fmt` name.
+    pub fn ffmpeg_name(self) -> &'static str {
+        match self {
+            VideoPixels::Rgb24 => "rgb24",
+            VideoPixels::Gray12le => "gray12le",
+        }
+    }
+
+    /// Bytes a pixel.
+    pub fn bytes_per_pixel(self) -> usize {
+        match self {
+            VideoPixels::Rgb24 => 3,
+            VideoPixels::Gray12le => 2,
+        }
+    }
+}
+
 /// What the stderr thread reports per frame: its time (seconds) and, when logged, its size
 /// (W, H); or ffmpeg's own error messages.
 type LogEvent = Result<(f64, Option<(u32, u32)>), String>;
 
-/// One decoded frame: its presentation time in seconds and its RGB8 `[H, W, 3]` pixels.
+/// One decoded frame: its presentation time in seconds and its raw pixels.
 pub struct VideoFrame {
     /// Presentation time, seconds (the file's own clock).
     pub time_s: f64,
-    /// Row-major RGB8 pixels.
-    pub rgb: Vec<u8>,
+    /// Row-major pixels in the decoder's [`VideoPixels`] format.
+    pub bytes: Vec<u8>,
 }
 
 /// A running `ffmpeg` that decodes one video file forward from a start time.
@@ -60,6 +89,7 @@ pub struct VideoDecoder {
     path: PathBuf,
     width: u32,
     height: u32,
+    pixels: VideoPixels,
     child: Child,
     stdout: ChildStdout,
     /// Frame times and sizes from the stderr thread, in order; `Err` carries ffmpeg's own
@@ -76,10 +106,16 @@ pub struct VideoDecoder {
 }
 
 impl VideoDecoder {
-    /// Starts decoding `path` (frames of `width`×`height`) at `start_s` seconds (0 = the
-    /// beginning; otherwise ffmpeg seeks once to the keyframe before it and drops the frames
-    /// before `start_s`).
-    pub fn open(path: &Path, width: u32, height: u32, start_s: f64) -> Result<Self, String> {
+    /// Starts decoding `path` (frames of `width`×`height`, written as `pixels`) at `start_s`
+    /// seconds (0 = the beginning; otherwise ffmpeg seeks once to the keyframe before it and
+    /// drops the frames before `start_s`).
+    pub fn open(
+        path: &Path,
+        width: u32,
+        height: u32,
+        start_s: f64,
+        pixels: VideoPixels,
+    ) -> Result<Self, String> {
         let program = ffmpeg_program();
         let mut cmd = Command::new(&program);
         cmd.args(["-nostdin", "-hide_banner", "-loglevel", "info"]);
@@ -97,7 +133,7 @@ impl VideoDecoder {
                 "-fps_mode",
                 "passthrough",
             ])
-            .args(["-f", "rawvideo", "-pix_fmt", "rgb24", "pipe:1"])
+            .args(["-f", "rawvideo", "-pix_fmt", pixels.ffmpeg_name(), "pipe:1"])
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped());
@@ -110,6 +146,7 @@ impl VideoDecoder {
             path: path.to_path_buf(),
             width,
             height,
+            pixels,
             child,
             stdout,
             times,
@@ -134,11 +171,11 @@ impl VideoDecoder {
         if let Some(f) = self.pending.take() {
             return Ok(Some(f));
         }
-        let bytes = self.width as usize * self.height as usize * 3;
-        let mut rgb = vec![0u8; bytes];
+        let bytes = self.width as usize * self.height as usize * self.pixels.bytes_per_pixel();
+        let mut data = vec![0u8; bytes];
         let mut got = 0;
         while got < bytes {
-            match self.stdout.read(&mut rgb[got..]) {
+            match self.stdout.read(&mut data[got..]) {
                 Ok(0) => break,
                 Ok(n) => got += n,
                 Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
@@ -154,8 +191,12 @@ impl VideoDecoder {
         }
         if got < bytes {
             return Err(format!(
-                "ffmpeg wrote {got} bytes of a frame, not {bytes} ({}x{} RGB): is the video {}x{}?",
-                self.width, self.height, self.width, self.height
+                "ffmpeg wrote {got} bytes of a frame, not {bytes} ({}x{} {}): is the video {}x{}?",
+                self.width,
+                self.height,
+                self.pixels.ffmpeg_name(),
+                self.width,
+                self.height
             ));
         }
         let time_s = match self.times.recv() {
@@ -170,7 +211,10 @@ impl VideoDecoder {
             Err(_) => return Err("ffmpeg's log ended before its frames".into()),
         };
         self.last_time_s = Some(time_s);
-        Ok(Some(VideoFrame { time_s, rgb }))
+        Ok(Some(VideoFrame {
+            time_s,
+            bytes: data,
+        }))
     }
 
     /// The frame whose time is within `tolerance_s` of `time_s`, reading forward to it.
@@ -181,7 +225,7 @@ impl VideoDecoder {
         if let Some(last) = &self.last_served
             && (last.time_s - time_s).abs() <= tolerance_s
         {
-            return Ok(last.rgb.clone());
+            return Ok(last.bytes.clone());
         }
         loop {
             let Some(frame) = self.next_frame()? else {
@@ -193,9 +237,9 @@ impl VideoDecoder {
                 ));
             };
             if (frame.time_s - time_s).abs() <= tolerance_s {
-                let rgb = frame.rgb.clone();
+                let bytes = frame.bytes.clone();
                 self.last_served = Some(frame);
-                return Ok(rgb);
+                return Ok(bytes);
             }
             if frame.time_s > time_s {
                 let next = frame.time_s;

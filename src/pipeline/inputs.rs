@@ -15,7 +15,7 @@
 
 use crate::digest::file_blake3;
 use crate::error::{Error, Result};
-use crate::input::{Frame, ImageAt};
+use crate::input::{DepthAt, Frame, ImageAt};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -53,9 +53,39 @@ impl InputDigests {
         match &f.depth {
             Some(d) => {
                 field(h, relative(root, d).as_bytes());
-                field(h, &self.file(d, false, &f.id)?);
+                let shared = !matches!(f.depth_at, DepthAt::File);
+                field(h, &self.file(d, shared, &f.id)?);
             }
             None => field(h, b""),
+        }
+        match &f.depth_at {
+            DepthAt::File => {} // as before sensor depth, so older banks keep their digests
+            DepthAt::VideoTime {
+                time_s,
+                quantization: q,
+            } => {
+                field(h, b"depth video");
+                field(
+                    h,
+                    &f64s(&[
+                        *time_s,
+                        q.depth_min_m,
+                        q.depth_max_m,
+                        q.shift_m,
+                        f64::from(u8::from(q.use_log)),
+                    ]),
+                );
+            }
+            DepthAt::ParquetRow {
+                column,
+                index,
+                unit_m,
+            } => {
+                field(h, b"depth image");
+                field(h, column.as_bytes());
+                field(h, &index.to_le_bytes());
+                field(h, &f64s(&[unit_m.unwrap_or(f64::NAN)]));
+            }
         }
         let k = &f.k;
         let numbers: Vec<f64> = [f64::from(f.width), f64::from(f.height)]

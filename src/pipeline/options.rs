@@ -189,6 +189,12 @@ impl GenerateOptions {
         let Some(g) = &self.geometry else {
             return Ok(None);
         };
+        let sensor = !self.lerobot.depth_keys.is_empty();
+        if sensor && (g.model || g.kind == Some(GeometryKind::Moge)) {
+            return Err(Error::Config(
+                "--depth-key (the dataset's sensor depth) replaces --model and --geometry moge: give one or the other".into(),
+            ));
+        }
         let kind = match (g.kind, g.model) {
             (Some(GeometryKind::Depth), true) => {
                 return Err(Error::Config(
@@ -201,9 +207,9 @@ impl GenerateOptions {
                 ));
             }
             (_, true) => GeometryKind::Moge,
-            (_, false) if format == InputFormat::LeRobot => {
+            (_, false) if format == InputFormat::LeRobot && !sensor => {
                 return Err(Error::Config(format!(
-                    "{} is a LeRobot dataset, which has no depth files: give a geometry model with --model MODEL.onnx (MoGe-2; docs/GEOMETRY.md)",
+                    "{} is a LeRobot dataset: give its sensor depth with --depth-key [CAMERA=]DEPTH_KEY (a depth feature, lerobot >= 0.6; docs/LEROBOT.md) or a geometry model with --model MODEL.onnx (MoGe-2; docs/GEOMETRY.md)",
                     self.dataset.display()
                 )));
             }

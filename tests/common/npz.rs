@@ -50,6 +50,10 @@ fn parse_npy(bytes: &[u8]) -> Array {
     let body = &bytes[start + len..];
     let data: Vec<f64> = match descr.as_str() {
         "|u1" | "<u1" => body.iter().map(|&b| f64::from(b)).collect(),
+        "<u2" => body
+            .chunks_exact(2)
+            .map(|c| f64::from(u16::from_le_bytes(c.try_into().unwrap())))
+            .collect(),
         "<i8" => body
             .chunks_exact(8)
             .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f64)

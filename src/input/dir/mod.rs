@@ -6,7 +6,7 @@
 
 use super::cameras::{check_keys, parse_cameras, pose_from, repeated_key};
 use super::confine::{Confinement, read_regular, resolve};
-use super::frame::{Actions, Camera, Dataset, Frame, ImageAt};
+use super::frame::{Actions, Camera, Dataset, DepthAt, Frame, ImageAt};
 use crate::camera::Intrinsics;
 use crate::error::{Error, Result};
 use serde_json::Value;
@@ -420,6 +420,7 @@ fn parse_frame(
         image,
         image_at: ImageAt::File,
         depth,
+        depth_at: DepthAt::File,
         width: camera.width,
         height: camera.height,
         k,

@@ -24,6 +24,8 @@ pub(super) struct CameraPlan {
     pub(super) pose_column: Option<String>,
     /// Scale per axis of column K to the video size.
     pub(super) k_scale: Option<((u32, u32), (u32, u32))>,
+    /// The camera's depth feature (`--depth-key`), if any.
+    pub(super) depth: Option<super::depth::DepthPlan>,
 }
 
 fn pick_column(
@@ -135,6 +137,7 @@ pub(super) fn camera_plan(
         k_column,
         pose_column,
         k_scale,
+        depth: None,
     })
 }
 

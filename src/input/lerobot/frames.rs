@@ -7,7 +7,7 @@ use super::episodes::Episode;
 use super::rows::RowData;
 use crate::error::{Error, Result};
 use crate::input::decode::TOLERANCE_S;
-use crate::input::frame::{Actions, Frame, ImageAt, LeRobotRow};
+use crate::input::frame::{Actions, DepthAt, Frame, ImageAt, LeRobotRow};
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -45,6 +45,13 @@ impl Opened {
         let (image, image_at) = self
             .pixels_of(e, cam, row, index)
             .map_err(|m| err(m, &e.data_file))?;
+        let depth = match &cam.depth {
+            None => None,
+            Some(plan) => Some(
+                self.depth_of(plan, e, row, index)
+                    .map_err(|m| err(m, &e.data_file))?,
+            ),
+        };
         let instruction = self
             .meta
             .tasks
@@ -73,7 +80,8 @@ impl Opened {
             camera: cam.key.clone(),
             image,
             image_at,
-            depth: None,
+            depth_at: depth.as_ref().map_or(DepthAt::File, |d| d.at.clone()),
+            depth: depth.map(|d| d.file),
             width: cam.width,
             height: cam.height,
             k,

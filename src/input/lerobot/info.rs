@@ -1,6 +1,7 @@
 //! `meta/info.json` of a LeRobot dataset: version, fps, features and the path templates.
 
 use crate::error::{Error, Result};
+use crate::input::depth_codes::DepthQuantization;
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -33,12 +34,31 @@ pub struct Feature {
     pub shape: Vec<usize>,
     /// `names` when it is a flat list of strings (e.g. `["height", "width", "channels"]`).
     pub names: Option<Vec<String>>,
+    /// What its `info` says of a depth map (lerobot 0.6, `info.is_depth_map`); `None` for
+    /// every other feature.
+    pub depth: Option<DepthInfo>,
+}
+
+/// A depth feature's `info` (lerobot 0.6).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DepthInfo {
+    /// A video's code-to-metres map (`video.depth_min`, `video.depth_max`, `video.shift`,
+    /// `video.use_log`; each absent one takes lerobot's default).
+    pub quantization: DepthQuantization,
+    /// `depth_unit` in metres per stored unit: "mm" 0.001, "m" 1 (`None` when absent).
+    pub unit_m: Option<f64>,
 }
 
 impl Feature {
-    /// Whether the feature is a camera (`video` or `image`).
+    /// Whether the feature is a camera (`video` or `image`), not a depth map.
     pub fn is_visual(&self) -> bool {
-        self.dtype == "video" || self.dtype == "image"
+        (self.dtype == "video" || self.dtype == "image") && self.depth.is_none()
+    }
+
+    /// Whether the feature is a depth map (`video` or `image` whose `info.is_depth_map` is
+    /// true).
+    pub fn is_depth(&self) -> bool {
+        (self.dtype == "video" || self.dtype == "image") && self.depth.is_some()
     }
 
     /// `(width, height)` of a visual feature, from its shape and names (HWC unless the names
@@ -181,6 +201,10 @@ impl Info {
                     msg: format!(
                         "`{key}` {} (expected {what}); the dataset's {what} features: {}",
                         match found {
+                            Some(f) if f.is_depth() => format!(
+                                "is a `{}` depth feature (info.is_depth_map) of shape {:?}",
+                                f.dtype, f.shape
+                            ),
                             Some(f) => format!("is a `{}` feature of shape {:?}", f.dtype, f.shape),
                             None => "is not a feature of this dataset".into(),
                         },
@@ -232,7 +256,60 @@ fn parse_feature(v: &Value) -> std::result::Result<Feature, String> {
         dtype,
         shape,
         names,
+        depth: parse_depth_info(v)?,
     })
+}
+
+/// The depth part of a feature's `info` (or the legacy `video_info`): `None` unless
+/// `is_depth_map` (or `video.is_depth_map`) is true, as lerobot's `depth_keys` decides.
+fn parse_depth_info(v: &Value) -> std::result::Result<Option<DepthInfo>, String> {
+    let info = v.get("info").and_then(Value::as_object);
+    let legacy = v.get("video_info").and_then(Value::as_object);
+    let flag = |o: Option<&serde_json::Map<String, Value>>, k: &str| {
+        o.and_then(|o| o.get(k)).and_then(Value::as_bool) == Some(true)
+    };
+    if !(flag(info, "is_depth_map")
+        || flag(info, "video.is_depth_map")
+        || flag(legacy, "video.is_depth_map"))
+    {
+        return Ok(None);
+    }
+    let get = |k: &str| info.and_then(|o| o.get(k)).filter(|x| !x.is_null());
+    let d = DepthQuantization::default();
+    let number = |k: &str, default: f64| match get(k) {
+        None => Ok(default),
+        Some(x) => x
+            .as_f64()
+            .ok_or_else(|| format!("info `{k}` must be a number (metres), found {x}")),
+    };
+    let quantization = DepthQuantization {
+        depth_min_m: number("video.depth_min", d.depth_min_m)?,
+        depth_max_m: number("video.depth_max", d.depth_max_m)?,
+        shift_m: number("video.shift", d.shift_m)?,
+        use_log: match get("video.use_log") {
+            None => d.use_log,
+            Some(x) => x
+                .as_bool()
+                .ok_or_else(|| format!("info `video.use_log` must be true or false, found {x}"))?,
+        },
+    };
+    quantization
+        .validate()
+        .map_err(|m| format!("depth quantization: {m}"))?;
+    let unit_m = match get("depth_unit") {
+        None => None,
+        Some(Value::String(u)) if u == "mm" => Some(0.001),
+        Some(Value::String(u)) if u == "m" => Some(1.0),
+        Some(x) => {
+            return Err(format!(
+                "info `depth_unit` must be \"mm\" or \"m\", found {x}"
+            ));
+        }
+    };
+    Ok(Some(DepthInfo {
+        quantization,
+        unit_m,
+    }))
 }
 
 /// Fills a Python format template such as `data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet`
@@ -310,6 +387,7 @@ mod tests {
             dtype: "video".into(),
             shape: vec![3, 48, 64],
             names: Some(vec!["channels".into(), "height".into(), "width".into()]),
+            depth: None,
         };
         assert_eq!(f.image_size(), Some((64, 48)));
         let f = Feature {

@@ -13,6 +13,7 @@
 //! from the row groups whose `index` statistics meet them.
 
 mod camera_plan;
+mod depth;
 pub mod episodes;
 mod frames;
 pub mod info;
@@ -62,8 +63,10 @@ pub struct Opened {
 pub fn open(root: &Path, opts: &LeRobotOptions) -> Result<Opened> {
     let info = Info::read(root)?;
     let keys = camera_keys(&info, opts)?;
+    let depths = depth::pair_depth(&keys, &info, opts)?;
     let video_keys: Vec<String> = keys
         .iter()
+        .chain(depths.iter().flatten().map(|d| &d.key))
         .filter(|k| info.features[k.as_str()].dtype == "video")
         .cloned()
         .collect();
@@ -80,7 +83,8 @@ pub fn open(root: &Path, opts: &LeRobotOptions) -> Result<Opened> {
     };
     let cameras = keys
         .iter()
-        .map(|k| camera_plan(k, &info, &table, opts))
+        .zip(depths)
+        .map(|(k, depth)| camera_plan(k, &info, &table, opts).map(|c| CameraPlan { depth, ..c }))
         .collect::<Result<Vec<_>>>()?;
     let has_action = float_vector(&info, "action")?;
     let has_state = float_vector(&info, "observation.state")?;
@@ -116,7 +120,7 @@ pub fn open(root: &Path, opts: &LeRobotOptions) -> Result<Opened> {
 }
 
 /// The camera keys of a run: `--camera` (each checked to be a visual feature), or every
-/// visual feature of the dataset.
+/// visual feature of the dataset (depth features are not cameras: `--depth-key` pairs them).
 fn camera_keys(info: &Info, opts: &LeRobotOptions) -> Result<Vec<String>> {
     let keys: Vec<String> = if opts.cameras.is_empty() {
         info.features
@@ -129,7 +133,7 @@ fn camera_keys(info: &Info, opts: &LeRobotOptions) -> Result<Vec<String>> {
     };
     if keys.is_empty() {
         return Err(Error::Dataset {
-            msg: "the dataset has no video or image feature".into(),
+            msg: "the dataset has no video or image feature (other than depth maps)".into(),
             path: info.path.clone(),
         });
     }
@@ -205,7 +209,7 @@ impl Opened {
             frames.push(self.frame(pos, &self.meta.episodes[ep_pos], j, cam, &data)?);
         }
         let chunk = self.opts.chunk;
-        let source = serde_json::json!({
+        let mut source = serde_json::json!({
             "kind": "lerobot",
             "codebase_version": self.info.version.name(),
             "fps": self.info.fps,
@@ -222,6 +226,14 @@ impl Opened {
             },
             "tasks": self.meta.tasks.iter().map(|(i, t)| (i.to_string(), t.clone())).collect::<BTreeMap<_, _>>(),
         });
+        let depth_keys: BTreeMap<&str, &str> = self
+            .cameras
+            .iter()
+            .filter_map(|c| c.depth.as_ref().map(|d| (c.key.as_str(), d.key.as_str())))
+            .collect();
+        if !depth_keys.is_empty() {
+            source["depth_keys"] = serde_json::json!(depth_keys);
+        }
         Ok(Dataset {
             root: self.root.clone(),
             cameras: BTreeMap::new(),

@@ -73,6 +73,9 @@ pub struct LeRobotOptions {
     pub episodes: Option<EpisodeRange>,
     /// `--chunk T`: action rows per frame.
     pub chunk: usize,
+    /// `--depth-key [CAMERA=]DEPTH_KEY`: each camera's depth feature (lerobot 0.6,
+    /// `info.is_depth_map`), the sensor depth that replaces a geometry model.
+    pub depth_keys: Vec<CameraColumn>,
 }
 
 impl Default for LeRobotOptions {
@@ -87,6 +90,7 @@ impl Default for LeRobotOptions {
             every: 1,
             episodes: None,
             chunk: DEFAULT_CHUNK,
+            depth_keys: Vec::new(),
         }
     }
 }
@@ -113,6 +117,7 @@ impl LeRobotOptions {
         flag(self.every != d.every, "--every");
         flag(self.episodes.is_some(), "--episodes");
         flag(self.chunk != d.chunk, "--chunk");
+        flag(!self.depth_keys.is_empty(), "--depth-key");
         out
     }
 }
