@@ -255,3 +255,68 @@ fn episode_msg(frame: &Frame, msg: String) -> String {
         None => msg,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A one-strip little-endian TIFF, as PIL writes lerobot's depth images.
+    fn tiff(w: u16, h: u16, bits: u16, format: u16, data: &[u8]) -> Vec<u8> {
+        let mut b = b"II*\0".to_vec();
+        b.extend(8u32.to_le_bytes());
+        let tags: [(u16, u16, u32); 6] = [
+            (256, 3, u32::from(w)),
+            (257, 3, u32::from(h)),
+            (258, 3, u32::from(bits)),
+            (273, 4, 8 + 2 + 6 * 12 + 4),
+            (279, 4, data.len() as u32),
+            (339, 3, u32::from(format)),
+        ];
+        b.extend((tags.len() as u16).to_le_bytes());
+        for (tag, kind, v) in tags {
+            b.extend(tag.to_le_bytes());
+            b.extend(kind.to_le_bytes());
+            b.extend(1u32.to_le_bytes());
+            b.extend(v.to_le_bytes());
+        }
+        b.extend(0u32.to_le_bytes());
+        b.extend(data);
+        b
+    }
+
+    #[test]
+    fn depth_images_follow_their_unit() {
+        let mm: Vec<u8> = [0u16, 1500].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let m: Vec<u8> = [0.25f32, 2.0]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        let cases = [
+            (tiff(2, 1, 16, 1, &mm), None, [0.0, 1.5]), // lerobot's "mm" for uint16
+            (tiff(2, 1, 16, 1, &mm), Some(0.0005), [0.0, 0.75]),
+            (tiff(2, 1, 32, 3, &m), None, [0.25, 2.0]), // "m" for float
+            (tiff(2, 1, 32, 3, &m), Some(0.001), [0.00025, 0.002]),
+        ];
+        for (bytes, unit, want) in cases {
+            let (size, d) = depth_image_metres(&bytes, unit, 2, 1).unwrap();
+            assert_eq!(size, (2, 1));
+            for (a, b) in d.iter().zip(want) {
+                assert!(
+                    (f64::from(*a) - b).abs() < 1e-7,
+                    "{unit:?}: {d:?} vs {want:?}"
+                );
+            }
+        }
+        let mut png = Vec::new();
+        image::ImageBuffer::<image::Luma<u16>, _>::from_raw(2, 1, vec![0u16, 1500])
+            .unwrap()
+            .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+            .unwrap();
+        let (_, d) = depth_image_metres(&png, Some(0.001), 2, 1).unwrap();
+        assert_eq!(d, vec![0.0, 1.5]);
+        assert!(
+            depth_image_metres(&png, None, 1, 1).is_err(),
+            "larger than its camera"
+        );
+    }
+}
