@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::process::Command;
 
 const COMMANDS: &[&str] = &[
-    "generate", "verify", "inspect", "index", "geometry", "doctor", "preview",
+    "generate", "verify", "inspect", "index", "geometry", "doctor", "preview", "export",
 ];
 const BEGIN: &str = "<!-- BEGIN GENERATED HELP -->";
 const END: &str = "<!-- END GENERATED HELP -->";

@@ -26,8 +26,7 @@ pub mod tiff;
 pub mod video;
 
 pub use frame::{
-    Actions, Camera, DEFAULT_DEPTH_SCALE, Dataset, DepthAt, EpisodeSpan, Frame, ImageAt,
-    LeRobotRow,
+    Actions, Camera, DEFAULT_DEPTH_SCALE, Dataset, DepthAt, EpisodeSpan, Frame, ImageAt, LeRobotRow,
 };
 
 use crate::error::Result;
