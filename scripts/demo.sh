@@ -36,6 +36,9 @@ if [ "$DATASET" = fixtures/tabletop ]; then
     --model fixtures/models/plane.onnx --overwrite
   "$VB" verify "$OUT-lerobot"
   "$VB" preview "$OUT-lerobot" --frames 2 --masks --out "$OUT-lerobot-preview.png"
+  echo "== export the LeRobot bank back into a LeRobot v3.0 dataset (originals + one copy per view)"
+  rm -rf "$OUT-lerobot-export"
+  "$VB" export "$OUT-lerobot" --to lerobot --out "$OUT-lerobot-export" --repo-id local/tabletop-aug
   rm -rf runs/demo-lerobot
   "$VT" train --bank "$OUT-lerobot" --variant oc-vla++ --generator flow --steps 20 --batch 8 --out runs/demo-lerobot
 fi

@@ -95,7 +95,14 @@ fn mat(m: &nalgebra::Matrix4<f64>) -> Vec<f64> {
 
 /// The expected rows, computed from the bank independently of the exporter: rows are
 /// `cameras.len()` consecutive frames; copy c of row r is global index c·R + r.
-fn expected(bank: &Path, cameras: &[&str], dir: &Path, fps: f64, tasks: &[String]) -> Value {
+fn expected(
+    bank: &Path,
+    cameras: &[&str],
+    dir: &Path,
+    fps: f64,
+    tasks: &[String],
+    masks: bool,
+) -> Value {
     let index = read_index(bank).unwrap();
     let (w, h, k) = (index.width, index.height, index.views as usize);
     let frames: Vec<BankFrame> = read_frames(bank).unwrap().map(Result::unwrap).collect();
@@ -160,6 +167,22 @@ fn expected(bank: &Path, cameras: &[&str], dir: &Path, fps: f64, tasks: &[String
                     cam.to_string(),
                     json!({"want": png(copy), "others": (0..=k).filter(|&o| o != copy).map(png).collect::<Vec<_>>()}),
                 );
+                if masks {
+                    let mask_png = dir.join(format!("mask-{copy}-{r}-{c}.png"));
+                    let rgb: Vec<u8> = if copy == 0 {
+                        vec![255; f.source_image.len()]
+                    } else {
+                        f.masks[copy - 1]
+                            .iter()
+                            .flat_map(|&v| [if v != 0 { 255 } else { 0 }; 3])
+                            .collect()
+                    };
+                    write_png(&mask_png, &rgb, w, h);
+                    images.insert(
+                        format!("viewbank.{cam}.mask"),
+                        json!({"want": mask_png, "others": []}),
+                    );
+                }
                 floats.insert(format!("viewbank.{cam}.cam_from_robot"), json!(mat(&m)));
                 let km = f.intrinsics.matrix();
                 floats.insert(
@@ -248,7 +271,7 @@ fn lerobot_bank_exports_loads_trains_and_reads_back() {
     assert_eq!(summary["source_episodes"], 2);
     assert_eq!(summary["views"], 2);
     let cams = ["observation.images.front", "observation.images.side"];
-    let exp = expected(&bank, &cams, tmp.path(), 10.0, &fixture_tasks());
+    let exp = expected(&bank, &cams, tmp.path(), 10.0, &fixture_tasks(), false);
     let exp_path = tmp.path().join("expected.json");
     std::fs::write(&exp_path, exp.to_string()).unwrap();
     for v in ["0.4.4", "0.6.1"] {
@@ -360,7 +383,15 @@ fn directory_bank_exports_with_fps_and_loads() {
             "local/viewbank-test",
             "--vcodec",
             "h264",
+            "--masks",
         ],
+    );
+    let info: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("meta/info.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        info["features"]["viewbank.observation.image.mask"]["dtype"], "video",
+        "{info}"
     );
     assert_eq!(
         summary["cameras"],
@@ -378,7 +409,14 @@ fn directory_bank_exports_with_fps_and_loads() {
         }
         t
     };
-    let exp = expected(&bank, &["observation.image"], tmp.path(), 10.0, &tasks);
+    let exp = expected(
+        &bank,
+        &["observation.image"],
+        tmp.path(),
+        10.0,
+        &tasks,
+        true,
+    );
     let exp_path = tmp.path().join("expected.json");
     std::fs::write(&exp_path, exp.to_string()).unwrap();
     check_with("0.6.1", &out, &exp_path);

@@ -48,6 +48,12 @@ pub struct ExportArgs {
     /// frames not selected) instead of refusing; the summary lists them.
     #[arg(long)]
     pub drop_incomplete: bool,
+    /// Add each camera's validity mask (white = a point reached the pixel; all white for the
+    /// originals) as its own video feature `viewbank.<camera>.mask`. lerobot classifies every
+    /// video feature as a camera, so a policy trained with lerobot-train would take the masks
+    /// as inputs: leave this off for lerobot-train, use it for your own loaders.
+    #[arg(long)]
+    pub masks: bool,
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     pub json: bool,
@@ -82,6 +88,7 @@ impl ExportArgs {
             vcodec: self.vcodec,
             cameras: self.cameras.clone(),
             drop_incomplete: self.drop_incomplete,
+            masks: self.masks,
         };
         let progress = super::progress::reporter(self.quiet || self.json);
         let summary = export(&opts, progress.as_ref())

@@ -87,9 +87,13 @@ struct DataBuffer {
     values: Vec<Vec<f64>>,
 }
 
-/// A camera's current video file.
+/// A camera's (or a camera's mask's) current video file.
 struct Video {
     key: String,
+    /// The camera (position in the plan's cameras) whose frames, or mask, this video holds.
+    camera: usize,
+    /// Whether it holds the camera's validity mask instead of its frames.
+    mask: bool,
     encoder: Option<Encoder>,
     file_seq: usize,
     frames_in_file: u64,
@@ -151,6 +155,7 @@ impl<'a> LeRobotWriter<'a> {
         bank: &Path,
         plan: &'a ExportPlan,
         encoder: &'static str,
+        masks: bool,
         progress: &'a dyn Progress,
     ) -> Self {
         let mut numerics = Vec::new();
@@ -176,18 +181,27 @@ impl<'a> LeRobotWriter<'a> {
         for k in ["frame_index", "episode_index", "index", "task_index"] {
             numerics.push(Numeric::new(k, Kind::Int));
         }
-        let videos = plan
+        let video = |key: String, camera: usize, mask: bool| Video {
+            key,
+            camera,
+            mask,
+            encoder: None,
+            file_seq: 0,
+            frames_in_file: 0,
+            stats: ImageStats::default(),
+            files: 0,
+        };
+        let mut videos: Vec<Video> = plan
             .cameras
             .iter()
-            .map(|(_, key)| Video {
-                key: key.clone(),
-                encoder: None,
-                file_seq: 0,
-                frames_in_file: 0,
-                stats: ImageStats::default(),
-                files: 0,
-            })
+            .enumerate()
+            .map(|(c, (_, key))| video(key.clone(), c, false))
             .collect();
+        if masks {
+            for (c, (_, key)) in plan.cameras.iter().enumerate() {
+                videos.push(video(format!("viewbank.{key}.mask"), c, true));
+            }
+        }
         let task_index = plan.tasks.iter().map(|(i, t)| (t.clone(), *i)).collect();
         let n = numerics.len();
         LeRobotWriter {
@@ -351,28 +365,39 @@ impl<'a> LeRobotWriter<'a> {
             let a = first.actions.as_deref().unwrap_or_default();
             values.push(f64s(&a[..d.min(a.len())]));
         }
-        for (vi, (pos, _)) in self.plan.cameras.iter().enumerate() {
-            let rec = &row.frames[*pos].record;
-            let (rgb, cam_from_robot) = if copy == 0 {
-                (&rec.source_image, rec.cam_from_robot)
-            } else {
-                (&rec.views[copy - 1], rec.cam_k_from_robot[copy - 1])
+        for v in &mut self.videos {
+            let rec = &row.frames[self.plan.cameras[v.camera].0].record;
+            let rgb: std::borrow::Cow<[u8]> = match (v.mask, copy) {
+                (false, 0) => (&rec.source_image[..]).into(),
+                (false, k) => (&rec.views[k - 1][..]).into(),
+                // The original frame is valid everywhere.
+                (true, 0) => vec![255u8; rec.source_image.len()].into(),
+                (true, k) => rec.masks[k - 1]
+                    .iter()
+                    .flat_map(|&m| [if m != 0 { 255u8 } else { 0 }; 3])
+                    .collect::<Vec<u8>>()
+                    .into(),
             };
-            let v = &mut self.videos[vi];
-            v.stats.push(rgb);
+            v.stats.push(&rgb);
             if let Some(e) = v.encoder.as_mut() {
-                e.push(rgb)?;
+                e.push(&rgb)?;
             }
             v.frames_in_file += 1;
+        }
+        for (pos, _) in &self.plan.cameras {
+            let rec = &row.frames[*pos].record;
+            let cam_from_robot = if copy == 0 {
+                rec.cam_from_robot
+            } else {
+                rec.cam_k_from_robot[copy - 1]
+            };
             let m: Vec<f64> = (0..16).map(|i| cam_from_robot[(i / 4, i % 4)]).collect();
             values.push(m);
             let k = rec.intrinsics.matrix();
             values.push((0..9).map(|i| k[(i / 3, i % 3)]).collect());
         }
-        let source_episode = match &self.plan.source {
-            super::rows::RowSource::LeRobot { .. } => row.episode,
-            super::rows::RowSource::Dir => row.episode,
-        };
+        // LeRobot's episode_index, or the episode's position among the bank's (directory).
+        let source_episode = row.episode;
         let task = *self.task_index.get(&row.task).unwrap_or(&0);
         values.push(vec![copy as f64]);
         values.push(vec![source_episode as f64]);

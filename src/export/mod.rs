@@ -48,6 +48,8 @@ pub struct ExportOptions {
     pub cameras: Vec<String>,
     /// Leave out episodes the bank does not hold whole instead of refusing.
     pub drop_incomplete: bool,
+    /// Add each camera's validity mask as a video feature `viewbank.<camera>.mask`.
+    pub masks: bool,
 }
 
 /// An episode left out of the export.
@@ -142,7 +144,8 @@ pub fn export(opts: &ExportOptions, progress: &dyn Progress) -> Result<ExportSum
     }
     std::fs::create_dir_all(&tmp).map_err(|e| Error::io("creating", &tmp, e))?;
     progress.start((plan.rows() * (plan.views + 1)) as u64);
-    let written = lerobot::LeRobotWriter::new(&tmp, &opts.bank, &plan, encoder, progress).write();
+    let written =
+        lerobot::LeRobotWriter::new(&tmp, &opts.bank, &plan, encoder, opts.masks, progress).write();
     let finished = written.and_then(|files| {
         if opts.out.is_dir() {
             std::fs::remove_dir(&opts.out).map_err(|e| Error::io("replacing", &opts.out, e))?;
