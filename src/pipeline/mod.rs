@@ -30,6 +30,7 @@ pub mod plan;
 mod pool;
 mod render;
 mod resume;
+mod spans;
 mod stages;
 mod summary;
 mod writer;

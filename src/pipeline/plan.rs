@@ -2,10 +2,10 @@
 //! shard holds ([`ShardLayout`], the one range formula) and how many threads, frames in flight
 //! and recycled buffers the run uses ([`Budget`]).
 
-use super::episodes::{self, Choices, SlotView};
 use super::inputs::InputDigests;
 use super::options::CheckedOptions;
 use super::pool::Buffers;
+use super::spans::{self as episodes, Choices, SlotView};
 use crate::bank::shard::MAX_HEADER_BYTES;
 use crate::config::BankConfig;
 use crate::error::{Error, Result};
