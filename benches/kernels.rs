@@ -5,7 +5,7 @@
 //! time per iteration, so ns per point = time / elements.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use criterion::{Criterion, Throughput, criterion_group};
 use std::borrow::Cow;
 use std::hint::black_box;
 use viewbank::camera::Intrinsics;
@@ -170,5 +170,69 @@ fn benches(c: &mut Criterion) {
     g.finish();
 }
 
+/// `KERNELS_ONCE=splat|mesh|setup`: builds the scene and runs the 10 views once (or not at
+/// all, for `setup`) instead of the criterion benches, so an instruction counter measures one
+/// pass: `KERNELS_ONCE=mesh valgrind --tool=cachegrind target/release/deps/kernels-…`, minus
+/// the same with `setup`.
+fn once(which: &str) {
+    let (depth, rgb, k) = scene();
+    let n = (W * H) as usize;
+    let mut rng = frame_rng(0, "bench");
+    let bounds = PerturbationBounds::default();
+    let views: Vec<_> = (0..10).map(|_| bounds.sample(&mut rng)).collect();
+    let (mut out, mut mask) = (vec![0u8; 3 * n], vec![0u8; n]);
+    let cloud = PointCloud::from_depth(&depth, &rgb, W, H, &k);
+    let surface = MeshSurface::from_depth(&depth, &rgb, W, H, &k);
+    let (mut valid, mut digest) = (0u64, 0xcbf2_9ce4_8422_2325u64);
+    // KERNELS_DIGEST=1: also a digest of every view's bytes (to check that a change keeps them).
+    let digests = std::env::var_os("KERNELS_DIGEST").is_some();
+    let mut fold = |out: &[u8], mask: &[u8]| {
+        if !digests {
+            return;
+        }
+        for &b in out.iter().chain(mask) {
+            digest = (digest ^ u64::from(b)).wrapping_mul(0x100_0000_01b3);
+        }
+    };
+    match which {
+        "splat" => {
+            let mut scratch = SplatScratch::default();
+            for v in &views {
+                valid += splat_view(&cloud, v, &k, W, H, &mut scratch, &mut out, &mut mask);
+                fold(&out, &mask);
+            }
+        }
+        "mesh" => {
+            let params = MeshParams::default();
+            let mut scratch = MeshScratch::default();
+            for v in &views {
+                valid += render_mesh_view(
+                    &surface,
+                    v,
+                    &k,
+                    W,
+                    H,
+                    &params,
+                    &mut scratch,
+                    &mut out,
+                    &mut mask,
+                );
+                fold(&out, &mask);
+            }
+        }
+        "setup" => {}
+        other => panic!("KERNELS_ONCE must be splat, mesh or setup, not {other}"),
+    }
+    println!("{which}: {valid} valid pixels over 10 views, FNV-1a of the outputs {digest:016x}");
+}
+
 criterion_group!(kernels, benches);
-criterion_main!(kernels);
+
+fn main() {
+    if let Ok(which) = std::env::var("KERNELS_ONCE") {
+        once(&which);
+        return;
+    }
+    kernels();
+    Criterion::default().configure_from_args().final_summary();
+}
