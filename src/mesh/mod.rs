@@ -65,6 +65,7 @@
 //! live in a [`MeshScratch`] that a worker reuses across views.
 
 mod raster;
+mod simd;
 mod topology;
 
 #[cfg(test)]
@@ -269,7 +270,6 @@ impl MeshSurface {
 /// A z-buffer entry is one `u64`: `(u32::MAX − bits(1/z)) << 32 | rgb` (1/z as positive f32
 /// bits order like the values, so a smaller key is nearer), [`EMPTY`] when uncovered. A sample
 /// is replaced only by a strictly nearer one, in drawing order.
-#[derive(Default)]
 pub struct MeshScratch {
     keys: Vec<u64>,
     /// Whether every key is [`EMPTY`] (the resolve pass leaves them so).
@@ -278,12 +278,31 @@ pub struct MeshScratch {
     vx: Vec<i32>,
     vy: Vec<i32>,
     viz: Vec<f32>,
+    /// Instruction-set level of the quad fast path, detected once per scratch.
+    level: simd::Level,
     /// Test builds: how many triangles covered each sample (before the depth test).
     #[cfg(test)]
     hits: Vec<u32>,
     /// Test builds: draw every quad through the general per-triangle raster.
     #[cfg(test)]
     general_only: bool,
+}
+
+impl Default for MeshScratch {
+    fn default() -> Self {
+        MeshScratch {
+            keys: Vec::new(),
+            clean: false,
+            vx: Vec::new(),
+            vy: Vec::new(),
+            viz: Vec::new(),
+            level: simd::best(),
+            #[cfg(test)]
+            hits: Vec::new(),
+            #[cfg(test)]
+            general_only: false,
+        }
+    }
 }
 
 const EMPTY: u64 = u64::MAX;
@@ -350,7 +369,14 @@ pub fn render_mesh_view(
             #[cfg(test)]
             general_only: scratch.general_only,
         };
-        topology::draw(surface, &verts, &view, threshold, &mut target);
+        topology::draw_at(
+            surface,
+            &verts,
+            &view,
+            threshold,
+            scratch.level,
+            &mut target,
+        );
     }
     let valid = resolve(&mut scratch.keys, sx, sy, width, height, rgb_out, mask_out);
     scratch.clean = true;
@@ -556,6 +582,20 @@ impl Target<'_> {
             }
         };
         *slot = depth_key | u64::from(rgb);
+    }
+
+    /// The depth test and write of [`Target::sample`] for a sample already shaded (the
+    /// depth half of its key and its colour).
+    #[inline(always)]
+    pub(crate) fn store(&mut self, idx: usize, depth: u32, rgb: u32) {
+        #[cfg(test)]
+        {
+            self.hits[idx] += 1;
+        }
+        let slot = &mut self.keys[idx];
+        if u64::from(depth) < *slot >> 32 {
+            *slot = u64::from(depth) << 32 | u64::from(rgb);
+        }
     }
 }
 

@@ -225,6 +225,47 @@ proptest! {
     }
 }
 
+proptest! {
+    #[test]
+    fn every_instruction_set_level_gives_the_same_bytes(
+        seed in any::<u64>(), tx in -0.15f64..0.15, tz in -0.5f64..0.15, ry in -0.4f64..0.4,
+        scale in 0.3f64..2.5, skew in -0.3f64..0.3, w in 2u32..60,
+    ) {
+        // Rows of every length around the 8-quad chunks, holes, steps, NaN, pixels behind
+        // the near plane (tz < −z) and quads larger than 2×2 samples (scale > 1).
+        let h = 23u32;
+        let mut kk = k(w, h);
+        kk.skew = skew;
+        let n = (w * h) as usize;
+        let mut next = xorshift(seed);
+        let depth: Vec<f32> = (0..n).map(|i| {
+            let (c, r) = ((i % w as usize) as f32, (i / w as usize) as f32);
+            match next() % 60 {
+                0 => return 0.0,
+                1 => return f32::NAN,
+                2 => return 0.2,
+                _ => {}
+            }
+            let step = if (c as u32 / 9 + r as u32 / 7).is_multiple_of(3) { -0.2 } else { 0.0 };
+            0.6 + 0.01 * r + 0.005 * c + step + (next() % 8) as f32 * 0.001
+        }).collect();
+        let rgb: Vec<u8> = (0..3 * n).map(|_| next() as u8).collect();
+        let s = MeshSurface::from_depth(&depth, &rgb, w, h, &kk);
+        let (ow, oh) = ((w as f64 * scale) as u32 + 1, (h as f64 * scale) as u32 + 1);
+        let ko = kk.scaled(w, h, ow, oh);
+        let m = translation([tx, 0.02, tz]) * rot_y(ry);
+        let p = MeshParams::default();
+        let base = MeshScratch { level: simd::Level::Baseline, ..MeshScratch::default() };
+        let reference = render(&s, &m, &ko, ow, oh, &p, &mut { base }, 0);
+        for level in simd::available() {
+            let mut scratch = MeshScratch { level, ..MeshScratch::default() };
+            let got = render(&s, &m, &ko, ow, oh, &p, &mut scratch, 7);
+            prop_assert_eq!(got.valid, reference.valid, "level {:?}", level);
+            prop_assert!(got.rgb == reference.rgb && got.mask == reference.mask, "level {:?}", level);
+        }
+    }
+}
+
 /// A far plane (blue, `z_far`) with a foreground square (red, `z_near`) in
 /// `[c0, c1) × [r0, r1)`.
 fn square_scene(w: u32, h: u32, z_near: f32, z_far: f32) -> (Vec<f32>, Vec<u8>) {

@@ -2,6 +2,7 @@
 //! validity and discontinuity cut) and the boundary patches of the half-cells no triangle
 //! covers (see the module doc of [`super`]).
 
+use super::simd::{self, Chunk, LANES, Lanes, Level, Rows};
 use super::{MeshSurface, Projected, Shade, Target, UNUSABLE, View, draw_triangle};
 use crate::mesh::raster::{Fixed, SUB, SUB_BITS};
 
@@ -68,12 +69,25 @@ fn mid(p: [f32; 3], q: [f32; 3]) -> [f32; 3] {
     ]
 }
 
-/// Draws the whole mesh of `surface` into `target`.
+/// Draws the whole mesh of `surface` into `target`, at the widest instruction-set level.
+#[cfg(test)]
 pub(super) fn draw(
     surface: &MeshSurface,
     verts: &Projected<'_>,
     view: &View,
     threshold: f32,
+    target: &mut Target<'_>,
+) {
+    draw_at(surface, verts, view, threshold, simd::best(), target);
+}
+
+/// Draws the whole mesh of `surface` into `target`, interior quads at `level`.
+pub(super) fn draw_at(
+    surface: &MeshSurface,
+    verts: &Projected<'_>,
+    view: &View,
+    threshold: f32,
+    level: Level,
     target: &mut Target<'_>,
 ) {
     let (w, h) = (i64::from(surface.width), i64::from(surface.height));
@@ -85,6 +99,7 @@ pub(super) fn draw(
         verts,
         view,
         threshold,
+        level,
     };
     for qr in -1..h {
         if qr < 0 || qr >= h - 1 {
@@ -104,6 +119,7 @@ struct Ctx<'a> {
     verts: &'a Projected<'a>,
     view: &'a View,
     threshold: f32,
+    level: Level,
 }
 
 /// One quad's corners.
@@ -123,13 +139,95 @@ impl Ctx<'_> {
     /// the general paths.
     fn interior_row(&self, qr: usize, target: &mut Target<'_>) {
         let w = self.s.width as usize;
+        let mut start = 0;
+        #[cfg(test)]
+        let simd = !target.general_only;
+        #[cfg(not(test))]
+        let simd = true;
+        if simd && self.level != Level::Baseline {
+            let (top, bottom) = (qr * w, (qr + 1) * w);
+            let (s, v) = (self.s, self.verts);
+            let rows = |q: usize| {
+                (
+                    top + q..top + q + LANES + 1,
+                    bottom + q..bottom + q + LANES + 1,
+                )
+            };
+            let mut lanes = Lanes::default();
+            while start + LANES < w {
+                let (t, b) = rows(start);
+                let chunk = Chunk {
+                    z: Rows {
+                        top: &s.z[t.clone()],
+                        bottom: &s.z[b.clone()],
+                    },
+                    x: Rows {
+                        top: &v.x[t.clone()],
+                        bottom: &v.x[b.clone()],
+                    },
+                    y: Rows {
+                        top: &v.y[t.clone()],
+                        bottom: &v.y[b.clone()],
+                    },
+                    iz: Rows {
+                        top: &v.iz[t.clone()],
+                        bottom: &v.iz[b.clone()],
+                    },
+                    rgb: Rows {
+                        top: &s.rgb[t],
+                        bottom: &s.rgb[b],
+                    },
+                };
+                let (vw, vh) = (self.view.width, self.view.height);
+                simd::quads(self.level, &chunk, self.threshold, vw, vh, &mut lanes);
+                self.commit(qr, start, &lanes, target);
+                start += LANES;
+            }
+        }
+        self.interior_scalar(qr, start, target);
+    }
+
+    /// Writes the samples [`simd::quads`] computed for the chunk of quads `(qc0.., qr)`, and
+    /// draws its fallback quads through the scalar paths, in quad order.
+    #[inline(always)]
+    fn commit(&self, qr: usize, qc0: usize, lanes: &Lanes, target: &mut Target<'_>) {
+        let w = self.s.width as usize;
+        let vw = self.view.width as usize;
+        let mut todo = lanes.fallback | lanes.covered;
+        while todo != 0 {
+            let i = todo.trailing_zeros() as usize;
+            todo &= todo - 1;
+            let qc = qc0 + i;
+            if lanes.fallback >> i & 1 != 0 {
+                if lanes.full >> i & 1 != 0 {
+                    let (top, bottom) = (qr * w + qc, (qr + 1) * w + qc);
+                    let idx = [top, top + 1, bottom, bottom + 1];
+                    self.full_quad(&idx, (lanes.split >> i & 1) as usize, target);
+                } else {
+                    self.quad(qc as i64, qr as i64, target);
+                }
+                continue;
+            }
+            let base = lanes.base[i] as usize;
+            let mut samples = lanes.samples[i];
+            while samples != 0 {
+                let k = samples.trailing_zeros() as usize;
+                samples &= samples - 1;
+                let idx = base + (k >> 1) * vw + (k & 1);
+                target.store(idx, lanes.depth[k][i], lanes.rgb[k][i]);
+            }
+        }
+    }
+
+    /// The scalar path of [`Ctx::interior_row`] for the quads `(start..w−1, qr)`.
+    fn interior_scalar(&self, qr: usize, mut start: usize, target: &mut Target<'_>) {
+        let w = self.s.width as usize;
         let (top, bottom) = (qr * w, (qr + 1) * w);
         let z = &self.s.z;
         // Classification first, in a branch-free pass over chunks of the row (it vectorizes).
         const CHUNK: usize = 256;
         let mut full = [false; CHUNK];
         let mut bc = [false; CHUNK];
-        let mut start = 0;
         while start < w - 1 {
             let n = CHUNK.min(w - 1 - start);
             let (zt, zb) = (

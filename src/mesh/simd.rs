@@ -1,0 +1,433 @@
+//! The quad fast path for 8 quads at once (AVX2, detected at run time): the same
+//! classification, sample box, edge functions and shading as the scalar path of
+//! [`super::topology`], lane by lane, with the same f32 operations in the same order, so the
+//! bytes do not depend on the level (a property test compares them). The kernel only
+//! computes: every z-buffer write happens afterwards, in quad order, in the caller.
+
+/// Instruction-set level of the quad fast path.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Level {
+    /// The scalar path, one quad at a time.
+    Baseline,
+    /// 8 quads at once.
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+}
+
+/// The widest level this CPU runs.
+pub(crate) fn best() -> Level {
+    available().last().copied().unwrap_or(Level::Baseline)
+}
+
+/// Every level this CPU runs, narrowest first.
+pub(crate) fn available() -> Vec<Level> {
+    #[allow(unused_mut)]
+    let mut v = vec![Level::Baseline];
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        v.push(Level::Avx2);
+    }
+    v
+}
+
+/// Quads per kernel call.
+pub(crate) const LANES: usize = 8;
+
+/// The rows of one chunk of [`LANES`] quads: corner `a` of lane `i` is `top[i]`, `b` is
+/// `top[i + 1]`, `c` is `bottom[i]`, `d` is `bottom[i + 1]`; every slice holds `LANES + 1`
+/// entries.
+pub(crate) struct Rows<'a, T> {
+    pub(crate) top: &'a [T],
+    pub(crate) bottom: &'a [T],
+}
+
+/// The inputs of one chunk: source depth (0 = invalid), projected vertices, colours.
+pub(crate) struct Chunk<'a> {
+    pub(crate) z: Rows<'a, f32>,
+    pub(crate) x: Rows<'a, i32>,
+    pub(crate) y: Rows<'a, i32>,
+    pub(crate) iz: Rows<'a, f32>,
+    pub(crate) rgb: Rows<'a, u32>,
+}
+
+/// What the kernel found for each lane.
+#[derive(Default)]
+pub(crate) struct Lanes {
+    /// Bit i: lane i's corners are all valid and connected (both triangles kept).
+    pub(crate) full: u32,
+    /// Bit i: lane i is split on the diagonal b–c.
+    pub(crate) split: u32,
+    /// Bit i: lane i needs the scalar path (a corner invalid or cut, unusable, or a sample
+    /// box larger than 2×2).
+    pub(crate) fallback: u32,
+    /// Bit i: lane i has covered samples (and is not a fallback).
+    pub(crate) covered: u32,
+    /// Per lane, bit s: sample s of the box (s = 2·row + col) is covered.
+    pub(crate) samples: [u32; LANES],
+    /// Per lane: z-buffer index of the box's first sample.
+    pub(crate) base: [u32; LANES],
+    /// Per sample and lane: the depth half of the key (`u32::MAX − bits(1/z)`).
+    pub(crate) depth: [[u32; LANES]; 4],
+    /// Per sample and lane: the packed colour.
+    pub(crate) rgb: [[u32; LANES]; 4],
+}
+
+/// Runs the kernel on one chunk; `level` must not be [`Level::Baseline`] (that level has no
+/// kernel: its caller takes the scalar path). `width`, `height`: the sample grid.
+#[allow(unsafe_code)]
+pub(crate) fn quads(
+    level: Level,
+    chunk: &Chunk<'_>,
+    threshold: f32,
+    width: u32,
+    height: u32,
+    out: &mut Lanes,
+) {
+    match level {
+        Level::Baseline => unreachable!("the baseline level has no kernel"),
+        // SAFETY: `Avx2` comes only from `available()`, which checked that this CPU has it.
+        #[cfg(target_arch = "x86_64")]
+        Level::Avx2 => unsafe { avx2::quads(chunk, threshold, width, height, out) },
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+mod avx2 {
+    use super::{Chunk, LANES, Lanes, Rows};
+    use crate::mesh::raster::SUB_BITS;
+    use std::arch::x86_64::*;
+
+    /// Loads lanes `off..off + 8` of a row.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn load_i(row: &[i32], off: usize) -> __m256i {
+        let s = &row[off..off + LANES];
+        // SAFETY: `s` holds 8 i32 (the slice above checked the bounds); unaligned load.
+        unsafe { _mm256_loadu_si256(s.as_ptr().cast()) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn load_u(row: &[u32], off: usize) -> __m256i {
+        let s = &row[off..off + LANES];
+        // SAFETY: as in `load_i`.
+        unsafe { _mm256_loadu_si256(s.as_ptr().cast()) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn load_f(row: &[f32], off: usize) -> __m256 {
+        let s = &row[off..off + LANES];
+        // SAFETY: as in `load_i`.
+        unsafe { _mm256_loadu_ps(s.as_ptr()) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn store(dst: &mut [u32; LANES], v: __m256i) {
+        // SAFETY: `dst` holds 8 u32; unaligned store.
+        unsafe { _mm256_storeu_si256(dst.as_mut_ptr().cast(), v) }
+    }
+
+    /// Corners a, b, c, d of the chunk's lanes.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn corners_i(r: &Rows<'_, i32>) -> [__m256i; 4] {
+        [
+            load_i(r.top, 0),
+            load_i(r.top, 1),
+            load_i(r.bottom, 0),
+            load_i(r.bottom, 1),
+        ]
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn corners_u(r: &Rows<'_, u32>) -> [__m256i; 4] {
+        [
+            load_u(r.top, 0),
+            load_u(r.top, 1),
+            load_u(r.bottom, 0),
+            load_u(r.bottom, 1),
+        ]
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn corners_f(r: &Rows<'_, f32>) -> [__m256; 4] {
+        [
+            load_f(r.top, 0),
+            load_f(r.top, 1),
+            load_f(r.bottom, 0),
+            load_f(r.bottom, 1),
+        ]
+    }
+
+    /// `m ? t : f` per lane (`m` all ones or all zeros).
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn sel(m: __m256i, t: __m256i, f: __m256i) -> __m256i {
+        _mm256_blendv_epi8(f, t, m)
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn self_f(m: __m256i, t: __m256, f: __m256) -> __m256 {
+        _mm256_blendv_ps(f, t, _mm256_castsi256_ps(m))
+    }
+
+    /// A 2D point per lane (fixed point, relative to the box's first sample).
+    #[derive(Clone, Copy)]
+    struct P {
+        x: __m256i,
+        y: __m256i,
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn sel_p(m: __m256i, t: P, f: P) -> P {
+        P {
+            x: sel(m, t.x, f.x),
+            y: sel(m, t.y, f.y),
+        }
+    }
+
+    /// `edge32(a, b, p)` of the scalar path: `(b.x − a.x)(p.y − a.y) − (b.y − a.y)(p.x − a.x)`.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn edge(a: P, b: P, px: __m256i, py: __m256i) -> __m256i {
+        _mm256_sub_epi32(
+            _mm256_mullo_epi32(_mm256_sub_epi32(b.x, a.x), _mm256_sub_epi32(py, a.y)),
+            _mm256_mullo_epi32(_mm256_sub_epi32(b.y, a.y), _mm256_sub_epi32(px, a.x)),
+        )
+    }
+
+    /// `bias32(a, b)`: 0 for a top or left edge, −1 otherwise.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn bias(a: P, b: P) -> __m256i {
+        let top = _mm256_and_si256(_mm256_cmpeq_epi32(a.y, b.y), _mm256_cmpgt_epi32(b.x, a.x));
+        let left = _mm256_cmpgt_epi32(a.y, b.y);
+        _mm256_xor_si256(_mm256_or_si256(top, left), _mm256_set1_epi32(-1))
+    }
+
+    /// The scalar `cut([p, q, r], threshold)` per lane (min and max with the same operand
+    /// order: `_mm256_min_ps(a, b)` is `a < b ? a : b`).
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn cut(p: __m256, q: __m256, r: __m256, threshold: __m256) -> __m256i {
+        let lo = _mm256_min_ps(_mm256_min_ps(p, q), r);
+        let hi = _mm256_max_ps(_mm256_max_ps(p, q), r);
+        _mm256_castps_si256(_mm256_cmp_ps::<_CMP_GT_OQ>(
+            _mm256_sub_ps(hi, lo),
+            _mm256_mul_ps(lo, threshold),
+        ))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn mask(v: __m256i) -> u32 {
+        _mm256_movemask_ps(_mm256_castsi256_ps(v)) as u32
+    }
+
+    /// The kernel: see [`super::quads`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    pub(super) fn quads(
+        chunk: &Chunk<'_>,
+        threshold: f32,
+        width: u32,
+        height: u32,
+        out: &mut Lanes,
+    ) {
+        let ones = _mm256_set1_epi32(-1);
+        let zero_f = _mm256_setzero_ps();
+        // Classification (the scalar `interior_row`'s).
+        let [za, zb, zc, zd] = corners_f(&chunk.z);
+        let abs = |v: __m256| _mm256_andnot_ps(_mm256_set1_ps(-0.0), v);
+        let split = _mm256_castps_si256(_mm256_cmp_ps::<_CMP_LT_OQ>(
+            abs(_mm256_sub_ps(zb, zc)),
+            abs(_mm256_sub_ps(za, zd)),
+        ));
+        let gt0 = |v: __m256| _mm256_castps_si256(_mm256_cmp_ps::<_CMP_GT_OQ>(v, zero_f));
+        let valid = _mm256_and_si256(
+            _mm256_and_si256(gt0(za), gt0(zb)),
+            _mm256_and_si256(gt0(zc), gt0(zd)),
+        );
+        let (p, q) = (self_f(split, zb, za), self_f(split, zc, zd));
+        let (r, s) = (self_f(split, za, zb), self_f(split, zd, zc));
+        let th = _mm256_set1_ps(threshold);
+        let any_cut = _mm256_or_si256(cut(p, q, r, th), cut(p, q, s, th));
+        let full = _mm256_andnot_si256(any_cut, valid);
+        // The scalar `full_quad`'s box.
+        let [xa, xb, xc, xd] = corners_i(&chunk.x);
+        let [ya, yb, yc, yd] = corners_i(&chunk.y);
+        let unusable_x = _mm256_set1_epi32(i32::MIN);
+        let unusable = _mm256_or_si256(
+            _mm256_or_si256(
+                _mm256_cmpeq_epi32(xa, unusable_x),
+                _mm256_cmpeq_epi32(xb, unusable_x),
+            ),
+            _mm256_or_si256(
+                _mm256_cmpeq_epi32(xc, unusable_x),
+                _mm256_cmpeq_epi32(xd, unusable_x),
+            ),
+        );
+        let min4 = |a, b, c, d| _mm256_min_epi32(_mm256_min_epi32(a, b), _mm256_min_epi32(c, d));
+        let max4 = |a, b, c, d| _mm256_max_epi32(_mm256_max_epi32(a, b), _mm256_max_epi32(c, d));
+        let round_up = _mm256_set1_epi32((1 << SUB_BITS) - 1);
+        let zero = _mm256_setzero_si256();
+        let c0 = _mm256_max_epi32(
+            _mm256_srai_epi32::<{ SUB_BITS as i32 }>(_mm256_add_epi32(
+                min4(xa, xb, xc, xd),
+                round_up,
+            )),
+            zero,
+        );
+        let c1 = _mm256_min_epi32(
+            _mm256_srai_epi32::<{ SUB_BITS as i32 }>(max4(xa, xb, xc, xd)),
+            _mm256_set1_epi32(width as i32 - 1),
+        );
+        let r0 = _mm256_max_epi32(
+            _mm256_srai_epi32::<{ SUB_BITS as i32 }>(_mm256_add_epi32(
+                min4(ya, yb, yc, yd),
+                round_up,
+            )),
+            zero,
+        );
+        let r1 = _mm256_min_epi32(
+            _mm256_srai_epi32::<{ SUB_BITS as i32 }>(max4(ya, yb, yc, yd)),
+            _mm256_set1_epi32(height as i32 - 1),
+        );
+        let empty = _mm256_or_si256(_mm256_cmpgt_epi32(c0, c1), _mm256_cmpgt_epi32(r0, r1));
+        let one = _mm256_set1_epi32(1);
+        let big = _mm256_or_si256(
+            _mm256_cmpgt_epi32(_mm256_sub_epi32(c1, c0), one),
+            _mm256_cmpgt_epi32(_mm256_sub_epi32(r1, r0), one),
+        );
+        // Fallback: not full, or unusable, or (not empty and big).
+        let fallback = _mm256_or_si256(
+            _mm256_xor_si256(full, ones),
+            _mm256_or_si256(unusable, _mm256_andnot_si256(empty, big)),
+        );
+        let simple = _mm256_andnot_si256(_mm256_or_si256(fallback, empty), ones);
+        out.full = mask(full);
+        out.split = mask(split);
+        out.fallback = mask(fallback);
+        if mask(simple) == 0 {
+            out.covered = 0;
+            return;
+        }
+        let base = _mm256_add_epi32(_mm256_mullo_epi32(r0, _mm256_set1_epi32(width as i32)), c0);
+        store(&mut out.base, base);
+        let two_cols = _mm256_cmpgt_epi32(c1, c0);
+        let two_rows = _mm256_cmpgt_epi32(r1, r0);
+        // Corners relative to the box's first sample.
+        let (ox, oy) = (
+            _mm256_slli_epi32::<{ SUB_BITS as i32 }>(c0),
+            _mm256_slli_epi32::<{ SUB_BITS as i32 }>(r0),
+        );
+        let rel = |x: __m256i, y: __m256i| P {
+            x: _mm256_sub_epi32(x, ox),
+            y: _mm256_sub_epi32(y, oy),
+        };
+        let (pa, pb, pc, pd) = (rel(xa, ya), rel(xb, yb), rel(xc, yc), rel(xd, yd));
+        // The diagonal, directed as in the split's second triangle: a → d or c → b.
+        let (dp, dq) = (sel_p(split, pc, pa), sel_p(split, pb, pd));
+        let bias_d = bias(dp, dq);
+        let [iza, izb, izc, izd] = corners_f(&chunk.iz);
+        let [ca, cb, cc, cd] = corners_u(&chunk.rgb);
+        let not_split = _mm256_xor_si256(split, ones);
+        let mut covered = zero;
+        for sample in 0..4 {
+            let (col, row) = (sample & 1, sample >> 1);
+            let mut in_box = simple;
+            if col == 1 {
+                in_box = _mm256_and_si256(in_box, two_cols);
+            }
+            if row == 1 {
+                in_box = _mm256_and_si256(in_box, two_rows);
+            }
+            if mask(in_box) == 0 {
+                continue;
+            }
+            let px = _mm256_set1_epi32(col << SUB_BITS);
+            let py = _mm256_set1_epi32(row << SUB_BITS);
+            let second = _mm256_cmpgt_epi32(_mm256_add_epi32(edge(dp, dq, px, py), bias_d), ones);
+            // The triangle (TRIS[split][second]): v0 = b for split b–c's second, else a;
+            // v1 = d in a second triangle, else b; v2 = d for split a–d's first, else c.
+            let m0 = _mm256_and_si256(split, second);
+            let m1 = second;
+            let m2 = _mm256_andnot_si256(second, not_split);
+            let v0 = sel_p(m0, pb, pa);
+            let v1 = sel_p(m1, pd, pb);
+            let v2 = sel_p(m2, pd, pc);
+            let e0 = edge(v1, v2, px, py);
+            let e1 = edge(v2, v0, px, py);
+            let e2 = edge(v0, v1, px, py);
+            let inside_bits = _mm256_or_si256(
+                _mm256_or_si256(
+                    _mm256_add_epi32(e0, bias(v1, v2)),
+                    _mm256_add_epi32(e1, bias(v2, v0)),
+                ),
+                _mm256_add_epi32(e2, bias(v0, v1)),
+            );
+            let inside = _mm256_andnot_si256(_mm256_srai_epi32::<31>(inside_bits), in_box);
+            if mask(inside) == 0 {
+                continue;
+            }
+            covered = _mm256_or_si256(
+                covered,
+                _mm256_and_si256(inside, _mm256_set1_epi32(1 << sample)),
+            );
+            // Shading: the scalar `Target::sample`, operation for operation.
+            let iz0 = self_f(m0, izb, iza);
+            let iz1 = self_f(m1, izd, izb);
+            let iz2 = self_f(m2, izd, izc);
+            let area = _mm256_cvtepi32_ps(_mm256_add_epi32(_mm256_add_epi32(e0, e1), e2));
+            let a0 = _mm256_mul_ps(_mm256_cvtepi32_ps(e0), iz0);
+            let a1 = _mm256_mul_ps(_mm256_cvtepi32_ps(e1), iz1);
+            let a2 = _mm256_mul_ps(_mm256_cvtepi32_ps(e2), iz2);
+            let sum = _mm256_add_ps(_mm256_add_ps(a0, a1), a2);
+            let d = _mm256_div_ps(_mm256_set1_ps(1.0), _mm256_mul_ps(sum, area));
+            let z_inv = _mm256_mul_ps(_mm256_mul_ps(sum, sum), d);
+            let depth = _mm256_xor_si256(_mm256_castps_si256(z_inv), ones);
+            let rr = _mm256_mul_ps(area, d);
+            let c0 = sel(m0, cb, ca);
+            let c1 = sel(m1, cd, cb);
+            let c2 = sel(m2, cd, cc);
+            let byte = _mm256_set1_epi32(0xff);
+            let magic = _mm256_set1_ps(8_388_608.0);
+            let channel = |shift: i32| {
+                let f = |c: __m256i| {
+                    _mm256_cvtepi32_ps(_mm256_and_si256(
+                        _mm256_srlv_epi32(c, _mm256_set1_epi32(shift)),
+                        byte,
+                    ))
+                };
+                let val = _mm256_mul_ps(
+                    _mm256_add_ps(
+                        _mm256_add_ps(_mm256_mul_ps(a0, f(c0)), _mm256_mul_ps(a1, f(c1))),
+                        _mm256_mul_ps(a2, f(c2)),
+                    ),
+                    rr,
+                );
+                _mm256_and_si256(_mm256_castps_si256(_mm256_add_ps(val, magic)), byte)
+            };
+            let rgb = _mm256_or_si256(
+                _mm256_or_si256(
+                    channel(0),
+                    _mm256_sllv_epi32(channel(8), _mm256_set1_epi32(8)),
+                ),
+                _mm256_sllv_epi32(channel(16), _mm256_set1_epi32(16)),
+            );
+            store(&mut out.depth[sample as usize], depth);
+            store(&mut out.rgb[sample as usize], rgb);
+        }
+        store(&mut out.samples, covered);
+        out.covered = mask(_mm256_cmpgt_epi32(covered, zero));
+    }
+}
