@@ -460,9 +460,19 @@ impl Ctx<'_> {
             let Some(pv) = self.verts.get(q.idx[v]) else {
                 continue;
             };
+            let holders = HALF[q.split][v];
+            if q.emitted[holders[0]] && q.emitted[holders[1]] {
+                continue;
+            }
+            // The centre point is the same for both half-cells of a corner.
+            let pc = self.view.project(centre(v));
+            if pc.0 == UNUSABLE {
+                continue;
+            }
+            let fc: Fixed = (i64::from(pc.0), i64::from(pc.1));
             let (tc, tr) = TOWARD[v];
             let positive = tc * tr > 0.0;
-            for (half, &holder) in HALF[q.split][v].iter().enumerate() {
+            for (half, &holder) in holders.iter().enumerate() {
                 if q.emitted[holder] {
                     continue;
                 }
@@ -474,12 +484,11 @@ impl Ctx<'_> {
                 } else {
                     self.offset(point(v), 0.0, tr)
                 };
-                let (pm, pc) = (self.view.project(m), self.view.project(centre(v)));
-                if pm.0 == UNUSABLE || pc.0 == UNUSABLE {
+                let pm = self.view.project(m);
+                if pm.0 == UNUSABLE {
                     continue;
                 }
                 let fm: Fixed = (i64::from(pm.0), i64::from(pm.1));
-                let fc: Fixed = (i64::from(pc.0), i64::from(pc.1));
                 let (tri, iz) = if (half == 0) == positive {
                     ([pv.0, fm, fc], [pv.1, pm.2, pc.2])
                 } else {
