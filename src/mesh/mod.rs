@@ -355,7 +355,7 @@ pub fn render_mesh_view(
     scratch.clean = false;
     if n_samples > 0 {
         let view = View::new(cam_k_from_cam, &k_ss, ws, hs);
-        project_vertices(surface, &view, scratch);
+        project_at(scratch.level, surface, &view, scratch);
         let threshold = params.relative_threshold(surface.focal_px());
         let verts = Projected {
             x: &scratch.vx,
@@ -378,7 +378,16 @@ pub fn render_mesh_view(
             &mut target,
         );
     }
-    let valid = resolve(&mut scratch.keys, sx, sy, width, height, rgb_out, mask_out);
+    let valid = resolve_at(
+        scratch.level,
+        &mut scratch.keys,
+        sx,
+        sy,
+        width,
+        height,
+        rgb_out,
+        mask_out,
+    );
     scratch.clean = true;
     valid
 }
@@ -439,8 +448,25 @@ fn round_nearest(x: f32) -> i32 {
     (f64::from(x) + MAGIC).to_bits() as i32
 }
 
+/// [`project_vertices`] compiled for `level` (the same arithmetic, so the same bits: Rust
+/// never fuses a multiply and an add).
+#[allow(unsafe_code)]
+fn project_at(level: simd::Level, surface: &MeshSurface, view: &View, scratch: &mut MeshScratch) {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn avx2(surface: &MeshSurface, view: &View, scratch: &mut MeshScratch) {
+        project_vertices(surface, view, scratch)
+    }
+    match level {
+        simd::Level::Baseline => project_vertices(surface, view, scratch),
+        // SAFETY: `Avx2` comes only from `simd::available()`, which checked the CPU.
+        #[cfg(target_arch = "x86_64")]
+        simd::Level::Avx2 => unsafe { avx2(surface, view, scratch) },
+    }
+}
+
 /// Projects every vertex of `surface` into `scratch.vx / vy / viz`.
-#[inline(never)]
+#[inline(always)]
 fn project_vertices(surface: &MeshSurface, view: &View, scratch: &mut MeshScratch) {
     let n = surface.z.len();
     // Every entry is overwritten below: only the length needs setting.
@@ -599,9 +625,43 @@ impl Target<'_> {
     }
 }
 
+/// [`resolve`] compiled for `level`.
+#[allow(unsafe_code, clippy::too_many_arguments)]
+fn resolve_at(
+    level: simd::Level,
+    keys: &mut [u64],
+    sx: u32,
+    sy: u32,
+    width: u32,
+    height: u32,
+    rgb_out: &mut [u8],
+    mask_out: &mut [u8],
+) -> u64 {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    #[allow(clippy::too_many_arguments)]
+    fn avx2(
+        keys: &mut [u64],
+        sx: u32,
+        sy: u32,
+        width: u32,
+        height: u32,
+        rgb_out: &mut [u8],
+        mask_out: &mut [u8],
+    ) -> u64 {
+        resolve(keys, sx, sy, width, height, rgb_out, mask_out)
+    }
+    match level {
+        simd::Level::Baseline => resolve(keys, sx, sy, width, height, rgb_out, mask_out),
+        // SAFETY: `Avx2` comes only from `simd::available()`, which checked the CPU.
+        #[cfg(target_arch = "x86_64")]
+        simd::Level::Avx2 => unsafe { avx2(keys, sx, sy, width, height, rgb_out, mask_out) },
+    }
+}
+
 /// Writes the output from the z-buffer (box-averaging `sx × sy` subsamples per pixel) and
 /// resets every key to [`EMPTY`]. Returns the number of valid pixels.
-#[inline(never)]
+#[inline(always)]
 fn resolve(
     keys: &mut [u64],
     sx: u32,
