@@ -33,21 +33,17 @@ pub(crate) fn available() -> Vec<Level> {
 /// Quads per kernel call.
 pub(crate) const LANES: usize = 8;
 
-/// The rows of one chunk of [`LANES`] quads: corner `a` of lane `i` is `top[i]`, `b` is
-/// `top[i + 1]`, `c` is `bottom[i]`, `d` is `bottom[i + 1]`; every slice holds `LANES + 1`
-/// entries.
-pub(crate) struct Rows<'a, T> {
-    pub(crate) top: &'a [T],
-    pub(crate) bottom: &'a [T],
-}
-
-/// The inputs of one chunk: source depth (0 = invalid), projected vertices, colours.
+/// The inputs of the kernel for one row of quads: source depth (0 = invalid), projected
+/// vertices and colours, each the whole grid; corner `a` of the quad in column `qc` is at
+/// `top + qc`, `b` at `top + qc + 1`, `c` and `d` the same from `bottom`.
 pub(crate) struct Chunk<'a> {
-    pub(crate) z: Rows<'a, f32>,
-    pub(crate) x: Rows<'a, i32>,
-    pub(crate) y: Rows<'a, i32>,
-    pub(crate) iz: Rows<'a, f32>,
-    pub(crate) rgb: Rows<'a, u32>,
+    pub(crate) z: &'a [f32],
+    pub(crate) x: &'a [i32],
+    pub(crate) y: &'a [i32],
+    pub(crate) iz: &'a [f32],
+    pub(crate) rgb: &'a [u32],
+    pub(crate) top: usize,
+    pub(crate) bottom: usize,
 }
 
 /// What the kernel found for each lane.
@@ -57,70 +53,77 @@ pub(crate) struct Lanes {
     pub(crate) full: u32,
     /// Bit i: lane i is split on the diagonal b–c.
     pub(crate) split: u32,
-    /// Bit i: lane i needs the scalar path (a corner invalid or cut, unusable, or a sample
-    /// box larger than 2×2).
+    /// Bit i: lane i needs the scalar path (a corner invalid or cut, unusable, a sample box
+    /// larger than 2×2, or three or more covered samples).
     pub(crate) fallback: u32,
     /// Bit i: lane i has covered samples (and is not a fallback).
     pub(crate) covered: u32,
-    /// Per lane, bit s: sample s of the box (s = 2·row + col) is covered.
-    pub(crate) samples: [u32; LANES],
-    /// Per lane: z-buffer index of the box's first sample.
-    pub(crate) base: [u32; LANES],
-    /// Per sample and lane: the depth half of the key (`u32::MAX − bits(1/z)`).
-    pub(crate) depth: [[u32; LANES]; 4],
-    /// Per sample and lane: the packed colour.
-    pub(crate) rgb: [[u32; LANES]; 4],
+    /// Bit i: lane i covers a second sample (slot 1).
+    pub(crate) two: u32,
+    /// Per slot and lane: the z-buffer index of the lane's first (slot 0) and second
+    /// (slot 1) covered sample, in row-major order.
+    pub(crate) index: [[u32; LANES]; 2],
+    /// Per slot and lane: the depth half of the key (`u32::MAX − bits(1/z)`).
+    pub(crate) depth: [[u32; LANES]; 2],
+    /// Per slot and lane: the packed colour.
+    pub(crate) rgb: [[u32; LANES]; 2],
 }
 
-/// Runs the kernel on one chunk; `level` must not be [`Level::Baseline`] (that level has no
-/// kernel: its caller takes the scalar path). `width`, `height`: the sample grid.
+/// Runs the kernel on the quads `qc..qc + LANES` of a row; `level` must not be
+/// [`Level::Baseline`] (that level has no kernel: its caller takes the scalar path).
+/// `width`, `height`: the sample grid. Panics if the row does not hold those quads.
 #[allow(unsafe_code)]
 pub(crate) fn quads(
     level: Level,
     chunk: &Chunk<'_>,
+    qc: usize,
     threshold: f32,
     width: u32,
     height: u32,
     out: &mut Lanes,
 ) {
+    let end = chunk.top.max(chunk.bottom) + qc + LANES + 1;
+    let len = (chunk.z.len().min(chunk.x.len()).min(chunk.y.len()))
+        .min(chunk.iz.len().min(chunk.rgb.len()));
+    assert!(end <= len, "quads {qc}.. are outside the grid");
     match level {
         Level::Baseline => unreachable!("the baseline level has no kernel"),
-        // SAFETY: `Avx2` comes only from `available()`, which checked that this CPU has it.
+        // SAFETY: `Avx2` comes only from `available()`, which checked that this CPU has it;
+        // the assertion above is the kernel's bounds precondition.
         #[cfg(target_arch = "x86_64")]
-        Level::Avx2 => unsafe { avx2::quads(chunk, threshold, width, height, out) },
+        Level::Avx2 => unsafe { avx2::quads(chunk, qc, threshold, width, height, out) },
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod avx2 {
-    use super::{Chunk, LANES, Lanes, Rows};
+    use super::{Chunk, LANES, Lanes};
     use crate::mesh::raster::SUB_BITS;
     use std::arch::x86_64::*;
 
-    /// Loads lanes `off..off + 8` of a row.
+    /// Loads `row[off..off + 8]`.
+    ///
+    /// # Safety
+    /// `off + 8 ≤ row.len()`.
     #[inline]
     #[target_feature(enable = "avx2")]
-    fn load_i(row: &[i32], off: usize) -> __m256i {
-        let s = &row[off..off + LANES];
-        // SAFETY: `s` holds 8 i32 (the slice above checked the bounds); unaligned load.
-        unsafe { _mm256_loadu_si256(s.as_ptr().cast()) }
+    unsafe fn load_i<T: Copy>(row: &[T], off: usize) -> __m256i {
+        debug_assert!(off + LANES <= row.len() && size_of::<T>() == 4);
+        // SAFETY: the caller keeps `off + 8` within `row` (of 4-byte elements); unaligned load.
+        unsafe { _mm256_loadu_si256(row.as_ptr().add(off).cast()) }
     }
 
+    /// [`load_i`] for f32.
+    ///
+    /// # Safety
+    /// `off + 8 ≤ row.len()`.
     #[inline]
     #[target_feature(enable = "avx2")]
-    fn load_u(row: &[u32], off: usize) -> __m256i {
-        let s = &row[off..off + LANES];
+    unsafe fn load_f(row: &[f32], off: usize) -> __m256 {
+        debug_assert!(off + LANES <= row.len());
         // SAFETY: as in `load_i`.
-        unsafe { _mm256_loadu_si256(s.as_ptr().cast()) }
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    fn load_f(row: &[f32], off: usize) -> __m256 {
-        let s = &row[off..off + LANES];
-        // SAFETY: as in `load_i`.
-        unsafe { _mm256_loadu_ps(s.as_ptr()) }
+        unsafe { _mm256_loadu_ps(row.as_ptr().add(off)) }
     }
 
     #[inline]
@@ -130,38 +133,42 @@ mod avx2 {
         unsafe { _mm256_storeu_si256(dst.as_mut_ptr().cast(), v) }
     }
 
-    /// Corners a, b, c, d of the chunk's lanes.
+    /// Corners a, b, c, d of the quads `qc..qc + 8` in one of the chunk's grids.
+    ///
+    /// # Safety
+    /// `max(top, bottom) + qc + 9 ≤ grid.len()`.
     #[inline]
     #[target_feature(enable = "avx2")]
-    fn corners_i(r: &Rows<'_, i32>) -> [__m256i; 4] {
-        [
-            load_i(r.top, 0),
-            load_i(r.top, 1),
-            load_i(r.bottom, 0),
-            load_i(r.bottom, 1),
-        ]
+    unsafe fn corners_i<T: Copy>(c: &Chunk<'_>, grid: &[T], qc: usize) -> [__m256i; 4] {
+        let (t, b) = (c.top + qc, c.bottom + qc);
+        // SAFETY: the caller's bound covers all four loads.
+        unsafe {
+            [
+                load_i(grid, t),
+                load_i(grid, t + 1),
+                load_i(grid, b),
+                load_i(grid, b + 1),
+            ]
+        }
     }
 
+    /// [`corners_i`] for f32.
+    ///
+    /// # Safety
+    /// As for [`corners_i`].
     #[inline]
     #[target_feature(enable = "avx2")]
-    fn corners_u(r: &Rows<'_, u32>) -> [__m256i; 4] {
-        [
-            load_u(r.top, 0),
-            load_u(r.top, 1),
-            load_u(r.bottom, 0),
-            load_u(r.bottom, 1),
-        ]
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    fn corners_f(r: &Rows<'_, f32>) -> [__m256; 4] {
-        [
-            load_f(r.top, 0),
-            load_f(r.top, 1),
-            load_f(r.bottom, 0),
-            load_f(r.bottom, 1),
-        ]
+    unsafe fn corners_f(c: &Chunk<'_>, grid: &[f32], qc: usize) -> [__m256; 4] {
+        let (t, b) = (c.top + qc, c.bottom + qc);
+        // SAFETY: the caller's bound covers all four loads.
+        unsafe {
+            [
+                load_f(grid, t),
+                load_f(grid, t + 1),
+                load_f(grid, b),
+                load_f(grid, b + 1),
+            ]
+        }
     }
 
     /// `m ? t : f` per lane (`m` all ones or all zeros).
@@ -234,10 +241,12 @@ mod avx2 {
     /// The kernel: see [`super::quads`].
     ///
     /// # Safety
-    /// The CPU must have AVX2.
+    /// The CPU must have AVX2, and `max(top, bottom) + qc + 9` must not exceed the length of
+    /// any of the chunk's grids.
     #[target_feature(enable = "avx2")]
-    pub(super) fn quads(
+    pub(super) unsafe fn quads(
         chunk: &Chunk<'_>,
+        qc: usize,
         threshold: f32,
         width: u32,
         height: u32,
@@ -246,7 +255,8 @@ mod avx2 {
         let ones = _mm256_set1_epi32(-1);
         let zero_f = _mm256_setzero_ps();
         // Classification (the scalar `interior_row`'s).
-        let [za, zb, zc, zd] = corners_f(&chunk.z);
+        // SAFETY (every `corners_*` call): the caller's bound.
+        let [za, zb, zc, zd] = unsafe { corners_f(chunk, chunk.z, qc) };
         let abs = |v: __m256| _mm256_andnot_ps(_mm256_set1_ps(-0.0), v);
         let split = _mm256_castps_si256(_mm256_cmp_ps::<_CMP_LT_OQ>(
             abs(_mm256_sub_ps(zb, zc)),
@@ -263,8 +273,8 @@ mod avx2 {
         let any_cut = _mm256_or_si256(cut(p, q, r, th), cut(p, q, s, th));
         let full = _mm256_andnot_si256(any_cut, valid);
         // The scalar `full_quad`'s box.
-        let [xa, xb, xc, xd] = corners_i(&chunk.x);
-        let [ya, yb, yc, yd] = corners_i(&chunk.y);
+        let [xa, xb, xc, xd] = unsafe { corners_i(chunk, chunk.x, qc) };
+        let [ya, yb, yc, yd] = unsafe { corners_i(chunk, chunk.y, qc) };
         let unusable_x = _mm256_set1_epi32(i32::MIN);
         let unusable = _mm256_or_si256(
             _mm256_or_si256(
@@ -319,10 +329,10 @@ mod avx2 {
         out.fallback = mask(fallback);
         if mask(simple) == 0 {
             out.covered = 0;
+            out.two = 0;
             return;
         }
         let base = _mm256_add_epi32(_mm256_mullo_epi32(r0, _mm256_set1_epi32(width as i32)), c0);
-        store(&mut out.base, base);
         let two_cols = _mm256_cmpgt_epi32(c1, c0);
         let two_rows = _mm256_cmpgt_epi32(r1, r0);
         // Corners relative to the box's first sample.
@@ -338,10 +348,18 @@ mod avx2 {
         // The diagonal, directed as in the split's second triangle: a → d or c → b.
         let (dp, dq) = (sel_p(split, pc, pa), sel_p(split, pb, pd));
         let bias_d = bias(dp, dq);
-        let [iza, izb, izc, izd] = corners_f(&chunk.iz);
-        let [ca, cb, cc, cd] = corners_u(&chunk.rgb);
         let not_split = _mm256_xor_si256(split, ones);
-        let mut covered = zero;
+        // Edge tests for each sample of the box; a lane's first two covered samples (in
+        // row-major order) go to slots 0 and 1, shaded afterwards in one pass per slot (most
+        // lanes cover one sample); a lane that covers three or more takes the scalar path.
+        let empty_slot = Slot {
+            e: [zero; 3],
+            second: zero,
+            index: zero,
+        };
+        let mut slots = [empty_slot; 2];
+        let (mut has1, mut has2, mut more) = (zero, zero, zero);
+        let w_vec = _mm256_set1_epi32(width as i32);
         for sample in 0..4 {
             let (col, row) = (sample & 1, sample >> 1);
             let mut in_box = simple;
@@ -357,77 +375,145 @@ mod avx2 {
             let px = _mm256_set1_epi32(col << SUB_BITS);
             let py = _mm256_set1_epi32(row << SUB_BITS);
             let second = _mm256_cmpgt_epi32(_mm256_add_epi32(edge(dp, dq, px, py), bias_d), ones);
-            // The triangle (TRIS[split][second]): v0 = b for split b–c's second, else a;
-            // v1 = d in a second triangle, else b; v2 = d for split a–d's first, else c.
-            let m0 = _mm256_and_si256(split, second);
-            let m1 = second;
-            let m2 = _mm256_andnot_si256(second, not_split);
+            let [m0, m1, m2] = vertex_masks(split, not_split, second);
             let v0 = sel_p(m0, pb, pa);
             let v1 = sel_p(m1, pd, pb);
             let v2 = sel_p(m2, pd, pc);
-            let e0 = edge(v1, v2, px, py);
-            let e1 = edge(v2, v0, px, py);
-            let e2 = edge(v0, v1, px, py);
+            let e = [
+                edge(v1, v2, px, py),
+                edge(v2, v0, px, py),
+                edge(v0, v1, px, py),
+            ];
             let inside_bits = _mm256_or_si256(
                 _mm256_or_si256(
-                    _mm256_add_epi32(e0, bias(v1, v2)),
-                    _mm256_add_epi32(e1, bias(v2, v0)),
+                    _mm256_add_epi32(e[0], bias(v1, v2)),
+                    _mm256_add_epi32(e[1], bias(v2, v0)),
                 ),
-                _mm256_add_epi32(e2, bias(v0, v1)),
+                _mm256_add_epi32(e[2], bias(v0, v1)),
             );
             let inside = _mm256_andnot_si256(_mm256_srai_epi32::<31>(inside_bits), in_box);
             if mask(inside) == 0 {
                 continue;
             }
-            covered = _mm256_or_si256(
-                covered,
-                _mm256_and_si256(inside, _mm256_set1_epi32(1 << sample)),
-            );
-            // Shading: the scalar `Target::sample`, operation for operation.
-            let iz0 = self_f(m0, izb, iza);
-            let iz1 = self_f(m1, izd, izb);
-            let iz2 = self_f(m2, izd, izc);
-            let area = _mm256_cvtepi32_ps(_mm256_add_epi32(_mm256_add_epi32(e0, e1), e2));
-            let a0 = _mm256_mul_ps(_mm256_cvtepi32_ps(e0), iz0);
-            let a1 = _mm256_mul_ps(_mm256_cvtepi32_ps(e1), iz1);
-            let a2 = _mm256_mul_ps(_mm256_cvtepi32_ps(e2), iz2);
-            let sum = _mm256_add_ps(_mm256_add_ps(a0, a1), a2);
-            let d = _mm256_div_ps(_mm256_set1_ps(1.0), _mm256_mul_ps(sum, area));
-            let z_inv = _mm256_mul_ps(_mm256_mul_ps(sum, sum), d);
-            let depth = _mm256_xor_si256(_mm256_castps_si256(z_inv), ones);
-            let rr = _mm256_mul_ps(area, d);
-            let c0 = sel(m0, cb, ca);
-            let c1 = sel(m1, cd, cb);
-            let c2 = sel(m2, cd, cc);
-            let byte = _mm256_set1_epi32(0xff);
-            let magic = _mm256_set1_ps(8_388_608.0);
-            let channel = |shift: i32| {
-                let f = |c: __m256i| {
-                    _mm256_cvtepi32_ps(_mm256_and_si256(
-                        _mm256_srlv_epi32(c, _mm256_set1_epi32(shift)),
-                        byte,
-                    ))
-                };
-                let val = _mm256_mul_ps(
-                    _mm256_add_ps(
-                        _mm256_add_ps(_mm256_mul_ps(a0, f(c0)), _mm256_mul_ps(a1, f(c1))),
-                        _mm256_mul_ps(a2, f(c2)),
-                    ),
-                    rr,
-                );
-                _mm256_and_si256(_mm256_castps_si256(_mm256_add_ps(val, magic)), byte)
-            };
-            let rgb = _mm256_or_si256(
-                _mm256_or_si256(
-                    channel(0),
-                    _mm256_sllv_epi32(channel(8), _mm256_set1_epi32(8)),
-                ),
-                _mm256_sllv_epi32(channel(16), _mm256_set1_epi32(16)),
-            );
-            store(&mut out.depth[sample as usize], depth);
-            store(&mut out.rgb[sample as usize], rgb);
+            let mut index = _mm256_add_epi32(base, _mm256_set1_epi32(col));
+            if row == 1 {
+                index = _mm256_add_epi32(index, w_vec);
+            }
+            let to0 = _mm256_andnot_si256(has1, inside);
+            let to1 = _mm256_and_si256(inside, _mm256_andnot_si256(has2, has1));
+            more = _mm256_or_si256(more, _mm256_and_si256(inside, has2));
+            has2 = _mm256_or_si256(has2, to1);
+            has1 = _mm256_or_si256(has1, to0);
+            for (slot, m) in slots.iter_mut().zip([to0, to1]) {
+                for (se, &ee) in slot.e.iter_mut().zip(&e) {
+                    *se = sel(m, ee, *se);
+                }
+                slot.second = sel(m, second, slot.second);
+                slot.index = sel(m, index, slot.index);
+            }
         }
-        store(&mut out.samples, covered);
-        out.covered = mask(_mm256_cmpgt_epi32(covered, zero));
+        let covered = _mm256_andnot_si256(more, has1);
+        out.fallback |= mask(more);
+        out.covered = mask(covered);
+        out.two = mask(_mm256_andnot_si256(more, has2));
+        let [iza, izb, izc, izd] = unsafe { corners_f(chunk, chunk.iz, qc) };
+        let [ca, cb, cc, cd] = unsafe { corners_i(chunk, chunk.rgb, qc) };
+        for (k, slot) in slots.iter().enumerate() {
+            if mask(if k == 0 { covered } else { has2 }) == 0 {
+                continue;
+            }
+            let (depth, rgb) = shade(
+                slot,
+                split,
+                not_split,
+                [iza, izb, izc, izd],
+                [ca, cb, cc, cd],
+            );
+            store(&mut out.index[k], slot.index);
+            store(&mut out.depth[k], depth);
+            store(&mut out.rgb[k], rgb);
+        }
+    }
+
+    /// The samples a lane may write, until shaded.
+    #[derive(Clone, Copy)]
+    struct Slot {
+        /// The triangle's edge functions opposite v0, v1, v2.
+        e: [__m256i; 3],
+        /// Whether the sample is in the split's second triangle.
+        second: __m256i,
+        /// z-buffer index.
+        index: __m256i,
+    }
+
+    /// Which corner each vertex of the sample's triangle (TRIS[split][second]) is, as masks:
+    /// v0 = b (else a) for split b–c's second triangle; v1 = d (else b) in a second
+    /// triangle; v2 = d (else c) for split a–d's first.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn vertex_masks(split: __m256i, not_split: __m256i, second: __m256i) -> [__m256i; 3] {
+        [
+            _mm256_and_si256(split, second),
+            second,
+            _mm256_andnot_si256(second, not_split),
+        ]
+    }
+
+    /// Shading: the scalar `Target::sample`, operation for operation. Returns the depth half
+    /// of the key and the packed colour.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn shade(
+        slot: &Slot,
+        split: __m256i,
+        not_split: __m256i,
+        iz: [__m256; 4],
+        c: [__m256i; 4],
+    ) -> (__m256i, __m256i) {
+        let [m0, m1, m2] = vertex_masks(split, not_split, slot.second);
+        let [iza, izb, izc, izd] = iz;
+        let [ca, cb, cc, cd] = c;
+        let [e0, e1, e2] = slot.e;
+        let iz0 = self_f(m0, izb, iza);
+        let iz1 = self_f(m1, izd, izb);
+        let iz2 = self_f(m2, izd, izc);
+        let area = _mm256_cvtepi32_ps(_mm256_add_epi32(_mm256_add_epi32(e0, e1), e2));
+        let a0 = _mm256_mul_ps(_mm256_cvtepi32_ps(e0), iz0);
+        let a1 = _mm256_mul_ps(_mm256_cvtepi32_ps(e1), iz1);
+        let a2 = _mm256_mul_ps(_mm256_cvtepi32_ps(e2), iz2);
+        let sum = _mm256_add_ps(_mm256_add_ps(a0, a1), a2);
+        let d = _mm256_div_ps(_mm256_set1_ps(1.0), _mm256_mul_ps(sum, area));
+        let z_inv = _mm256_mul_ps(_mm256_mul_ps(sum, sum), d);
+        let depth = _mm256_xor_si256(_mm256_castps_si256(z_inv), _mm256_set1_epi32(-1));
+        let rr = _mm256_mul_ps(area, d);
+        let c0 = sel(m0, cb, ca);
+        let c1 = sel(m1, cd, cb);
+        let c2 = sel(m2, cd, cc);
+        let byte = _mm256_set1_epi32(0xff);
+        let magic = _mm256_set1_ps(8_388_608.0);
+        let channel = |shift: i32| {
+            let f = |c: __m256i| {
+                _mm256_cvtepi32_ps(_mm256_and_si256(
+                    _mm256_srlv_epi32(c, _mm256_set1_epi32(shift)),
+                    byte,
+                ))
+            };
+            let val = _mm256_mul_ps(
+                _mm256_add_ps(
+                    _mm256_add_ps(_mm256_mul_ps(a0, f(c0)), _mm256_mul_ps(a1, f(c1))),
+                    _mm256_mul_ps(a2, f(c2)),
+                ),
+                rr,
+            );
+            _mm256_and_si256(_mm256_castps_si256(_mm256_add_ps(val, magic)), byte)
+        };
+        let rgb = _mm256_or_si256(
+            _mm256_or_si256(
+                channel(0),
+                _mm256_sllv_epi32(channel(8), _mm256_set1_epi32(8)),
+            ),
+            _mm256_sllv_epi32(channel(16), _mm256_set1_epi32(16)),
+        );
+        (depth, rgb)
     }
 }

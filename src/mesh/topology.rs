@@ -2,7 +2,7 @@
 //! validity and discontinuity cut) and the boundary patches of the half-cells no triangle
 //! covers (see the module doc of [`super`]).
 
-use super::simd::{self, Chunk, LANES, Lanes, Level, Rows};
+use super::simd::{self, Chunk, LANES, Lanes, Level};
 use super::{MeshSurface, Projected, Shade, Target, UNUSABLE, View, draw_triangle};
 use crate::mesh::raster::{Fixed, SUB, SUB_BITS};
 
@@ -147,39 +147,27 @@ impl Ctx<'_> {
         if simd && self.level != Level::Baseline {
             let (top, bottom) = (qr * w, (qr + 1) * w);
             let (s, v) = (self.s, self.verts);
-            let rows = |q: usize| {
-                (
-                    top + q..top + q + LANES + 1,
-                    bottom + q..bottom + q + LANES + 1,
-                )
+            let chunk = Chunk {
+                z: &s.z,
+                x: v.x,
+                y: v.y,
+                iz: v.iz,
+                rgb: &s.rgb,
+                top,
+                bottom,
             };
+            let (vw, vh) = (self.view.width, self.view.height);
             let mut lanes = Lanes::default();
             while start + LANES < w {
-                let (t, b) = rows(start);
-                let chunk = Chunk {
-                    z: Rows {
-                        top: &s.z[t.clone()],
-                        bottom: &s.z[b.clone()],
-                    },
-                    x: Rows {
-                        top: &v.x[t.clone()],
-                        bottom: &v.x[b.clone()],
-                    },
-                    y: Rows {
-                        top: &v.y[t.clone()],
-                        bottom: &v.y[b.clone()],
-                    },
-                    iz: Rows {
-                        top: &v.iz[t.clone()],
-                        bottom: &v.iz[b.clone()],
-                    },
-                    rgb: Rows {
-                        top: &s.rgb[t],
-                        bottom: &s.rgb[b],
-                    },
-                };
-                let (vw, vh) = (self.view.width, self.view.height);
-                simd::quads(self.level, &chunk, self.threshold, vw, vh, &mut lanes);
+                simd::quads(
+                    self.level,
+                    &chunk,
+                    start,
+                    self.threshold,
+                    vw,
+                    vh,
+                    &mut lanes,
+                );
                 self.commit(qr, start, &lanes, target);
                 start += LANES;
             }
@@ -192,7 +180,6 @@ impl Ctx<'_> {
     #[inline(always)]
     fn commit(&self, qr: usize, qc0: usize, lanes: &Lanes, target: &mut Target<'_>) {
         let w = self.s.width as usize;
-        let vw = self.view.width as usize;
         let mut todo = lanes.fallback | lanes.covered;
         while todo != 0 {
             let i = todo.trailing_zeros() as usize;
@@ -208,13 +195,17 @@ impl Ctx<'_> {
                 }
                 continue;
             }
-            let base = lanes.base[i] as usize;
-            let mut samples = lanes.samples[i];
-            while samples != 0 {
-                let k = samples.trailing_zeros() as usize;
-                samples &= samples - 1;
-                let idx = base + (k >> 1) * vw + (k & 1);
-                target.store(idx, lanes.depth[k][i], lanes.rgb[k][i]);
+            target.store(
+                lanes.index[0][i] as usize,
+                lanes.depth[0][i],
+                lanes.rgb[0][i],
+            );
+            if lanes.two >> i & 1 != 0 {
+                target.store(
+                    lanes.index[1][i] as usize,
+                    lanes.depth[1][i],
+                    lanes.rgb[1][i],
+                );
             }
         }
     }
