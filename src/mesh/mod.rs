@@ -150,6 +150,9 @@ pub struct MeshSurface {
     width: u32,
     height: u32,
     k: Intrinsics,
+    /// Unique per filling (so a [`MeshScratch`] can tell surfaces apart; a clone keeps it,
+    /// and its contents).
+    id: u64,
     x: Vec<f32>,
     y: Vec<f32>,
     /// Depth; 0 marks an invalid pixel.
@@ -170,12 +173,19 @@ impl Default for MeshSurface {
                 cy: 0.0,
                 skew: 0.0,
             },
+            id: next_surface_id(),
             x: Vec::new(),
             y: Vec::new(),
             z: Vec::new(),
             rgb: Vec::new(),
         }
     }
+}
+
+/// A fresh [`MeshSurface::id`].
+fn next_surface_id() -> u64 {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
 }
 
 impl MeshSurface {
@@ -209,6 +219,7 @@ impl MeshSurface {
         self.width = width;
         self.height = height;
         self.k = *k;
+        self.id = next_surface_id();
         for v in [&mut self.x, &mut self.y, &mut self.z] {
             v.clear();
             v.reserve(n);
@@ -280,6 +291,8 @@ pub struct MeshScratch {
     viz: Vec<f32>,
     /// Instruction-set level of the quad fast path, detected once per scratch.
     level: simd::Level,
+    /// The boundary patches of the last surface drawn (they do not depend on the view).
+    patches: topology::PatchCache,
     /// Test builds: how many triangles covered each sample (before the depth test).
     #[cfg(test)]
     hits: Vec<u32>,
@@ -297,6 +310,7 @@ impl Default for MeshScratch {
             vy: Vec::new(),
             viz: Vec::new(),
             level: simd::best(),
+            patches: topology::PatchCache::default(),
             #[cfg(test)]
             hits: Vec::new(),
             #[cfg(test)]
@@ -357,6 +371,7 @@ pub fn render_mesh_view(
         let view = View::new(cam_k_from_cam, &k_ss, ws, hs);
         project_at(scratch.level, surface, &view, scratch);
         let threshold = params.relative_threshold(surface.focal_px());
+        scratch.patches.prepare(surface, threshold);
         let verts = Projected {
             x: &scratch.vx,
             y: &scratch.vy,
@@ -375,6 +390,7 @@ pub fn render_mesh_view(
             &view,
             threshold,
             scratch.level,
+            &scratch.patches,
             &mut target,
         );
     }

@@ -636,3 +636,43 @@ fn params_serialize_and_validate() {
     assert_eq!(supersampling(320, 240, 640, 480), (1, 1));
     assert_eq!(supersampling(640, 480, 100, 480), (4, 1));
 }
+
+#[test]
+fn a_scratch_reused_across_surfaces_and_params_gives_fresh_bytes() {
+    // The boundary patches are cached per surface and threshold: a refilled surface, another
+    // surface and other parameters must each get their own.
+    let (w, h) = (31u32, 19u32);
+    let kk = k(w, h);
+    let (d1, rgb1) = square_scene(w, h, 0.6, 1.5);
+    let (d2, rgb2) = square_scene(w, h, 0.9, 1.1);
+    let m = translation([0.03, -0.02, 0.01]) * rot_y(0.05);
+    let tight = MeshParams {
+        depth_rtol: 0.001,
+        footprint_k: 0.0,
+    };
+    let mut reused = MeshScratch::default();
+    let mut surface = MeshSurface::from_depth(&d1, &rgb1, w, h, &kk);
+    let other = MeshSurface::from_depth(&d2, &rgb2, w, h, &kk);
+    for (s, p) in [
+        (&other, MeshParams::default()),
+        (&other, tight),
+        (&surface, MeshParams::default()),
+    ] {
+        let fresh = render(s, &m, &kk, w, h, &p, &mut MeshScratch::default(), 0);
+        let again = render(s, &m, &kk, w, h, &p, &mut reused, 0);
+        assert!(fresh.rgb == again.rgb && fresh.mask == again.mask);
+    }
+    surface.fill_from_depth(&d2, &rgb2, w, h, &kk);
+    let fresh = render(
+        &other,
+        &m,
+        &kk,
+        w,
+        h,
+        &tight,
+        &mut MeshScratch::default(),
+        0,
+    );
+    let again = render(&surface, &m, &kk, w, h, &tight, &mut reused, 0);
+    assert!(fresh.rgb == again.rgb && fresh.mask == again.mask);
+}

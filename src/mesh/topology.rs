@@ -4,6 +4,7 @@
 
 use super::simd::{self, Chunk, LANES, Lanes, Level};
 use super::{MeshSurface, Projected, Shade, Target, UNUSABLE, View, draw_triangle};
+use crate::camera::Intrinsics;
 use crate::mesh::raster::{Fixed, SUB, SUB_BITS};
 
 /// Corner offsets (col, row) within a quad: a (top-left), b (top-right), c (bottom-left),
@@ -78,16 +79,29 @@ pub(super) fn draw(
     threshold: f32,
     target: &mut Target<'_>,
 ) {
-    draw_at(surface, verts, view, threshold, simd::best(), target);
+    let mut patches = PatchCache::default();
+    patches.prepare(surface, threshold);
+    draw_at(
+        surface,
+        verts,
+        view,
+        threshold,
+        simd::best(),
+        &patches,
+        target,
+    );
 }
 
-/// Draws the whole mesh of `surface` into `target`, interior quads at `level`.
+/// Draws the whole mesh of `surface` into `target`, interior quads at `level`; `patches`
+/// must be prepared for `surface` and `threshold`.
+#[allow(clippy::too_many_arguments)]
 pub(super) fn draw_at(
     surface: &MeshSurface,
     verts: &Projected<'_>,
     view: &View,
     threshold: f32,
     level: Level,
+    patches: &PatchCache,
     target: &mut Target<'_>,
 ) {
     let (w, h) = (i64::from(surface.width), i64::from(surface.height));
@@ -100,6 +114,8 @@ pub(super) fn draw_at(
         view,
         threshold,
         level,
+        patches,
+        next_patch: std::cell::Cell::new(0),
     };
     for qr in -1..h {
         if qr < 0 || qr >= h - 1 {
@@ -120,6 +136,9 @@ struct Ctx<'a> {
     view: &'a View,
     threshold: f32,
     level: Level,
+    patches: &'a PatchCache,
+    /// The next entry of `patches` to draw.
+    next_patch: std::cell::Cell<usize>,
 }
 
 /// One quad's corners.
@@ -326,41 +345,11 @@ impl Ctx<'_> {
     }
 
     fn quad(&self, qc: i64, qr: i64, target: &mut Target<'_>) {
-        let (w, h) = (i64::from(self.s.width), i64::from(self.s.height));
-        let mut q = Quad {
-            qc,
-            qr,
-            idx: [0; 4],
-            valid: [false; 4],
-            z: [0.0; 4],
-            split: 0,
-            emitted: [false; 2],
-        };
-        for (i, &(dc, dr)) in OFFS.iter().enumerate() {
-            let (c, r) = (qc + dc, qr + dr);
-            if (0..w).contains(&c) && (0..h).contains(&r) {
-                let j = (r * w + c) as usize;
-                q.idx[i] = j;
-                q.z[i] = self.s.z[j];
-                q.valid[i] = q.z[i] > 0.0;
-            }
-        }
-        if !q.valid.iter().any(|&v| v) {
+        let Some(q) = classify(self.s, self.threshold, qc, qr) else {
             return;
-        }
-        let diff = |i: usize, j: usize| {
-            if q.valid[i] && q.valid[j] {
-                (q.z[i] - q.z[j]).abs()
-            } else {
-                f32::INFINITY
-            }
         };
-        q.split = usize::from(diff(1, 2) < diff(0, 3));
         for (t, tri) in TRIS[q.split].iter().enumerate() {
-            let ok = tri.iter().all(|&i| q.valid[i])
-                && !cut([q.z[tri[0]], q.z[tri[1]], q.z[tri[2]]], self.threshold);
-            q.emitted[t] = ok;
-            if ok {
+            if q.emitted[t] {
                 self.smooth(&q.idx, tri, target);
             }
         }
@@ -389,93 +378,34 @@ impl Ctx<'_> {
         );
     }
 
-    /// The point `p` of a pixel moved by `(dc, dr)` pixels at the same depth `p[2]`:
-    /// `unproject(col + dc, row + dr, z)`.
-    fn offset(&self, p: [f32; 3], dc: f64, dr: f64) -> [f32; 3] {
-        let k = &self.s.k;
-        let z = f64::from(p[2]);
-        let dy = dr / k.fy;
-        let dx = (dc - k.skew * dy) / k.fx;
-        [
-            (f64::from(p[0]) + z * dx) as f32,
-            (f64::from(p[1]) + z * dy) as f32,
-            p[2],
-        ]
-    }
-
-    /// Patches for the half-cells of valid corners that no emitted triangle covers.
+    /// Draws the quad's patches (the next entry of the patch cache, which holds the quads
+    /// drawn through [`Ctx::quad`] in drawing order).
     #[inline(never)]
     fn patches(&self, q: &Quad, target: &mut Target<'_>) {
-        let th = self.threshold;
-        let conn = |i: usize, j: usize| q.valid[i] && q.valid[j] && connected(q.z[i], q.z[j], th);
-        // Connected components of the corners (quad edges and the split's diagonal), labelled
-        // by their smallest corner.
-        let (p, pq) = DIAG[q.split];
-        let links = [(0, 1), (1, 3), (2, 3), (0, 2), (p, pq)];
-        let mut comp = [0usize, 1, 2, 3];
-        for _ in 0..3 {
-            for &(i, j) in &links {
-                if conn(i, j) {
-                    let m = comp[i].min(comp[j]);
-                    comp[i] = m;
-                    comp[j] = m;
-                }
-            }
-        }
-        let point = |i: usize| self.s.point(q.idx[i]);
-        let centre = |v: usize| -> [f32; 3] {
-            if conn(p, pq) && comp[p] == comp[v] {
-                return mid(point(p), point(pq));
-            }
-            let (mut n, mut sum) = (0u32, 0f32);
-            for i in 0..4 {
-                if q.valid[i] && comp[i] == comp[v] {
-                    n += 1;
-                    sum += q.z[i];
-                }
-            }
-            if n == 1 {
-                let (tc, tr) = TOWARD[v];
-                return self.offset(point(v), tc, tr);
-            }
-            let z = f64::from(sum / n as f32);
-            let k = &self.s.k;
-            let yr = (q.qr as f64 + 0.5 - k.cy) / k.fy;
-            let xr = (q.qc as f64 + 0.5 - k.cx - k.skew * yr) / k.fx;
-            [(xr * z) as f32, (yr * z) as f32, z as f32]
-        };
-        for v in 0..4 {
-            if !q.valid[v] {
-                continue;
-            }
-            let Some(pv) = self.verts.get(q.idx[v]) else {
+        let i = self.next_patch.get();
+        self.next_patch.set(i + 1);
+        let entry = &self.patches.quads[i];
+        assert_eq!(
+            (entry.qc, entry.qr),
+            (q.qc, q.qr),
+            "the patch cache does not follow the drawing order"
+        );
+        for corner in &self.patches.corners[entry.corners.clone()] {
+            let Some(pv) = self.verts.get(corner.vertex as usize) else {
                 continue;
             };
-            let holders = HALF[q.split][v];
-            if q.emitted[holders[0]] && q.emitted[holders[1]] {
-                continue;
-            }
-            // The centre point is the same for both half-cells of a corner.
-            let pc = self.view.project(centre(v));
+            let pc = self.view.project(corner.centre);
             if pc.0 == UNUSABLE {
                 continue;
             }
             let fc: Fixed = (i64::from(pc.0), i64::from(pc.1));
-            let (tc, tr) = TOWARD[v];
+            let (tc, tr) = TOWARD[corner.corner];
             let positive = tc * tr > 0.0;
-            for (half, &holder) in holders.iter().enumerate() {
-                if q.emitted[holder] {
+            for (half, m) in corner.mid.iter().enumerate() {
+                let Some(m) = m else {
                     continue;
-                }
-                let n = if half == 0 { NH[v] } else { NV[v] };
-                let m = if conn(v, n) {
-                    mid(point(v), point(n))
-                } else if half == 0 {
-                    self.offset(point(v), tc, 0.0)
-                } else {
-                    self.offset(point(v), 0.0, tr)
                 };
-                let pm = self.view.project(m);
+                let pm = self.view.project(*m);
                 if pm.0 == UNUSABLE {
                     continue;
                 }
@@ -485,14 +415,217 @@ impl Ctx<'_> {
                 } else {
                     ([pv.0, fc, fm], [pv.1, pc.2, pm.2])
                 };
-                draw_triangle(
-                    target,
-                    self.view,
-                    &tri,
-                    iz,
-                    Shade::Flat(self.s.rgb[q.idx[v]]),
-                );
+                draw_triangle(target, self.view, &tri, iz, Shade::Flat(corner.colour));
             }
         }
+    }
+}
+
+/// The corners, depths, split and kept triangles of quad `(qc, qr)` (one ring outside the
+/// image included); `None` when no corner is valid.
+fn classify(s: &MeshSurface, threshold: f32, qc: i64, qr: i64) -> Option<Quad> {
+    let (w, h) = (i64::from(s.width), i64::from(s.height));
+    let mut q = Quad {
+        qc,
+        qr,
+        idx: [0; 4],
+        valid: [false; 4],
+        z: [0.0; 4],
+        split: 0,
+        emitted: [false; 2],
+    };
+    for (i, &(dc, dr)) in OFFS.iter().enumerate() {
+        let (c, r) = (qc + dc, qr + dr);
+        if (0..w).contains(&c) && (0..h).contains(&r) {
+            let j = (r * w + c) as usize;
+            q.idx[i] = j;
+            q.z[i] = s.z[j];
+            q.valid[i] = q.z[i] > 0.0;
+        }
+    }
+    if !q.valid.iter().any(|&v| v) {
+        return None;
+    }
+    let diff = |i: usize, j: usize| {
+        if q.valid[i] && q.valid[j] {
+            (q.z[i] - q.z[j]).abs()
+        } else {
+            f32::INFINITY
+        }
+    };
+    q.split = usize::from(diff(1, 2) < diff(0, 3));
+    for (t, tri) in TRIS[q.split].iter().enumerate() {
+        q.emitted[t] = tri.iter().all(|&i| q.valid[i])
+            && !cut([q.z[tri[0]], q.z[tri[1]], q.z[tri[2]]], threshold);
+    }
+    Some(q)
+}
+
+/// Whether the interior quad with top-left corner `i` keeps both triangles (the
+/// classification of [`Ctx::interior_scalar`]; then it has no patches).
+fn full(s: &MeshSurface, threshold: f32, i: usize) -> bool {
+    let w = s.width as usize;
+    let (za, zbb, zc, zd) = (s.z[i], s.z[i + 1], s.z[i + w], s.z[i + w + 1]);
+    let split_bc = (zbb - zc).abs() < (za - zd).abs();
+    let valid = za > 0.0 && zbb > 0.0 && zc > 0.0 && zd > 0.0;
+    let (p, q) = if split_bc { (zbb, zc) } else { (za, zd) };
+    let (r, t) = if split_bc { (za, zd) } else { (zbb, zc) };
+    valid && !cut([p, q, r], threshold) && !cut([p, q, t], threshold)
+}
+
+/// The point `p` of a pixel moved by `(dc, dr)` pixels at the same depth `p[2]`:
+/// `unproject(col + dc, row + dr, z)`.
+fn offset(k: &Intrinsics, p: [f32; 3], dc: f64, dr: f64) -> [f32; 3] {
+    let z = f64::from(p[2]);
+    let dy = dr / k.fy;
+    let dx = (dc - k.skew * dy) / k.fx;
+    [
+        (f64::from(p[0]) + z * dx) as f32,
+        (f64::from(p[1]) + z * dy) as f32,
+        p[2],
+    ]
+}
+
+/// The boundary patches of one frame's mesh, in the source camera frame: they do not depend
+/// on the view, so a [`super::MeshScratch`] computes them once per surface and threshold and
+/// every view only projects and draws them.
+#[derive(Default)]
+pub(super) struct PatchCache {
+    /// The surface and threshold (bits) they were computed for.
+    key: Option<(u64, u32)>,
+    /// Every quad drawn through [`Ctx::quad`] that has patches, in drawing order.
+    quads: Vec<PatchQuad>,
+    corners: Vec<PatchCorner>,
+}
+
+struct PatchQuad {
+    qc: i64,
+    qr: i64,
+    /// Its entries in `corners`.
+    corners: std::ops::Range<usize>,
+}
+
+/// The patches of one valid corner of a quad.
+struct PatchCorner {
+    /// Corner 0..4 of the quad (a, b, c, d).
+    corner: usize,
+    /// Its vertex (index into the surface).
+    vertex: u32,
+    colour: u32,
+    /// The corner's component's centre point.
+    centre: [f32; 3],
+    /// Per half-cell (horizontal, vertical) no emitted triangle covers: its edge point.
+    mid: [Option<[f32; 3]>; 2],
+}
+
+impl PatchCache {
+    /// Makes the cache hold the patches of `s` at `threshold`.
+    pub(super) fn prepare(&mut self, s: &MeshSurface, threshold: f32) {
+        let key = (s.id, threshold.to_bits());
+        if self.key == Some(key) {
+            return;
+        }
+        self.key = None;
+        self.quads.clear();
+        self.corners.clear();
+        let (w, h) = (i64::from(s.width), i64::from(s.height));
+        if w > 0 && h > 0 {
+            // The quads in drawing order (`draw_at`: row by row from the ring's top-left).
+            for qr in -1..h {
+                for qc in -1..w {
+                    let interior = (0..w - 1).contains(&qc) && (0..h - 1).contains(&qr);
+                    if interior && full(s, threshold, (qr * w + qc) as usize) {
+                        continue;
+                    }
+                    let Some(q) = classify(s, threshold, qc, qr) else {
+                        continue;
+                    };
+                    if q.emitted[0] && q.emitted[1] {
+                        continue;
+                    }
+                    let start = self.corners.len();
+                    patch_corners(s, threshold, &q, &mut self.corners);
+                    self.quads.push(PatchQuad {
+                        qc,
+                        qr,
+                        corners: start..self.corners.len(),
+                    });
+                }
+            }
+        }
+        self.key = Some(key);
+    }
+}
+
+/// The patches for the half-cells of the valid corners of `q` that no emitted triangle
+/// covers.
+fn patch_corners(s: &MeshSurface, th: f32, q: &Quad, out: &mut Vec<PatchCorner>) {
+    let conn = |i: usize, j: usize| q.valid[i] && q.valid[j] && connected(q.z[i], q.z[j], th);
+    // Connected components of the corners (quad edges and the split's diagonal), labelled
+    // by their smallest corner.
+    let (p, pq) = DIAG[q.split];
+    let links = [(0, 1), (1, 3), (2, 3), (0, 2), (p, pq)];
+    let mut comp = [0usize, 1, 2, 3];
+    for _ in 0..3 {
+        for &(i, j) in &links {
+            if conn(i, j) {
+                let m = comp[i].min(comp[j]);
+                comp[i] = m;
+                comp[j] = m;
+            }
+        }
+    }
+    let k = &s.k;
+    let point = |i: usize| s.point(q.idx[i]);
+    let centre = |v: usize| -> [f32; 3] {
+        if conn(p, pq) && comp[p] == comp[v] {
+            return mid(point(p), point(pq));
+        }
+        let (mut n, mut sum) = (0u32, 0f32);
+        for i in 0..4 {
+            if q.valid[i] && comp[i] == comp[v] {
+                n += 1;
+                sum += q.z[i];
+            }
+        }
+        if n == 1 {
+            let (tc, tr) = TOWARD[v];
+            return offset(k, point(v), tc, tr);
+        }
+        let z = f64::from(sum / n as f32);
+        let yr = (q.qr as f64 + 0.5 - k.cy) / k.fy;
+        let xr = (q.qc as f64 + 0.5 - k.cx - k.skew * yr) / k.fx;
+        [(xr * z) as f32, (yr * z) as f32, z as f32]
+    };
+    for v in 0..4 {
+        if !q.valid[v] {
+            continue;
+        }
+        let holders = HALF[q.split][v];
+        if q.emitted[holders[0]] && q.emitted[holders[1]] {
+            continue;
+        }
+        let (tc, tr) = TOWARD[v];
+        let mut corner = PatchCorner {
+            corner: v,
+            vertex: q.idx[v] as u32,
+            colour: s.rgb[q.idx[v]],
+            centre: centre(v),
+            mid: [None; 2],
+        };
+        for (half, &holder) in holders.iter().enumerate() {
+            if q.emitted[holder] {
+                continue;
+            }
+            let n = if half == 0 { NH[v] } else { NV[v] };
+            corner.mid[half] = Some(if conn(v, n) {
+                mid(point(v), point(n))
+            } else if half == 0 {
+                offset(k, point(v), tc, 0.0)
+            } else {
+                offset(k, point(v), 0.0, tr)
+            });
+        }
+        out.push(corner);
     }
 }
