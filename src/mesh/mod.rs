@@ -62,7 +62,10 @@
 //! its subsamples are covered, and its colour is the rounded mean of the covered subsamples.
 //!
 //! The hot loop allocates nothing in steady state: the projected vertices and the z-buffer
-//! live in a [`MeshScratch`] that a worker reuses across views.
+//! live in a [`MeshScratch`] that a worker reuses across views. Interior quads run 8 at a
+//! time where the CPU has AVX2 ([`simd`], detected at run time), with the same bytes as the
+//! scalar path. The boundary patches' points do not depend on the view: the scratch computes
+//! them once per surface and threshold, and each view only projects and draws them.
 
 mod raster;
 mod simd;
