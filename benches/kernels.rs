@@ -171,7 +171,7 @@ fn benches(c: &mut Criterion) {
 }
 
 /// `KERNELS_ONCE=splat|mesh|setup`: builds the scene and runs the 10 views once (or not at
-/// all, for `setup`) instead of the criterion benches, so an instruction counter measures one
+/// all, for `setup`; `views` prints them as JSON) instead of the criterion benches, so an instruction counter measures one
 /// pass: `KERNELS_ONCE=mesh valgrind --tool=cachegrind target/release/deps/kernels-…`, minus
 /// the same with `setup`.
 fn once(which: &str) {
@@ -221,7 +221,34 @@ fn once(which: &str) {
             }
         }
         "setup" => {}
-        other => panic!("KERNELS_ONCE must be splat, mesh or setup, not {other}"),
+        "views" => {
+            // The 10 views and the intrinsics as JSON (scripts/bench/open3d.sh).
+            let rows = |m: &nalgebra::Matrix4<f64>| {
+                let r: Vec<String> = (0..4)
+                    .map(|i| {
+                        format!(
+                            "[{}]",
+                            (0..4)
+                                .map(|j| format!("{:e}", m[(i, j)]))
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        )
+                    })
+                    .collect();
+                format!("[{}]", r.join(", "))
+            };
+            let v: Vec<String> = views.iter().map(rows).collect();
+            println!(
+                "{{\"width\": {W}, \"height\": {H}, \"fx\": {:e}, \"fy\": {:e}, \"cx\": {:e}, \"cy\": {:e}, \"cam_k_from_cam\": [{}]}}",
+                k.fx,
+                k.fy,
+                k.cx,
+                k.cy,
+                v.join(", ")
+            );
+            return;
+        }
+        other => panic!("KERNELS_ONCE must be splat, mesh, setup or views, not {other}"),
     }
     println!("{which}: {valid} valid pixels over 10 views, FNV-1a of the outputs {digest:016x}");
 }
