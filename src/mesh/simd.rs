@@ -332,6 +332,44 @@ mod avx2 {
             out.two = 0;
             return;
         }
+        let boxes = Boxes {
+            split,
+            simple,
+            c: [c0, c1],
+            r: [r0, r1],
+            x: [xa, xb, xc, xd],
+            y: [ya, yb, yc, yd],
+        };
+        // SAFETY: the caller's bound.
+        unsafe { samples(&boxes, chunk, qc, width, out) }
+    }
+
+    /// What [`quads`] found for the lanes that may take the fast path.
+    struct Boxes {
+        /// Split on the diagonal b–c.
+        split: __m256i,
+        /// Lanes whose box holds 1 to 2×2 samples (and no fallback).
+        simple: __m256i,
+        /// The box's first and last column and row.
+        c: [__m256i; 2],
+        r: [__m256i; 2],
+        /// Fixed-point corners a, b, c, d.
+        x: [__m256i; 4],
+        y: [__m256i; 4],
+    }
+
+    /// The edge tests and shading of the box samples of the simple lanes (second half of
+    /// [`quads`]).
+    ///
+    /// # Safety
+    /// As for [`quads`].
+    #[target_feature(enable = "avx2")]
+    unsafe fn samples(bx: &Boxes, chunk: &Chunk<'_>, qc: usize, width: u32, out: &mut Lanes) {
+        let ones = _mm256_set1_epi32(-1);
+        let zero = _mm256_setzero_si256();
+        let (split, simple) = (bx.split, bx.simple);
+        let ([c0, c1], [r0, r1]) = (bx.c, bx.r);
+        let ([xa, xb, xc, xd], [ya, yb, yc, yd]) = (bx.x, bx.y);
         let base = _mm256_add_epi32(_mm256_mullo_epi32(r0, _mm256_set1_epi32(width as i32)), c0);
         let two_cols = _mm256_cmpgt_epi32(c1, c0);
         let two_rows = _mm256_cmpgt_epi32(r1, r0);
