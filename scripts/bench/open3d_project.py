@@ -1,7 +1,7 @@
 """Open3D's `project_to_rgbd_image` on the kernels bench's work: the 640x480 frame of
 benches/kernels.rs (same depth and colour formulas, same K), unprojected once, projected into
 the same 10 views (read from `KERNELS_ONCE=views`, JSON on stdin). Prints one JSON line: the
-median wall time (ms) of the 10 views over ROUNDS rounds, after one warm-up round.
+median wall time (ms) of the 10 views over ROUNDS rounds (default 7), after one warm-up round.
 
 Usage: KERNELS_ONCE=views target/release/deps/kernels-... | python open3d_project.py [ROUNDS]
 Needs numpy and open3d-cpu (PyPI). Threads: Open3D's default; set OMP_NUM_THREADS=1 for one core.
@@ -46,14 +46,15 @@ def main():
             img = pcd.project_to_rgbd_image(w, h, k, m, depth_scale=1.0, depth_max=100.0)
         return img
 
-    ten_views()
+    img = ten_views()
     times = []
     for _ in range(rounds):
         t0 = time.perf_counter()
         img = ten_views()
         times.append((time.perf_counter() - t0) * 1e3)
     valid = int((img.depth.as_tensor().numpy() > 0).sum())
-    print(json.dumps({"open3d": o3d.__version__, "median_ms": statistics.median(times),
+    # ROUNDS = 0 stops after the warm-up (an instruction counter subtracts it from ROUNDS = 1).
+    print(json.dumps({"open3d": o3d.__version__, "median_ms": statistics.median(times) if times else None,
                       "rounds_ms": [round(t, 2) for t in times], "last_view_valid_px": valid}))
 
 
