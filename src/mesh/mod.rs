@@ -62,9 +62,13 @@
 //! its subsamples are covered, and its colour is the rounded mean of the covered subsamples.
 //!
 //! The hot loop allocates nothing in steady state: the projected vertices and the z-buffer
-//! live in a [`MeshScratch`] that a worker reuses across views.
+//! live in a [`MeshScratch`] that a worker reuses across views. Interior quads run 8 at a
+//! time where the CPU has AVX2 ([`simd`], detected at run time), with the same bytes as the
+//! scalar path. The boundary patches' points do not depend on the view: the scratch computes
+//! them once per surface and threshold, and each view only projects and draws them.
 
 mod raster;
+mod simd;
 mod topology;
 
 #[cfg(test)]
@@ -149,6 +153,9 @@ pub struct MeshSurface {
     width: u32,
     height: u32,
     k: Intrinsics,
+    /// Unique per filling (so a [`MeshScratch`] can tell surfaces apart; a clone keeps it,
+    /// and its contents).
+    id: u64,
     x: Vec<f32>,
     y: Vec<f32>,
     /// Depth; 0 marks an invalid pixel.
@@ -169,12 +176,19 @@ impl Default for MeshSurface {
                 cy: 0.0,
                 skew: 0.0,
             },
+            id: next_surface_id(),
             x: Vec::new(),
             y: Vec::new(),
             z: Vec::new(),
             rgb: Vec::new(),
         }
     }
+}
+
+/// A fresh [`MeshSurface::id`].
+fn next_surface_id() -> u64 {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
 }
 
 impl MeshSurface {
@@ -208,6 +222,7 @@ impl MeshSurface {
         self.width = width;
         self.height = height;
         self.k = *k;
+        self.id = next_surface_id();
         for v in [&mut self.x, &mut self.y, &mut self.z] {
             v.clear();
             v.reserve(n);
@@ -269,7 +284,6 @@ impl MeshSurface {
 /// A z-buffer entry is one `u64`: `(u32::MAX − bits(1/z)) << 32 | rgb` (1/z as positive f32
 /// bits order like the values, so a smaller key is nearer), [`EMPTY`] when uncovered. A sample
 /// is replaced only by a strictly nearer one, in drawing order.
-#[derive(Default)]
 pub struct MeshScratch {
     keys: Vec<u64>,
     /// Whether every key is [`EMPTY`] (the resolve pass leaves them so).
@@ -278,12 +292,34 @@ pub struct MeshScratch {
     vx: Vec<i32>,
     vy: Vec<i32>,
     viz: Vec<f32>,
+    /// Instruction-set level of the quad fast path, detected once per scratch.
+    level: simd::Level,
+    /// The boundary patches of the last surface drawn (they do not depend on the view).
+    patches: topology::PatchCache,
     /// Test builds: how many triangles covered each sample (before the depth test).
     #[cfg(test)]
     hits: Vec<u32>,
     /// Test builds: draw every quad through the general per-triangle raster.
     #[cfg(test)]
     general_only: bool,
+}
+
+impl Default for MeshScratch {
+    fn default() -> Self {
+        MeshScratch {
+            keys: Vec::new(),
+            clean: false,
+            vx: Vec::new(),
+            vy: Vec::new(),
+            viz: Vec::new(),
+            level: simd::best(),
+            patches: topology::PatchCache::default(),
+            #[cfg(test)]
+            hits: Vec::new(),
+            #[cfg(test)]
+            general_only: false,
+        }
+    }
 }
 
 const EMPTY: u64 = u64::MAX;
@@ -336,8 +372,9 @@ pub fn render_mesh_view(
     scratch.clean = false;
     if n_samples > 0 {
         let view = View::new(cam_k_from_cam, &k_ss, ws, hs);
-        project_vertices(surface, &view, scratch);
+        project_at(scratch.level, surface, &view, scratch);
         let threshold = params.relative_threshold(surface.focal_px());
+        scratch.patches.prepare(surface, threshold);
         let verts = Projected {
             x: &scratch.vx,
             y: &scratch.vy,
@@ -350,9 +387,26 @@ pub fn render_mesh_view(
             #[cfg(test)]
             general_only: scratch.general_only,
         };
-        topology::draw(surface, &verts, &view, threshold, &mut target);
+        topology::draw_at(
+            surface,
+            &verts,
+            &view,
+            threshold,
+            scratch.level,
+            &scratch.patches,
+            &mut target,
+        );
     }
-    let valid = resolve(&mut scratch.keys, sx, sy, width, height, rgb_out, mask_out);
+    let valid = resolve_at(
+        scratch.level,
+        &mut scratch.keys,
+        sx,
+        sy,
+        width,
+        height,
+        rgb_out,
+        mask_out,
+    );
     scratch.clean = true;
     valid
 }
@@ -413,8 +467,25 @@ fn round_nearest(x: f32) -> i32 {
     (f64::from(x) + MAGIC).to_bits() as i32
 }
 
+/// [`project_vertices`] compiled for `level` (the same arithmetic, so the same bits: Rust
+/// never fuses a multiply and an add).
+#[allow(unsafe_code)]
+fn project_at(level: simd::Level, surface: &MeshSurface, view: &View, scratch: &mut MeshScratch) {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn avx2(surface: &MeshSurface, view: &View, scratch: &mut MeshScratch) {
+        project_vertices(surface, view, scratch)
+    }
+    match level {
+        simd::Level::Baseline => project_vertices(surface, view, scratch),
+        // SAFETY: `Avx2` comes only from `simd::available()`, which checked the CPU.
+        #[cfg(target_arch = "x86_64")]
+        simd::Level::Avx2 => unsafe { avx2(surface, view, scratch) },
+    }
+}
+
 /// Projects every vertex of `surface` into `scratch.vx / vy / viz`.
-#[inline(never)]
+#[inline(always)]
 fn project_vertices(surface: &MeshSurface, view: &View, scratch: &mut MeshScratch) {
     let n = surface.z.len();
     // Every entry is overwritten below: only the length needs setting.
@@ -557,11 +628,59 @@ impl Target<'_> {
         };
         *slot = depth_key | u64::from(rgb);
     }
+
+    /// The depth test and write of [`Target::sample`] for a sample already shaded (the
+    /// depth half of its key and its colour).
+    #[inline(always)]
+    pub(crate) fn store(&mut self, idx: usize, depth: u32, rgb: u32) {
+        #[cfg(test)]
+        {
+            self.hits[idx] += 1;
+        }
+        let slot = &mut self.keys[idx];
+        if u64::from(depth) < *slot >> 32 {
+            *slot = u64::from(depth) << 32 | u64::from(rgb);
+        }
+    }
+}
+
+/// [`resolve`] compiled for `level`.
+#[allow(unsafe_code, clippy::too_many_arguments)]
+fn resolve_at(
+    level: simd::Level,
+    keys: &mut [u64],
+    sx: u32,
+    sy: u32,
+    width: u32,
+    height: u32,
+    rgb_out: &mut [u8],
+    mask_out: &mut [u8],
+) -> u64 {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    #[allow(clippy::too_many_arguments)]
+    fn avx2(
+        keys: &mut [u64],
+        sx: u32,
+        sy: u32,
+        width: u32,
+        height: u32,
+        rgb_out: &mut [u8],
+        mask_out: &mut [u8],
+    ) -> u64 {
+        resolve(keys, sx, sy, width, height, rgb_out, mask_out)
+    }
+    match level {
+        simd::Level::Baseline => resolve(keys, sx, sy, width, height, rgb_out, mask_out),
+        // SAFETY: `Avx2` comes only from `simd::available()`, which checked the CPU.
+        #[cfg(target_arch = "x86_64")]
+        simd::Level::Avx2 => unsafe { avx2(keys, sx, sy, width, height, rgb_out, mask_out) },
+    }
 }
 
 /// Writes the output from the z-buffer (box-averaging `sx × sy` subsamples per pixel) and
 /// resets every key to [`EMPTY`]. Returns the number of valid pixels.
-#[inline(never)]
+#[inline(always)]
 fn resolve(
     keys: &mut [u64],
     sx: u32,

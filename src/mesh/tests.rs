@@ -225,6 +225,47 @@ proptest! {
     }
 }
 
+proptest! {
+    #[test]
+    fn every_instruction_set_level_gives_the_same_bytes(
+        seed in any::<u64>(), tx in -0.15f64..0.15, tz in -0.5f64..0.15, ry in -0.4f64..0.4,
+        scale in 0.3f64..2.5, skew in -0.3f64..0.3, w in 2u32..60,
+    ) {
+        // Rows of every length around the 8-quad chunks, holes, steps, NaN, pixels behind
+        // the near plane (tz < −z) and quads larger than 2×2 samples (scale > 1).
+        let h = 23u32;
+        let mut kk = k(w, h);
+        kk.skew = skew;
+        let n = (w * h) as usize;
+        let mut next = xorshift(seed);
+        let depth: Vec<f32> = (0..n).map(|i| {
+            let (c, r) = ((i % w as usize) as f32, (i / w as usize) as f32);
+            match next() % 60 {
+                0 => return 0.0,
+                1 => return f32::NAN,
+                2 => return 0.2,
+                _ => {}
+            }
+            let step = if (c as u32 / 9 + r as u32 / 7).is_multiple_of(3) { -0.2 } else { 0.0 };
+            0.6 + 0.01 * r + 0.005 * c + step + (next() % 8) as f32 * 0.001
+        }).collect();
+        let rgb: Vec<u8> = (0..3 * n).map(|_| next() as u8).collect();
+        let s = MeshSurface::from_depth(&depth, &rgb, w, h, &kk);
+        let (ow, oh) = ((w as f64 * scale) as u32 + 1, (h as f64 * scale) as u32 + 1);
+        let ko = kk.scaled(w, h, ow, oh);
+        let m = translation([tx, 0.02, tz]) * rot_y(ry);
+        let p = MeshParams::default();
+        let base = MeshScratch { level: simd::Level::Baseline, ..MeshScratch::default() };
+        let reference = render(&s, &m, &ko, ow, oh, &p, &mut { base }, 0);
+        for level in simd::available() {
+            let mut scratch = MeshScratch { level, ..MeshScratch::default() };
+            let got = render(&s, &m, &ko, ow, oh, &p, &mut scratch, 7);
+            prop_assert_eq!(got.valid, reference.valid, "level {:?}", level);
+            prop_assert!(got.rgb == reference.rgb && got.mask == reference.mask, "level {:?}", level);
+        }
+    }
+}
+
 /// A far plane (blue, `z_far`) with a foreground square (red, `z_near`) in
 /// `[c0, c1) × [r0, r1)`.
 fn square_scene(w: u32, h: u32, z_near: f32, z_far: f32) -> (Vec<f32>, Vec<u8>) {
@@ -594,4 +635,44 @@ fn params_serialize_and_validate() {
     assert_eq!(supersampling(320, 240, 224, 168), (2, 2));
     assert_eq!(supersampling(320, 240, 640, 480), (1, 1));
     assert_eq!(supersampling(640, 480, 100, 480), (4, 1));
+}
+
+#[test]
+fn a_scratch_reused_across_surfaces_and_params_gives_fresh_bytes() {
+    // The boundary patches are cached per surface and threshold: a refilled surface, another
+    // surface and other parameters must each get their own.
+    let (w, h) = (31u32, 19u32);
+    let kk = k(w, h);
+    let (d1, rgb1) = square_scene(w, h, 0.6, 1.5);
+    let (d2, rgb2) = square_scene(w, h, 0.9, 1.1);
+    let m = translation([0.03, -0.02, 0.01]) * rot_y(0.05);
+    let tight = MeshParams {
+        depth_rtol: 0.001,
+        footprint_k: 0.0,
+    };
+    let mut reused = MeshScratch::default();
+    let mut surface = MeshSurface::from_depth(&d1, &rgb1, w, h, &kk);
+    let other = MeshSurface::from_depth(&d2, &rgb2, w, h, &kk);
+    for (s, p) in [
+        (&other, MeshParams::default()),
+        (&other, tight),
+        (&surface, MeshParams::default()),
+    ] {
+        let fresh = render(s, &m, &kk, w, h, &p, &mut MeshScratch::default(), 0);
+        let again = render(s, &m, &kk, w, h, &p, &mut reused, 0);
+        assert!(fresh.rgb == again.rgb && fresh.mask == again.mask);
+    }
+    surface.fill_from_depth(&d2, &rgb2, w, h, &kk);
+    let fresh = render(
+        &other,
+        &m,
+        &kk,
+        w,
+        h,
+        &tight,
+        &mut MeshScratch::default(),
+        0,
+    );
+    let again = render(&surface, &m, &kk, w, h, &tight, &mut reused, 0);
+    assert!(fresh.rgb == again.rgb && fresh.mask == again.mask);
 }
