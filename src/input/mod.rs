@@ -22,6 +22,7 @@ pub mod dir;
 pub mod frame;
 pub mod lerobot;
 pub mod parquet;
+pub mod rlds;
 pub mod tiff;
 pub mod video;
 
