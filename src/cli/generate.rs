@@ -11,6 +11,15 @@ use viewbank::perturb::{PerturbPer, PerturbationBounds};
 use viewbank::pipeline::{self, GenerateOptions, GeometryRequest, Partition, generate};
 use viewbank::render::Renderer;
 
+/// `--render`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum RenderKind {
+    /// The mesh renderer (default).
+    Mesh,
+    /// The point splat.
+    Points,
+}
+
 /// Build a view bank from a dataset directory.
 ///
 /// For every frame: unproject its metric depth with the calibrated K, sample camera
@@ -33,20 +42,17 @@ use viewbank::render::Renderer;
 /// features). Example: viewbank generate fixtures/lerobot/v30 --out bank --calibration
 /// fixtures/lerobot/cameras.json --model fixtures/models/plane.onnx
 ///
+/// An RLDS dataset (a TFDS directory: dataset_info.json, features.json, TFRecord shards) is
+/// read without TensorFlow; give its cameras' calibration the same ways and --model.
+/// Example: viewbank generate fixtures/rlds/tabletop_sim/1.0.0 --out bank --calibration
+/// fixtures/rlds/cameras.json --model fixtures/models/plane.onnx
+///
 /// Exit codes: 0 success, 1 error, 2 usage error, 3 finished but some frames failed.
-/// `--render`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum RenderKind {
-    /// The mesh renderer (default).
-    Mesh,
-    /// The point splat.
-    Points,
-}
-
 #[derive(Args, Debug)]
 pub struct GenerateArgs {
-    /// Dataset directory: viewbank's format (cameras.json and frames.jsonl) or a LeRobot
-    /// dataset (meta/info.json, v2.1 or v3.0; see the LeRobot flags below).
+    /// Dataset directory: viewbank's format (cameras.json and frames.jsonl), a LeRobot
+    /// dataset (meta/info.json, v2.1 or v3.0; see the LeRobot flags below) or an RLDS
+    /// dataset's version directory (dataset_info.json and features.json; see RLDS below).
     pub dataset: PathBuf,
     /// Output bank directory (created if needed).
     #[arg(long)]
@@ -131,6 +137,8 @@ pub struct GenerateArgs {
     pub model: ModelArgs,
     #[command(flatten)]
     pub lerobot: super::lerobot_args::LeRobotArgs,
+    #[command(flatten)]
+    pub rlds: super::rlds_args::RldsArgs,
     /// No progress output and no summary line.
     #[arg(long, short)]
     pub quiet: bool,
@@ -183,6 +191,7 @@ impl GenerateArgs {
             fail_fast: self.fail_fast,
             strict_manifest: self.strict_manifest,
             lerobot: self.lerobot.options(),
+            rlds: self.rlds.options(),
             render: self.renderer()?,
             geometry: Some(GeometryRequest {
                 kind: self.geometry,

@@ -8,10 +8,13 @@ use viewbank::input::lerobot::{
 
 /// How to read a LeRobot dataset (a directory with meta/info.json; v2.1 or v3.0).
 #[derive(Args, Debug, Clone)]
-#[command(next_help_heading = "LeRobot datasets")]
+#[command(
+    next_help_heading = "LeRobot datasets (--camera, --calibration, the columns and --chunk: RLDS too)"
+)]
 pub struct LeRobotArgs {
     /// A video or image feature to use, e.g. observation.images.front (repeat for several;
     /// default: every video and image feature). Frame ids are {camera}/ep{episode:06}/{frame:06}.
+    /// RLDS: a step image, steps/observation/NAME or NAME.
     #[arg(long = "camera", value_name = "KEY")]
     pub cameras: Vec<String>,
     /// Camera table in viewbank's cameras.json format, keyed by the camera (video) key: the

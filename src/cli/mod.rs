@@ -13,6 +13,7 @@ mod lerobot_args;
 mod model_args;
 mod preview;
 mod progress;
+mod rlds_args;
 mod values;
 mod verify;
 

@@ -1,5 +1,5 @@
 //! Calibration from per-frame columns, shared by every input format that has them (LeRobot
-//! today): which convention a pose column follows ([`PoseConvention`]), which camera a column
+//! and RLDS): which convention a pose column follows ([`PoseConvention`]), which camera a column
 //! belongs to ([`CameraColumn`]), and the `cam_from_robot` a column's values give.
 
 use crate::transform::{parse_pose, rigid, rigid_inverse};
@@ -74,6 +74,31 @@ impl FromStr for CameraColumn {
         }
         Ok(CameraColumn { camera, column })
     }
+}
+
+/// The column of `cols` (`--intrinsics-column` / `--pose-column`, named by `flag`) for the camera
+/// called any of `names`: one naming it, or a bare one when the run has one camera.
+pub fn pick_column(
+    cols: &[CameraColumn],
+    names: &[&str],
+    n_cameras: usize,
+    flag: &str,
+) -> crate::error::Result<Option<String>> {
+    let mut found = None;
+    for c in cols {
+        match &c.camera {
+            Some(cam) if names.contains(&cam.as_str()) => found = Some(c.column.clone()),
+            Some(_) => {}
+            None if n_cameras == 1 => found = Some(c.column.clone()),
+            None => {
+                return Err(crate::error::Error::Config(format!(
+                    "{flag} {}: with several cameras, name the camera: {flag} CAMERA=COLUMN",
+                    c.column
+                )));
+            }
+        }
+    }
+    Ok(found)
 }
 
 /// The `cam_from_robot` a pose column's values give under `convention`.

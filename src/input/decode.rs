@@ -36,6 +36,15 @@ pub struct FrameDecoder {
     images: HashMap<String, ImageRows>,
     depth_videos: HashMap<String, VideoDecoder>,
     depth_images: HashMap<String, ImageRows>,
+    /// Per RLDS image feature, the images of the last record read: its shard, place, steps.
+    records: HashMap<
+        String,
+        (
+            PathBuf,
+            crate::input::rlds::tfrecord::RecordAt,
+            Vec<Vec<u8>>,
+        ),
+    >,
 }
 
 impl FrameDecoder {
@@ -74,6 +83,34 @@ impl FrameDecoder {
                 let bytes = image_row(&mut self.images, frame, &frame.image, column, *index)?;
                 decode_rgb_at_most(&bytes, frame.width, frame.height)
                     .map_err(|m| fail(episode_msg(frame, format!("`{column}`: {m}"))))?
+            }
+            ImageAt::TfRecord {
+                feature,
+                offset,
+                len,
+                step,
+            } => {
+                let at = crate::input::rlds::tfrecord::RecordAt {
+                    offset: *offset,
+                    len: *len,
+                };
+                let cached = self
+                    .records
+                    .get(feature)
+                    .filter(|(p, a, _)| *p == frame.image && *a == at);
+                if cached.is_none() {
+                    let images = crate::input::rlds::record_images(&frame.image, feature, at)
+                        .map_err(|m| fail(format!("`{feature}`: {m}")))?;
+                    self.records
+                        .insert(feature.clone(), (frame.image.clone(), at, images));
+                }
+                let bytes = self
+                    .records
+                    .get(feature)
+                    .and_then(|(_, _, images)| images.get(*step))
+                    .ok_or_else(|| fail(format!("`{feature}` has no step {step}")))?;
+                decode_rgb_at_most(bytes, frame.width, frame.height)
+                    .map_err(|m| fail(format!("`{feature}` step {step}: {m}")))?
             }
         };
         frame.check_size("image", (image.width, image.height), &frame.image)?;

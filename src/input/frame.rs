@@ -43,7 +43,8 @@ pub struct Frame {
     pub id: String,
     /// Name of the frame's camera (a key of `cameras.json`).
     pub camera: String,
-    /// The file the image is in: an image file, a video, or a LeRobot data parquet.
+    /// The file the image is in: an image file, a video, a LeRobot data parquet or an RLDS
+    /// TFRecord shard.
     pub image: PathBuf,
     /// Where in `image` the frame's pixels are.
     pub image_at: ImageAt,
@@ -89,6 +90,18 @@ pub enum ImageAt {
         column: String,
         /// The row's global `index`.
         index: u64,
+    },
+    /// Step `step` of the image feature `feature` in the TFRecord record at byte `offset`
+    /// (`len` data bytes) of an RLDS shard.
+    TfRecord {
+        /// The image feature's key, e.g. `steps/observation/image`.
+        feature: String,
+        /// Byte offset of the record.
+        offset: u64,
+        /// Its data bytes.
+        len: u64,
+        /// The step.
+        step: usize,
     },
 }
 

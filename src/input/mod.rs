@@ -7,6 +7,7 @@
 //! |---|---|---|
 //! | viewbank's directory format | `frames.jsonl` + `cameras.json` (the default) | [`dir`] |
 //! | LeRobot v2.1 / v3.0 | `meta/info.json` | [`lerobot`] |
+//! | RLDS (TFDS TFRecord) | `dataset_info.json` + `features.json` | [`rlds`] |
 //!
 //! Shared pieces: the frame model ([`frame`]), `cameras.json` ([`cameras`]), calibration
 //! columns ([`calibration`]), path confinement ([`confine`]), parquet reading ([`parquet`]) and
@@ -41,6 +42,8 @@ pub enum InputFormat {
     Directory,
     /// A LeRobot dataset (`meta/info.json`).
     LeRobot,
+    /// An RLDS dataset as TFDS writes it (`dataset_info.json`, `features.json`, TFRecords).
+    Rlds,
 }
 
 impl InputFormat {
@@ -48,6 +51,8 @@ impl InputFormat {
     pub fn detect(path: &Path) -> InputFormat {
         if lerobot::is_lerobot(path) {
             InputFormat::LeRobot
+        } else if rlds::is_rlds(path) {
+            InputFormat::Rlds
         } else {
             InputFormat::Directory
         }
@@ -58,6 +63,7 @@ impl InputFormat {
         match self {
             InputFormat::Directory => "viewbank directory",
             InputFormat::LeRobot => "LeRobot",
+            InputFormat::Rlds => "RLDS",
         }
     }
 }
@@ -70,6 +76,9 @@ pub struct InputOptions {
     pub dir: dir::LoadOptions,
     /// LeRobot's settings.
     pub lerobot: lerobot::LeRobotOptions,
+    /// RLDS's own settings (it shares the camera, calibration and chunk settings of
+    /// [`InputOptions::lerobot`]).
+    pub rlds: rlds::RldsOptions,
 }
 
 /// A dataset opened for a run: its metadata read, no frame parsed yet.
@@ -116,10 +125,26 @@ impl Input for lerobot::Opened {
     }
 }
 
+impl Input for rlds::Opened {
+    fn format(&self) -> InputFormat {
+        InputFormat::Rlds
+    }
+    fn total_frames(&self) -> usize {
+        rlds::Opened::total_frames(self)
+    }
+    fn load(&self, window: Range<usize>) -> Result<Dataset> {
+        rlds::Opened::load(self, window)
+    }
+    fn episode_spans(&self) -> Result<Vec<EpisodeSpan>> {
+        Ok(rlds::Opened::episode_spans(self))
+    }
+}
+
 /// Detects the format of the dataset at `path` and opens it.
 pub fn open_input(path: &Path, opts: &InputOptions) -> Result<Box<dyn Input>> {
     Ok(match InputFormat::detect(path) {
         InputFormat::Directory => Box::new(dir::open(path, opts.dir)?),
         InputFormat::LeRobot => Box::new(lerobot::open(path, &opts.lerobot)?),
+        InputFormat::Rlds => Box::new(rlds::open(path, &opts.lerobot, &opts.rlds)?),
     })
 }

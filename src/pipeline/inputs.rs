@@ -89,6 +89,17 @@ impl InputDigests {
                 field(h, column.as_bytes());
                 field(h, &index.to_le_bytes());
             }
+            ImageAt::TfRecord {
+                feature,
+                offset,
+                len,
+                step,
+            } => {
+                field(h, feature.as_bytes());
+                for n in [*offset, *len, *step as u64] {
+                    field(h, &n.to_le_bytes());
+                }
+            }
         }
         match &f.depth {
             Some(d) => {

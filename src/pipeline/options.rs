@@ -4,7 +4,9 @@
 use super::partition::Partition;
 use crate::error::{Error, Result};
 use crate::geometry::GeometryKind;
-use crate::input::{InputFormat, InputOptions, dir::LoadOptions, lerobot::LeRobotOptions};
+use crate::input::{
+    InputFormat, InputOptions, dir::LoadOptions, lerobot::LeRobotOptions, rlds::RldsOptions,
+};
 use crate::perturb::{PerturbPer, PerturbationBounds};
 use crate::render::Renderer;
 use std::path::PathBuf;
@@ -64,6 +66,9 @@ pub struct GenerateOptions {
     pub strict_manifest: bool,
     /// How to read a LeRobot dataset (cameras, calibration, frames, chunk).
     pub lerobot: LeRobotOptions,
+    /// How to read an RLDS dataset beyond the camera, calibration and chunk settings it
+    /// shares with LeRobot (`--action-key`, `--state-key`).
+    pub rlds: RldsOptions,
     /// The renderer of the views (`--render`; the CLI's default is the mesh, this struct's
     /// [`GenerateOptions::new`] keeps the point splat for library callers).
     pub render: Renderer,
@@ -104,6 +109,7 @@ impl GenerateOptions {
             fail_fast: false,
             strict_manifest: false,
             lerobot: LeRobotOptions::default(),
+            rlds: RldsOptions::default(),
             geometry: None,
             render: Renderer::Points,
         }
@@ -160,7 +166,38 @@ impl GenerateOptions {
     /// The input format's own flags: only for that format, and in range.
     fn check_input_flags(&self, format: InputFormat) -> Result<()> {
         let flags = self.lerobot.given_flags();
-        if !flags.is_empty() && format != InputFormat::LeRobot {
+        // RLDS shares the camera, calibration and chunk flags; the rest are LeRobot's own.
+        let lerobot_only: Vec<&str> = flags
+            .iter()
+            .copied()
+            .filter(|f| {
+                !matches!(
+                    *f,
+                    "--camera"
+                        | "--calibration"
+                        | "--intrinsics-column"
+                        | "--pose-column"
+                        | "--pose-convention"
+                        | "--chunk"
+                )
+            })
+            .collect();
+        if format == InputFormat::Rlds && !lerobot_only.is_empty() {
+            return Err(Error::Config(format!(
+                "{} only apply to LeRobot datasets, not to the RLDS dataset {} (docs/RLDS.md)",
+                lerobot_only.join(", "),
+                self.dataset.display()
+            )));
+        }
+        let rlds_flags = self.rlds.given_flags();
+        if !rlds_flags.is_empty() && format != InputFormat::Rlds {
+            return Err(Error::Config(format!(
+                "{} only apply to RLDS datasets (a directory with dataset_info.json and features.json); {} is not one",
+                rlds_flags.join(", "),
+                self.dataset.display()
+            )));
+        }
+        if !flags.is_empty() && format == InputFormat::Directory {
             return Err(Error::Config(format!(
                 "{} only apply to LeRobot datasets (a directory with meta/info.json); {} is not one",
                 flags.join(", "),
@@ -211,6 +248,12 @@ impl GenerateOptions {
                 ));
             }
             (_, true) => GeometryKind::Moge,
+            (_, false) if format == InputFormat::Rlds => {
+                return Err(Error::Config(format!(
+                    "{} is an RLDS dataset, which has no depth: give a geometry model with --model MODEL.onnx (MoGe-2; docs/GEOMETRY.md)",
+                    self.dataset.display()
+                )));
+            }
             (_, false) if format == InputFormat::LeRobot && !sensor => {
                 return Err(Error::Config(format!(
                     "{} is a LeRobot dataset: give its sensor depth with --depth-key [CAMERA=]DEPTH_KEY (a depth feature, lerobot >= 0.6; docs/LEROBOT.md) or a geometry model with --model MODEL.onnx (MoGe-2; docs/GEOMETRY.md)",
@@ -257,6 +300,7 @@ impl CheckedOptions {
                 strict: self.opts.strict_manifest,
             },
             lerobot: self.opts.lerobot.clone(),
+            rlds: self.opts.rlds.clone(),
         }
     }
 }

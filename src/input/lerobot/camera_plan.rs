@@ -6,7 +6,7 @@ use super::rows::RowData;
 use super::{LeRobotOptions, Opened};
 use crate::camera::Intrinsics;
 use crate::error::{Error, Result};
-use crate::input::calibration::{CameraColumn, pose_from_column};
+use crate::input::calibration::{pick_column, pose_from_column};
 use crate::input::frame::Camera;
 use nalgebra::Matrix4;
 use std::collections::BTreeMap;
@@ -28,29 +28,6 @@ pub(super) struct CameraPlan {
     pub(super) depth: Option<super::depth::DepthPlan>,
 }
 
-fn pick_column(
-    cols: &[CameraColumn],
-    key: &str,
-    n_cameras: usize,
-    flag: &str,
-) -> Result<Option<String>> {
-    let mut found = None;
-    for c in cols {
-        match &c.camera {
-            Some(cam) if cam == key => found = Some(c.column.clone()),
-            Some(_) => {}
-            None if n_cameras == 1 => found = Some(c.column.clone()),
-            None => {
-                return Err(Error::Config(format!(
-                    "{flag} {}: with several cameras, name the camera: {flag} CAMERA=COLUMN",
-                    c.column
-                )));
-            }
-        }
-    }
-    Ok(found)
-}
-
 const CALIBRATION_WAYS: &str = "give it one of three ways: --calibration cameras.json (viewbank's camera table keyed by the camera key), or per-frame columns --intrinsics-column [CAMERA=]COLUMN with --pose-column [CAMERA=]COLUMN and --pose-convention robot_from_cam|cam_from_robot|droid-xyz-euler (docs/LEROBOT.md)";
 
 pub(super) fn camera_plan(
@@ -68,8 +45,8 @@ pub(super) fn camera_plan(
         path: info.path.clone(),
     })?;
     let n = opts.cameras.len().max(1);
-    let k_column = pick_column(&opts.intrinsics_columns, key, n, "--intrinsics-column")?;
-    let pose_column = pick_column(&opts.pose_columns, key, n, "--pose-column")?;
+    let k_column = pick_column(&opts.intrinsics_columns, &[key], n, "--intrinsics-column")?;
+    let pose_column = pick_column(&opts.pose_columns, &[key], n, "--pose-column")?;
     for (col, want, what) in [
         (&k_column, 9usize, "3×3 intrinsics"),
         (

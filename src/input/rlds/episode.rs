@@ -1,0 +1,217 @@
+//! One RLDS episode: a decoded `tf.train.Example` read through the feature tree — its step
+//! count, and any feature's values per step (a per-step feature is the stacked list of its
+//! steps: `T = length / numbers per step`) or per episode.
+
+use super::example::{self, Feature};
+use super::features::{Kind, Spec};
+use std::collections::{BTreeMap, HashMap};
+
+/// A decoded episode record.
+pub struct Episode {
+    features: HashMap<String, Feature>,
+    /// Steps in the episode.
+    pub steps: usize,
+}
+
+impl Episode {
+    /// Decodes `bytes` and counts its steps from the per-step features of `specs` present in
+    /// the record, which must agree.
+    pub fn decode(bytes: &[u8], specs: &BTreeMap<String, Spec>) -> Result<Episode, String> {
+        let features = example::decode(bytes)?;
+        let mut steps: Option<(usize, &str)> = None;
+        for s in specs.values().filter(|s| s.per_step) {
+            let Some(f) = features.get(&s.key) else {
+                continue;
+            };
+            let per = match &s.kind {
+                Kind::Image { .. } | Kind::Text => 1,
+                Kind::Tensor { .. } => match s.numbers_per_item() {
+                    Some(0) | None => continue,
+                    Some(n) => n,
+                },
+                Kind::Other(_) => continue,
+            };
+            if f.len() % per != 0 {
+                return Err(format!(
+                    "feature `{}` has {} values, not a multiple of its {per} per step",
+                    s.key,
+                    f.len()
+                ));
+            }
+            let t = f.len() / per;
+            match steps {
+                None => steps = Some((t, &s.key)),
+                Some((t0, k0)) if t0 != t => {
+                    return Err(format!(
+                        "feature `{}` has {t} steps but `{k0}` has {t0}",
+                        s.key
+                    ));
+                }
+                Some(_) => {}
+            }
+        }
+        Ok(Episode {
+            features,
+            steps: steps.map_or(0, |(t, _)| t),
+        })
+    }
+
+    fn get(&self, spec: &Spec) -> Result<&Feature, String> {
+        self.features.get(&spec.key).ok_or_else(|| {
+            format!(
+                "features.json names `{}` but the record has no such feature",
+                spec.key
+            )
+        })
+    }
+
+    /// The numbers of a tensor feature: per step (`steps × n`) or for the episode (`n`).
+    pub fn numbers(&self, spec: &Spec) -> Result<Vec<f64>, String> {
+        let f = self.get(spec)?;
+        let v = f.numbers().ok_or_else(|| {
+            format!(
+                "feature `{}` is {}, expected numbers",
+                spec.key,
+                f.kind_name()
+            )
+        })?;
+        let n = spec.numbers_per_item().unwrap_or(0);
+        let want = if spec.per_step { n * self.steps } else { n };
+        if v.len() != want {
+            return Err(format!(
+                "feature `{}` has {} numbers, expected {want} ({})",
+                spec.key,
+                v.len(),
+                spec.describe()
+            ));
+        }
+        Ok(v)
+    }
+
+    /// The byte strings of an image or text feature, one per step (one for an episode feature).
+    pub fn bytes(&self, spec: &Spec) -> Result<&[Vec<u8>], String> {
+        let f = self.get(spec)?;
+        let v = f.bytes().ok_or_else(|| {
+            format!(
+                "feature `{}` is {}, expected byte strings",
+                spec.key,
+                f.kind_name()
+            )
+        })?;
+        let want = if spec.per_step { self.steps } else { 1 };
+        if v.len() != want {
+            return Err(format!(
+                "feature `{}` has {} byte strings, expected {want}",
+                spec.key,
+                v.len()
+            ));
+        }
+        Ok(v)
+    }
+
+    /// The text of a text feature (per step, or the episode's one), UTF-8 checked.
+    pub fn texts(&self, spec: &Spec) -> Result<Vec<String>, String> {
+        self.bytes(spec)?
+            .iter()
+            .map(|b| {
+                String::from_utf8(b.clone())
+                    .map_err(|_| format!("feature `{}` is not UTF-8 text", spec.key))
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::input::rlds::example::{BytesList, Example, Features, FloatList};
+    use prost::Message;
+
+    fn spec(key: &str, per_step: bool, kind: Kind) -> (String, Spec) {
+        (
+            key.to_string(),
+            Spec {
+                key: key.to_string(),
+                per_step,
+                kind,
+            },
+        )
+    }
+
+    fn specs() -> BTreeMap<String, Spec> {
+        let t = |shape: Vec<i64>| Kind::Tensor {
+            shape,
+            dtype: "float64".into(),
+        };
+        [
+            spec("steps/action", true, t(vec![2])),
+            spec(
+                "steps/image",
+                true,
+                Kind::Image {
+                    shape: vec![2, 2, 3],
+                    encoding: "png".into(),
+                },
+            ),
+            spec("episode_metadata/pose", false, t(vec![6])),
+            spec("steps/absent", true, t(vec![3])),
+        ]
+        .into_iter()
+        .collect()
+    }
+
+    fn record(action: Vec<f32>, images: usize) -> Vec<u8> {
+        let floats = |value| Feature {
+            kind: Some(example::Kind::FloatList(FloatList { value })),
+        };
+        let feature = [
+            ("steps/action".to_string(), floats(action)),
+            ("episode_metadata/pose".to_string(), floats(vec![0.5; 6])),
+            (
+                "steps/image".to_string(),
+                Feature {
+                    kind: Some(example::Kind::BytesList(BytesList {
+                        value: vec![b"png".to_vec(); images],
+                    })),
+                },
+            ),
+        ]
+        .into_iter()
+        .collect();
+        Example {
+            features: Some(Features { feature }),
+        }
+        .encode_to_vec()
+    }
+
+    #[test]
+    fn steps_come_from_the_stacked_lists() {
+        let s = specs();
+        let ep = Episode::decode(&record(vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0], 3), &s).unwrap();
+        assert_eq!(ep.steps, 3);
+        assert_eq!(
+            ep.numbers(&s["steps/action"]).unwrap(),
+            [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+        );
+        assert_eq!(ep.numbers(&s["episode_metadata/pose"]).unwrap(), [0.5; 6]);
+        assert_eq!(ep.bytes(&s["steps/image"]).unwrap().len(), 3);
+        let e = ep.numbers(&s["steps/absent"]).unwrap_err();
+        assert!(e.contains("features.json names `steps/absent`"), "{e}");
+        let e = ep.bytes(&s["steps/action"]).unwrap_err();
+        assert!(e.contains("expected byte strings"), "{e}");
+    }
+
+    #[test]
+    fn lengths_that_do_not_divide_or_agree_are_refused() {
+        let s = specs();
+        let e = Episode::decode(&record(vec![1.0; 5], 3), &s).err().unwrap();
+        assert!(
+            e.contains("`steps/action` has 5 values, not a multiple of its 2"),
+            "{e}"
+        );
+        let e = Episode::decode(&record(vec![1.0; 4], 3), &s).err().unwrap();
+        assert!(e.contains("steps"), "{e}");
+        let e = Episode::decode(b"\x0a\xff\xff", &s).err().unwrap();
+        assert!(e.contains("not a tf.train.Example"), "{e}");
+    }
+}
