@@ -82,6 +82,18 @@ struct EpisodeEntry {
     name: String,
 }
 
+/// One episode's record read for a window: what its frames take from it.
+struct LoadedEpisode<'a> {
+    /// Its position in the split.
+    position: usize,
+    entry: &'a EpisodeEntry,
+    path: &'a PathBuf,
+    ep: Episode,
+    texts: Option<Vec<String>>,
+    actions: Option<Vec<f64>>,
+    state: Option<Vec<f64>>,
+}
+
 /// An RLDS dataset opened for a run.
 pub struct Opened {
     root: PathBuf,
@@ -415,58 +427,17 @@ impl Opened {
                 Some((s, _)) => Some(ep.numbers(s).map_err(&fail)?),
                 None => None,
             };
+            let loaded = LoadedEpisode {
+                position: e,
+                entry,
+                path,
+                ep,
+                texts,
+                actions,
+                state,
+            };
             for pos in lo..hi {
-                let (step, c) = ((pos - span.start) / nc, (pos - span.start) % nc);
-                let cam = &self.cameras[c];
-                let id = format!("{}/ep{e:06}/{step:06}", cam.name);
-                let (k, cam_from_robot) = cam
-                    .calibration(&ep, step, self.opts.pose_convention)
-                    .map_err(|m| Error::Frame {
-                        frame_id: id.clone(),
-                        msg: format!("record {}, step {step}: {m}", entry.record),
-                        path: path.clone(),
-                    })?;
-                let (actions, action_valid) = match (&actions, &self.action) {
-                    (Some(v), Some((_, d))) => {
-                        let (a, valid) = self.chunk(v, *d, step, entry.steps, &id)?;
-                        (Some(a), Some(valid))
-                    }
-                    _ => (None, None),
-                };
-                frames.push(Frame {
-                    index: pos,
-                    line: 0,
-                    id,
-                    camera: cam.name.clone(),
-                    image: path.clone(),
-                    image_at: ImageAt::TfRecord {
-                        feature: cam.spec.key.clone(),
-                        offset: entry.at.offset,
-                        len: entry.at.len,
-                        step,
-                    },
-                    depth: None,
-                    depth_at: DepthAt::File,
-                    width: cam.width,
-                    height: cam.height,
-                    k,
-                    cam_from_robot,
-                    depth_scale: crate::input::DEFAULT_DEPTH_SCALE,
-                    episode: Some(entry.name.clone()),
-                    instruction: texts.as_ref().map(|t| t[step].clone()),
-                    actions,
-                    action_valid,
-                    state: match (&state, &self.state) {
-                        (Some(v), Some((_, n))) => Some(
-                            v[step * n..(step + 1) * n]
-                                .iter()
-                                .map(|&x| x as f32)
-                                .collect(),
-                        ),
-                        _ => None,
-                    },
-                    lerobot: None,
-                });
+                frames.push(self.frame(&loaded, pos, pos - span.start)?);
             }
         }
         Ok(Dataset {
@@ -480,6 +451,63 @@ impl Opened {
             digest: self.digest.clone(),
             manifest_path: self.info_path.clone(),
             source: Some(self.source()),
+        })
+    }
+
+    /// The frame at position `pos`, the `at`-th of its episode's frames (step-major).
+    fn frame(&self, l: &LoadedEpisode, pos: usize, at: usize) -> Result<Frame> {
+        let nc = self.cameras.len();
+        let (step, c) = (at / nc, at % nc);
+        let (e, entry, path) = (l.position, l.entry, l.path);
+        let cam = &self.cameras[c];
+        let id = format!("{}/ep{e:06}/{step:06}", cam.name);
+        let (k, cam_from_robot) = cam
+            .calibration(&l.ep, step, self.opts.pose_convention)
+            .map_err(|m| Error::Frame {
+                frame_id: id.clone(),
+                msg: format!("record {}, step {step}: {m}", entry.record),
+                path: path.clone(),
+            })?;
+        let (actions, action_valid) = match (&l.actions, &self.action) {
+            (Some(v), Some((_, d))) => {
+                let (a, valid) = self.chunk(v, *d, step, entry.steps, &id)?;
+                (Some(a), Some(valid))
+            }
+            _ => (None, None),
+        };
+        Ok(Frame {
+            index: pos,
+            line: 0,
+            id,
+            camera: cam.name.clone(),
+            image: path.clone(),
+            image_at: ImageAt::TfRecord {
+                feature: cam.spec.key.clone(),
+                offset: entry.at.offset,
+                len: entry.at.len,
+                step,
+            },
+            depth: None,
+            depth_at: DepthAt::File,
+            width: cam.width,
+            height: cam.height,
+            k,
+            cam_from_robot,
+            depth_scale: crate::input::DEFAULT_DEPTH_SCALE,
+            episode: Some(entry.name.clone()),
+            instruction: l.texts.as_ref().map(|t| t[step].clone()),
+            actions,
+            action_valid,
+            state: match (&l.state, &self.state) {
+                (Some(v), Some((_, n))) => Some(
+                    v[step * n..(step + 1) * n]
+                        .iter()
+                        .map(|&x| x as f32)
+                        .collect(),
+                ),
+                _ => None,
+            },
+            lerobot: None,
         })
     }
 
