@@ -215,3 +215,133 @@ mod tests {
         assert!(e.contains("not a tf.train.Example"), "{e}");
     }
 }
+
+#[cfg(test)]
+mod fuzz {
+    //! Bounded mutation fuzzing of the record path: framing, Example, episode. Any byte flips,
+    //! cuts and insertions end in `Ok` or `Err`, never a panic, and a length field never makes
+    //! an allocation larger than the file.
+    use super::tests_support::{framed_episode, specs};
+    use super::*;
+    use crate::input::rlds::tfrecord;
+    use proptest::prelude::*;
+    use std::io::Cursor;
+
+    fn read_all(file: &[u8]) {
+        let n = file.len() as u64;
+        let Ok(at) = tfrecord::scan(&mut Cursor::new(file), n) else {
+            return;
+        };
+        let s = specs();
+        for a in at {
+            assert!(a.len <= n);
+            if let Ok(bytes) = tfrecord::read_record(&mut Cursor::new(file), a, n)
+                && let Ok(ep) = Episode::decode(&bytes, &s)
+            {
+                for spec in s.values() {
+                    let _ = ep.numbers(spec);
+                    let _ = ep.bytes(spec);
+                }
+            }
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 256, failure_persistence: None, ..ProptestConfig::default() })]
+
+        #[test]
+        fn mutated_records_never_panic(
+            flips in prop::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 0..6),
+            cut in any::<prop::sample::Index>(),
+            insert in prop::collection::vec(any::<u8>(), 0..12),
+            at in any::<prop::sample::Index>(),
+            fix_crc in any::<bool>(),
+        ) {
+            let mut file = framed_episode();
+            for (i, b) in flips {
+                let i = i.index(file.len());
+                file[i] ^= b;
+            }
+            let at = at.index(file.len());
+            file.splice(at..at, insert);
+            file.truncate(file.len() - cut.index(file.len() / 4 + 1));
+            read_all(&file);
+            if fix_crc && file.len() > 16 {
+                // The same mutations with valid CRCs reach the protobuf decoder.
+                let data = file[12..file.len() - 4].to_vec();
+                read_all(&tfrecord::frame(&data));
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests_support {
+    use super::*;
+    use crate::input::rlds::example::{BytesList, Example, Features, FloatList};
+    use crate::input::rlds::tfrecord;
+    use prost::Message;
+
+    /// Specs for [`framed_episode`]'s features.
+    pub fn specs() -> BTreeMap<String, Spec> {
+        let t = |shape: Vec<i64>| Kind::Tensor {
+            shape,
+            dtype: "float32".into(),
+        };
+        [
+            ("steps/action", true, t(vec![2])),
+            (
+                "steps/image",
+                true,
+                Kind::Image {
+                    shape: vec![2, 2, 3],
+                    encoding: "jpeg".into(),
+                },
+            ),
+            ("steps/language_instruction", true, Kind::Text),
+            ("episode_metadata/pose", false, t(vec![6])),
+        ]
+        .into_iter()
+        .map(|(k, per_step, kind)| {
+            (
+                k.to_string(),
+                Spec {
+                    key: k.to_string(),
+                    per_step,
+                    kind,
+                },
+            )
+        })
+        .collect()
+    }
+
+    /// One framed record of a 3-step episode.
+    pub fn framed_episode() -> Vec<u8> {
+        let floats = |value| Feature {
+            kind: Some(example::Kind::FloatList(FloatList { value })),
+        };
+        let bytes = |value| Feature {
+            kind: Some(example::Kind::BytesList(BytesList { value })),
+        };
+        let feature = [
+            ("steps/action".to_string(), floats(vec![0.25; 6])),
+            ("episode_metadata/pose".to_string(), floats(vec![0.5; 6])),
+            (
+                "steps/image".to_string(),
+                bytes(vec![b"\xff\xd8jpeg".to_vec(); 3]),
+            ),
+            (
+                "steps/language_instruction".to_string(),
+                bytes(vec![b"pick".to_vec(); 3]),
+            ),
+        ]
+        .into_iter()
+        .collect();
+        tfrecord::frame(
+            &Example {
+                features: Some(Features { feature }),
+            }
+            .encode_to_vec(),
+        )
+    }
+}
