@@ -12,8 +12,7 @@ use crate::input::{DepthAt, Frame, ImageAt};
 use std::collections::HashMap;
 use std::path::PathBuf;
 
-/// LeRobot's timestamp tolerance, seconds (a video frame matches a row within it).
-pub const TOLERANCE_S: f64 = 1e-4;
+pub use super::video::TOLERANCE_S;
 /// A later frame more than this far ahead of a decoder's position restarts it with one seek
 /// instead of decoding the gap, seconds.
 pub const SEEK_GAP_S: f64 = 5.0;

@@ -14,6 +14,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdout, Command, Stdio};
 use std::sync::mpsc::{Receiver, channel};
 
+/// LeRobot's timestamp tolerance, seconds (a video frame matches a row within it).
+pub const TOLERANCE_S: f64 = 1e-4;
+
 /// The program run to decode videos (`VIEWBANK_FFMPEG` overrides it, for tests and odd installs).
 pub fn ffmpeg_program() -> PathBuf {
     std::env::var_os("VIEWBANK_FFMPEG")

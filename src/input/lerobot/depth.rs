@@ -8,8 +8,8 @@ use super::info::{DepthInfo, Feature, Info};
 use super::rows::RowData;
 use super::{LeRobotOptions, Opened};
 use crate::error::{Error, Result};
-use crate::input::decode::TOLERANCE_S;
 use crate::input::frame::DepthAt;
+use crate::input::video::TOLERANCE_S;
 use std::path::PathBuf;
 
 /// The depth feature of one camera.

@@ -11,8 +11,8 @@
 use super::info::{Info, Version, fill_template};
 use crate::error::{Error, Result};
 use crate::input::confine::{Confinement, read_regular, resolve};
-use crate::input::decode::TOLERANCE_S;
 use crate::input::parquet::{Table, as_f64, as_i64, as_str, get};
+use crate::input::video::TOLERANCE_S;
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

@@ -6,8 +6,8 @@ use super::camera_plan::CameraPlan;
 use super::episodes::Episode;
 use super::rows::RowData;
 use crate::error::{Error, Result};
-use crate::input::decode::TOLERANCE_S;
 use crate::input::frame::{Actions, DepthAt, Frame, ImageAt, LeRobotRow};
+use crate::input::video::TOLERANCE_S;
 use std::collections::HashMap;
 use std::path::Path;
 

@@ -36,7 +36,7 @@ use std::collections::BTreeMap;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
-pub use crate::input::decode::TOLERANCE_S;
+pub use crate::input::video::TOLERANCE_S;
 
 /// A LeRobot episode's name in a bank (the frames' `episode`, the shards' `episodes`).
 pub fn episode_name(index: u64) -> String {
