@@ -20,6 +20,18 @@ const CAMERA_KEYS: &[&str] = &[
     "depth_scale",
 ];
 
+/// A camera table given by `--calibration` (LeRobot and RLDS inputs): its cameras and its bytes
+/// (which the dataset digest covers); empty when none is given.
+pub fn read_camera_table(path: Option<&Path>) -> Result<(BTreeMap<String, Camera>, Vec<u8>)> {
+    match path {
+        None => Ok((BTreeMap::new(), Vec::new())),
+        Some(p) => {
+            let bytes = std::fs::read(p).map_err(|e| Error::io("reading calibration", p, e))?;
+            Ok((parse_cameras(&bytes, p, false)?, bytes))
+        }
+    }
+}
+
 /// Parses a camera table (`path` names it in errors). `strict`: unknown keys are an error
 /// (`--strict-manifest`), else they are ignored.
 pub fn parse_cameras(bytes: &[u8], path: &Path, strict: bool) -> Result<BTreeMap<String, Camera>> {

@@ -296,29 +296,8 @@ fn episode_msg(frame: &Frame, msg: String) -> String {
 mod tests {
     use super::*;
 
-    /// A one-strip little-endian TIFF, as PIL writes lerobot's depth images.
-    fn tiff(w: u16, h: u16, bits: u16, format: u16, data: &[u8]) -> Vec<u8> {
-        let mut b = b"II*\0".to_vec();
-        b.extend(8u32.to_le_bytes());
-        let tags: [(u16, u16, u32); 6] = [
-            (256, 3, u32::from(w)),
-            (257, 3, u32::from(h)),
-            (258, 3, u32::from(bits)),
-            (273, 4, 8 + 2 + 6 * 12 + 4),
-            (279, 4, data.len() as u32),
-            (339, 3, u32::from(format)),
-        ];
-        b.extend((tags.len() as u16).to_le_bytes());
-        for (tag, kind, v) in tags {
-            b.extend(tag.to_le_bytes());
-            b.extend(kind.to_le_bytes());
-            b.extend(1u32.to_le_bytes());
-            b.extend(v.to_le_bytes());
-        }
-        b.extend(0u32.to_le_bytes());
-        b.extend(data);
-        b
-    }
+    // A one-strip little-endian TIFF, as PIL writes lerobot's depth images.
+    use crate::input::tiff::tests::tiff;
 
     #[test]
     fn depth_images_follow_their_unit() {

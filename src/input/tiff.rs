@@ -203,11 +203,13 @@ fn samples_of(data: &[u8], u16s: bool, little: bool) -> GraySamples {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// A little-endian uncompressed TIFF as PIL writes one (one strip).
-    fn tiff(w: u16, h: u16, bits: u16, format: u16, data: &[u8]) -> Vec<u8> {
+    /// A one-strip, uncompressed, one-channel little-endian TIFF of `data` (tests elsewhere in
+    /// the input module use it too).
+    pub(crate) fn tiff(w: u16, h: u16, bits: u16, format: u16, data: &[u8]) -> Vec<u8> {
         let mut b = b"II*\0".to_vec();
         b.extend(8u32.to_le_bytes());
         let tags: [(u16, u16, u32); 8] = [

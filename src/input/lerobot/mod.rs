@@ -76,16 +76,8 @@ pub fn open(root: &Path, opts: &LeRobotOptions) -> Result<Opened> {
         .cloned()
         .collect();
     let meta = episodes::read(root, &info, &video_keys)?;
-    let (table, table_bytes) = match &opts.calibration {
-        None => (BTreeMap::new(), Vec::new()),
-        Some(p) => {
-            let bytes = std::fs::read(p).map_err(|e| Error::io("reading calibration", p, e))?;
-            (
-                crate::input::cameras::parse_cameras(&bytes, p, false)?,
-                bytes,
-            )
-        }
-    };
+    let (table, table_bytes) =
+        crate::input::cameras::read_camera_table(opts.calibration.as_deref())?;
     let cameras = keys
         .iter()
         .zip(depths)

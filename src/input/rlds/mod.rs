@@ -230,16 +230,8 @@ pub fn open(root: &Path, opts: &LeRobotOptions, rlds: &RldsOptions) -> Result<Op
             .map(|c| camera_spec(&specs, c, &features_path).cloned())
             .collect::<Result<_>>()?
     };
-    let (table, table_bytes) = match &opts.calibration {
-        None => (BTreeMap::new(), Vec::new()),
-        Some(p) => {
-            let bytes = std::fs::read(p).map_err(|e| Error::io("reading calibration", p, e))?;
-            (
-                crate::input::cameras::parse_cameras(&bytes, p, false)?,
-                bytes,
-            )
-        }
-    };
+    let (table, table_bytes) =
+        crate::input::cameras::read_camera_table(opts.calibration.as_deref())?;
     let cameras = keys
         .iter()
         .map(|s| camera_plan(s, &specs, &table, opts, keys.len()))
