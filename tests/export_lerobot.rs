@@ -44,8 +44,8 @@ fn lerobot_python(version: &str) -> PathBuf {
     p
 }
 
-/// A LeRobot bank of the committed fixture: both cameras, 2 views.
-fn lerobot_bank(dir: &Path) -> PathBuf {
+/// A LeRobot bank of the committed fixture: both cameras, 2 views unless `extra` says otherwise.
+fn lerobot_bank(dir: &Path, extra: &[&str]) -> PathBuf {
     let bank = dir.join("bank");
     let cal = repo().join("fixtures/lerobot/cameras.json");
     generate_ok(
@@ -61,7 +61,10 @@ fn lerobot_bank(dir: &Path) -> PathBuf {
             "--min-coverage",
             "0.05",
             "-q",
-        ],
+        ]
+        .into_iter()
+        .chain(extra.iter().copied())
+        .collect::<Vec<_>>(),
     );
     bank
 }
@@ -263,7 +266,7 @@ fn fixture_tasks() -> Vec<String> {
 #[test]
 fn lerobot_bank_exports_loads_trains_and_reads_back() {
     let tmp = tempfile::tempdir().unwrap();
-    let bank = lerobot_bank(tmp.path());
+    let bank = lerobot_bank(tmp.path(), &[]);
     let out = tmp.path().join("exported");
     let summary = export(&bank, &out, &["--repo-id", "local/viewbank-test"]);
     assert_eq!(summary["episodes"], 6, "{summary}");
@@ -447,7 +450,7 @@ fn assert_refused(run: &common::Run, code: i32, words: &str, out: &Path) {
 #[test]
 fn bad_exports_are_refused_with_one_line_and_nothing_written() {
     let tmp = tempfile::tempdir().unwrap();
-    let bank = lerobot_bank(tmp.path());
+    let bank = lerobot_bank(tmp.path(), &[]);
     let b = bank.to_str().unwrap();
     let out = tmp.path().join("o").join("exported");
     std::fs::create_dir(out.parent().unwrap()).unwrap();
@@ -512,28 +515,32 @@ fn bad_exports_are_refused_with_one_line_and_nothing_written() {
     );
 }
 
+/// A bank of `fixtures/tabletop` (episodes ep0, ep1) whose frame `failed` has an all-invalid
+/// depth map, so it fails at generation (`no geometry`, exit 3) and its episode is not whole.
+fn bank_with_failed_frame(dir: &Path, failed: usize) -> PathBuf {
+    let ds = common::copy_fixtures(dir);
+    let depth = common::read_manifest(&ds)[failed]["depth"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::new(96, 72)
+        .save(ds.join(depth))
+        .unwrap();
+    let bank = dir.join("bank");
+    let run = common::generate(
+        &ds,
+        &bank,
+        &["--views", "1", "--min-coverage", "0.05", "-q"],
+    );
+    run.expect_code(3);
+    bank
+}
+
 #[test]
 fn incomplete_episodes_are_refused_or_dropped() {
     let tmp = tempfile::tempdir().unwrap();
-    let bank = tmp.path().join("bank");
-    let cal = repo().join("fixtures/lerobot/cameras.json");
-    // A coverage bar no view of frame 3 meets... any frame failing makes its episode partial;
-    // --every 2 makes every episode partial.
-    generate_ok(
-        &lerobot_fixture(),
-        &bank,
-        &[
-            "--calibration",
-            cal.to_str().unwrap(),
-            "--model",
-            &plane_model(),
-            "--views",
-            "1",
-            "--every",
-            "2",
-            "-q",
-        ],
-    );
+    // --every 2 makes every episode partial: a usage error.
+    let bank = lerobot_bank(tmp.path(), &["--every", "2"]);
     let out = tmp.path().join("exported");
     let run = viewbank([
         "export",
@@ -542,4 +549,33 @@ fn incomplete_episodes_are_refused_or_dropped() {
         out.to_str().unwrap(),
     ]);
     assert_refused(&run, 2, "made with --every 2", &out);
+
+    // A frame that failed at generation: its episode is refused, or left out with
+    // --drop-incomplete (the other episode is exported whole).
+    let tmp = tempfile::tempdir().unwrap();
+    let manifest = common::read_manifest(&common::fixtures());
+    let failed = manifest.len() - 1;
+    let episode = manifest[failed]["episode"].as_str().unwrap().to_string();
+    let bank = bank_with_failed_frame(tmp.path(), failed);
+    let b = bank.to_str().unwrap();
+    let out = tmp.path().join("exported");
+    let o = out.to_str().unwrap();
+    let run = viewbank(["export", b, "--out", o, "--fps", "10"]);
+    assert_refused(
+        &run,
+        1,
+        &format!("episode {episode} is not whole in the bank"),
+        &out,
+    );
+    let summary = export(&bank, &out, &["--fps", "10", "--drop-incomplete"]);
+    assert_eq!(
+        summary["dropped_episodes"][0]["episode"], episode,
+        "{summary}"
+    );
+    let kept = manifest
+        .iter()
+        .filter(|f| f["episode"] != episode.as_str())
+        .count();
+    assert_eq!(summary["source_episodes"], 1, "{summary}");
+    assert_eq!(summary["frames"], kept * 2, "{summary}");
 }
