@@ -3,7 +3,8 @@
 # LeRobot videos, scripts/setup-system.sh; the Python
 # environment in .venv with numpy, safetensors, onnx, the onnxruntime wheel whose
 # libonnxruntime.so the CLI loads, torch, pytest and the python/ package; lerobot 0.4.4 and
-# 0.6.1 in their own venvs, scripts/setup-lerobot.sh), then runs every
+# 0.6.1 in their own venvs, scripts/setup-lerobot.sh; tensorflow-cpu and tensorflow-datasets
+# in .venv-tfds, scripts/setup-tfds.sh), then runs every
 # test of the workspace, then the Python package's tests (python/tests) against the debug
 # binaries that cargo test built.
 set -euo pipefail
@@ -11,6 +12,7 @@ cd "$(dirname "$0")/.."
 bash scripts/setup-system.sh
 bash scripts/setup-venv.sh
 bash scripts/setup-lerobot.sh   # lerobot 0.4.4 and 0.6.1, the clients the export tests load with
+bash scripts/setup-tfds.sh      # tensorflow-datasets, the client the RLDS export tests load with
 cargo test --workspace --all-targets --locked "$@"
 # The Python package's tests run the binaries cargo test just built (`--all-targets` builds
 # the examples, among them the parity reference); python/tests/conftest.py builds them with

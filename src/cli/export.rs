@@ -6,15 +6,26 @@ use clap::Args;
 use std::path::PathBuf;
 use viewbank::export::{ExportFormat, ExportOptions, VideoCodec, export};
 
-/// Write a bank back out as a dataset users train from: a LeRobot v3.0 dataset holding the
-/// original episodes and, for each view slot k, one augmented copy of every episode in which
-/// the camera's frames are view k (episode index = k · E + e). State, action (the first step
-/// of each frame's chunk), timestamps and tasks are copied; the robot-frame actions are
-/// unchanged. Extra columns outside `observation.*`, which no policy takes as input:
-/// `viewbank.view` (0 = original), `viewbank.source_episode_index`,
-/// `viewbank.<camera>.cam_from_robot` (4×4, the view's extrinsics) and
-/// `viewbank.<camera>.intrinsics` (3×3). Videos are encoded by the ffmpeg CLI. The dataset is
-/// built in a temporary directory and renamed to --out when complete (docs/EXPORT.md).
+/// Write a bank back out as a dataset users train from, holding the original episodes and, for
+/// each view slot k, one augmented copy of every episode in which the camera's frames are
+/// view k (episode k · E + e). State, action (the first step of each frame's chunk) and tasks
+/// are copied; the robot-frame actions are unchanged.
+///
+/// `--to lerobot`: a LeRobot v3.0 dataset, videos encoded by the ffmpeg CLI, with extra
+/// columns outside `observation.*`, which no policy takes as input: `viewbank.view`
+/// (0 = original), `viewbank.source_episode_index`, `viewbank.<camera>.cam_from_robot` (4×4,
+/// the view's extrinsics) and `viewbank.<camera>.intrinsics` (3×3).
+///
+/// `--to rlds`: an RLDS dataset as TFDS writes it (TFRecord shards of one tf.train.Example
+/// per episode, features.json, dataset_info.json; PNG images, so frames are exact), which
+/// `tfds.builder_from_directory(OUT).as_dataset(split="train")` loads: per step
+/// `observation/<camera>`, `observation/state`, `action`, `language_instruction`,
+/// `is_first`/`is_last`/`is_terminal`, `reward`/`discount`, `viewbank/view` and
+/// `viewbank/<camera>/cam_from_robot` / `intrinsics`; per episode `file_path` and
+/// `viewbank/{view,source_episode,source_episode_index}`.
+///
+/// The dataset is built in a temporary directory and renamed to --out when complete
+/// (docs/EXPORT.md).
 ///
 /// Example: viewbank export bank --to lerobot --out exported --repo-id local/tabletop-aug
 #[derive(Args, Debug)]
@@ -33,8 +44,8 @@ pub struct ExportArgs {
     /// The dataset's repo id (load it with LeRobotDataset(repo_id, root=OUT)).
     #[arg(long, value_name = "NAME", default_value = "local/viewbank-export")]
     pub repo_id: String,
-    /// Frames per second: required for a bank of viewbank's directory format (LeRobot banks
-    /// record theirs; a different value is an error).
+    /// Frames per second (LeRobot): required for a bank made from viewbank's directory format
+    /// or an RLDS dataset (LeRobot banks record theirs; a different value is an error).
     #[arg(long)]
     pub fps: Option<u32>,
     /// Video codec: AV1 (libsvtav1 or libaom-av1, as lerobot writes) or H.264 (libx264).
@@ -54,6 +65,13 @@ pub struct ExportArgs {
     /// as inputs: leave this off for lerobot-train, use it for your own loaders.
     #[arg(long)]
     pub masks: bool,
+    /// The RLDS dataset's name: lowercase letters, digits and _ (the shard files are
+    /// NAME-train.tfrecord-XXXXX-of-YYYYY).
+    #[arg(long, default_value = "viewbank_export")]
+    pub name: String,
+    /// RLDS: start a new shard file once one holds this many MiB (fractions allowed).
+    #[arg(long, value_name = "MIB", default_value_t = viewbank::export::rlds::DEFAULT_SHARD_MB)]
+    pub shard_mb: f64,
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     pub json: bool,
@@ -89,6 +107,8 @@ impl ExportArgs {
             cameras: self.cameras.clone(),
             drop_incomplete: self.drop_incomplete,
             masks: self.masks,
+            rlds_name: self.name.clone(),
+            shard_mb: self.shard_mb,
         };
         let progress = super::progress::reporter(self.quiet || self.json);
         let summary = export(&opts, progress.as_ref())
@@ -96,14 +116,18 @@ impl ExportArgs {
         if self.json {
             print_json(&summary)?;
         } else if !self.quiet {
+            let what = match (&summary.encoder, &summary.shards) {
+                (Some(enc), _) => format!("LeRobot v3.0, {enc}"),
+                (None, Some(s)) => format!("RLDS, {} shard(s)", s.shards),
+                (None, None) => String::new(),
+            };
             eprintln!(
-                "viewbank: wrote {} (LeRobot v3.0, {} episodes = {} original × (1 + {} views), {} frames, {}; dropped {})",
+                "viewbank: wrote {} ({what}: {} episodes = {} original × (1 + {} views), {} frames; dropped {})",
                 summary.out.display(),
                 summary.episodes,
                 summary.source_episodes,
                 summary.views,
                 summary.frames,
-                summary.encoder,
                 summary.dropped_episodes.len()
             );
         }

@@ -2,8 +2,8 @@
 //! the bank (usage errors), then one pass over the bank's rows to find its episodes, their
 //! lengths and tasks, and the episodes the bank does not hold whole.
 
-use super::ExportOptions;
-use super::rows::{DIR_CAMERA, RowSource, Rows};
+use super::rows::{RowSource, Rows};
+use super::{ExportFormat, ExportOptions};
 use crate::bank::BankIndex;
 use crate::error::{Error, Result};
 use std::collections::{BTreeMap, BTreeSet};
@@ -38,7 +38,7 @@ pub struct ExportPlan {
     pub height: u32,
     /// View slots exported (each one augmented copy of every episode).
     pub views: usize,
-    /// Frames per second of the dataset.
+    /// Frames per second of the dataset (0 for an RLDS export of a bank that records none).
     pub fps: u32,
     /// The exported episodes, in bank order.
     pub episodes: Vec<EpisodePlan>,
@@ -58,6 +58,26 @@ impl ExportPlan {
         self.episodes.iter().position(|e| e.key == key)
     }
 
+    /// The LeRobot feature key of the bank camera `name`: the name itself for LeRobot and
+    /// directory banks, `observation.images.{name}` for an RLDS bank's cameras.
+    pub fn lerobot_key(&self, name: &str) -> String {
+        match self.source {
+            RowSource::Rlds { .. } => format!("observation.images.{name}"),
+            _ => name.to_string(),
+        }
+    }
+
+    /// The RLDS feature name of the bank camera `name` (under `steps/observation/`): an RLDS
+    /// bank's name itself; a LeRobot key without `observation.images.` (or `observation.`),
+    /// its other dots as `_`.
+    pub fn rlds_key(&self, name: &str) -> String {
+        let short = name
+            .strip_prefix("observation.images.")
+            .or_else(|| name.strip_prefix("observation."))
+            .unwrap_or(name);
+        short.replace(['.', '/'], "_")
+    }
+
     /// Rows of every exported episode together (one copy).
     pub fn rows(&self) -> usize {
         self.episodes.iter().map(|e| e.rows).sum()
@@ -68,25 +88,49 @@ fn usage(msg: String) -> Error {
     Error::Config(msg)
 }
 
-/// How the bank's rows are formed, from its config (`source` for LeRobot banks).
-fn row_source(index: &BankIndex, opts: &ExportOptions) -> Result<(RowSource, u32)> {
-    let src = index.config.source.as_ref();
-    if src.and_then(|s| s.get("kind")).and_then(|k| k.as_str()) != Some("lerobot") {
-        let fps = opts.fps.ok_or_else(|| {
-            usage(format!(
-                "{}: a bank made from viewbank's directory format records no frame rate; pass --fps",
-                opts.bank.display()
-            ))
-        })?;
-        return Ok((RowSource::Dir, fps));
-    }
-    let src = src.cloned().unwrap_or_default();
+/// How the bank's rows are formed, from its config's `source` (LeRobot and RLDS banks; none
+/// for the directory format), and the frame rate it records (LeRobot's only).
+fn row_source(index: &BankIndex, opts: &ExportOptions) -> Result<(RowSource, Option<u32>)> {
+    let src = index.config.source.clone().unwrap_or_default();
+    let kind = src.get("kind").and_then(|k| k.as_str()).unwrap_or_default();
     let every = src.get("every").and_then(|v| v.as_u64()).unwrap_or(1);
     if every != 1 {
         return Err(usage(format!(
             "{}: the bank was made with --every {every}, so it holds every {every}th frame; export writes whole episodes at the dataset's frame rate: regenerate with --every 1",
             opts.bank.display()
         )));
+    }
+    let cameras: Vec<String> = src
+        .get("cameras")
+        .and_then(|c| c.as_array())
+        .map(|a| {
+            a.iter()
+                .filter_map(|c| c.as_str().map(str::to_string))
+                .collect()
+        })
+        .unwrap_or_default();
+    if (kind == "lerobot" || kind == "rlds") && cameras.is_empty() {
+        return Err(Error::Export {
+            msg: format!(
+                "{}: the config's source lists no cameras",
+                opts.bank.display()
+            ),
+        });
+    }
+    match kind {
+        "lerobot" => {}
+        "rlds" => {
+            let cameras = cameras
+                .iter()
+                .map(|c| {
+                    c.strip_prefix(crate::input::rlds::OBSERVATION)
+                        .unwrap_or(c)
+                        .to_string()
+                })
+                .collect();
+            return Ok((RowSource::Rlds { cameras }, None));
+        }
+        _ => return Ok((RowSource::Dir, None)),
     }
     let fps_f = src.get("fps").and_then(|v| v.as_f64()).unwrap_or(0.0);
     if fps_f < 1.0 || fps_f.fract() != 0.0 {
@@ -103,15 +147,6 @@ fn row_source(index: &BankIndex, opts: &ExportOptions) -> Result<(RowSource, u32
             "--fps {f} differs from the dataset's {fps} frames per second (leave --fps out for LeRobot banks)"
         )));
     }
-    let cameras: Vec<String> = src
-        .get("cameras")
-        .and_then(|c| c.as_array())
-        .map(|a| {
-            a.iter()
-                .filter_map(|c| c.as_str().map(str::to_string))
-                .collect()
-        })
-        .unwrap_or_default();
     let tasks: BTreeMap<i64, String> = src
         .get("tasks")
         .and_then(|t| t.as_object())
@@ -121,31 +156,44 @@ fn row_source(index: &BankIndex, opts: &ExportOptions) -> Result<(RowSource, u32
                 .collect()
         })
         .unwrap_or_default();
-    if cameras.is_empty() {
-        return Err(Error::Export {
-            msg: format!(
-                "{}: the config's source lists no cameras",
-                opts.bank.display()
-            ),
-        });
-    }
     Ok((
         RowSource::LeRobot {
             cameras,
             tasks,
             fps,
         },
-        fps,
+        Some(fps),
     ))
 }
 
 /// Checks `opts` against the bank and reads its rows once (see the module doc).
 pub fn plan(opts: &ExportOptions, index: &BankIndex) -> Result<ExportPlan> {
-    let (source, fps) = row_source(index, opts)?;
-    let bank_cameras = match &source {
-        RowSource::LeRobot { cameras, .. } => cameras.clone(),
-        RowSource::Dir => vec![DIR_CAMERA.to_string()],
+    let (source, recorded_fps) = row_source(index, opts)?;
+    let fps = match opts.format {
+        ExportFormat::Lerobot => match recorded_fps.or(opts.fps) {
+            Some(f) => f,
+            None => {
+                return Err(usage(format!(
+                    "{}: a bank made from {} records no frame rate; pass --fps",
+                    opts.bank.display(),
+                    if source == RowSource::Dir {
+                        "viewbank's directory format"
+                    } else {
+                        "an RLDS dataset"
+                    }
+                )));
+            }
+        },
+        ExportFormat::Rlds => {
+            if opts.fps.is_some() {
+                return Err(usage(
+                    "--fps is for --to lerobot (an RLDS dataset has no frame rate)".into(),
+                ));
+            }
+            recorded_fps.unwrap_or(0)
+        }
     };
+    let bank_cameras = source.cameras();
     let mut cameras = Vec::new();
     for c in &opts.cameras {
         let Some(pos) = bank_cameras.iter().position(|b| b == c) else {
@@ -173,7 +221,9 @@ pub fn plan(opts: &ExportOptions, index: &BankIndex) -> Result<ExportPlan> {
             )));
         }
     };
-    if !index.width.is_multiple_of(2) || !index.height.is_multiple_of(2) {
+    if opts.format == ExportFormat::Lerobot
+        && (!index.width.is_multiple_of(2) || !index.height.is_multiple_of(2))
+    {
         return Err(Error::Export {
             msg: format!(
                 "{}: the bank's images are {}x{}; yuv420p video needs an even width and height (regenerate with --resize)",
@@ -211,8 +261,11 @@ fn read_episodes(opts: &ExportOptions, index: &BankIndex, plan: &mut ExportPlan)
     let mut task_ids: BTreeMap<String, i64> = BTreeMap::new();
     let lerobot_tasks = match &plan.source {
         RowSource::LeRobot { tasks, .. } => Some(tasks.clone()),
-        RowSource::Dir => None,
+        RowSource::Dir | RowSource::Rlds { .. } => None,
     };
+    // LeRobot and RLDS number an episode's frames from 0 (the directory format's positions
+    // are the manifest's).
+    let from_zero = plan.source != RowSource::Dir;
     for row in Rows::open(&opts.bank, plan.source.clone())? {
         let row = row?;
         let rec = &row.frames[0].record;
@@ -232,7 +285,7 @@ fn read_episodes(opts: &ExportOptions, index: &BankIndex, plan: &mut ExportPlan)
                     ),
                 });
             }
-            let incomplete = (lerobot_tasks.is_some() && row.source_position != 0).then(|| {
+            let incomplete = (from_zero && row.source_position != 0).then(|| {
                 format!(
                     "its first frame in the bank is frame {} (frame {} is the start)",
                     row.source_position, 0
@@ -326,7 +379,7 @@ fn mark_failed(
     for f in &index.failed {
         let why = format!("frame {} failed at generation ({})", f.id, f.reason);
         match source {
-            RowSource::LeRobot { .. } => {
+            RowSource::LeRobot { .. } | RowSource::Rlds { .. } => {
                 let ep =
                     f.id.rsplit('/')
                         .nth(1)

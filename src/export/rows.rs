@@ -22,6 +22,28 @@ pub enum RowSource {
     },
     /// viewbank's directory format: one frame per row, episodes by name.
     Dir,
+    /// An RLDS dataset: each row (step) holds one frame per camera, in this order (the
+    /// bank's camera names, the image features without `steps/observation/`); frame ids
+    /// `{camera}/ep{episode:06}/{step:06}`.
+    Rlds { cameras: Vec<String> },
+}
+
+impl RowSource {
+    /// The bank's cameras, in row order.
+    pub fn cameras(&self) -> Vec<String> {
+        match self {
+            RowSource::LeRobot { cameras, .. } | RowSource::Rlds { cameras } => cameras.clone(),
+            RowSource::Dir => vec![DIR_CAMERA.to_string()],
+        }
+    }
+}
+
+/// The episode and step of an RLDS frame id `{camera}/ep{episode:06}/{step:06}`.
+fn rlds_position(id: &str) -> Option<(i64, i64)> {
+    let mut parts = id.rsplit('/');
+    let step = parts.next()?.parse().ok()?;
+    let episode = parts.next()?.strip_prefix("ep")?.parse().ok()?;
+    Some((episode, step))
 }
 
 /// One time step of the bank.
@@ -69,10 +91,7 @@ impl Rows {
     }
 
     fn next_row(&mut self) -> Result<Option<Row>> {
-        let cameras = match &self.source {
-            RowSource::LeRobot { cameras, .. } => cameras.len(),
-            RowSource::Dir => 1,
-        };
+        let cameras = self.source.cameras().len();
         let mut frames = Vec::with_capacity(cameras);
         for c in 0..cameras {
             match self.frames.next() {
@@ -141,6 +160,36 @@ impl Rows {
                     episode,
                     episode_name: name,
                     source_position: first.record.frame_index as i64,
+                    timestamp: None,
+                    task: first.instruction.clone().unwrap_or_default(),
+                    frames,
+                }))
+            }
+            RowSource::Rlds { cameras } => {
+                let at = rlds_position(&first.id).ok_or_else(|| {
+                    self.bad(
+                        &first.id,
+                        "an RLDS bank's frame id is not {camera}/ep{episode}/{step}".into(),
+                    )
+                })?;
+                for (f, cam) in frames.iter().zip(cameras) {
+                    if rlds_position(&f.id) != Some(at) || !f.id.starts_with(&format!("{cam}/")) {
+                        return Err(self.bad(
+                            &f.id,
+                            format!(
+                                "expected camera {cam} of episode {} step {} here (every step holds one frame per camera, in the config's camera order)",
+                                at.0, at.1
+                            ),
+                        ));
+                    }
+                }
+                Ok(Some(Row {
+                    episode: at.0,
+                    episode_name: first
+                        .episode
+                        .clone()
+                        .unwrap_or_else(|| format!("ep{:06}", at.0)),
+                    source_position: at.1,
                     timestamp: None,
                     task: first.instruction.clone().unwrap_or_default(),
                     frames,

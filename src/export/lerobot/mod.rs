@@ -167,7 +167,8 @@ impl<'a> LeRobotWriter<'a> {
         if let Some(d) = plan.action_len {
             numerics.push(Numeric::new("action", Kind::Vector(d)));
         }
-        for (_, cam) in &plan.cameras {
+        for (_, name) in &plan.cameras {
+            let cam = plan.lerobot_key(name);
             numerics.push(Numeric::new(
                 format!("viewbank.{cam}.cam_from_robot"),
                 Kind::Matrix(4, 4),
@@ -197,10 +198,11 @@ impl<'a> LeRobotWriter<'a> {
             .cameras
             .iter()
             .enumerate()
-            .map(|(c, (_, key))| video(key.clone(), c, false))
+            .map(|(c, (_, name))| video(plan.lerobot_key(name), c, false))
             .collect();
         if masks {
-            for (c, (_, key)) in plan.cameras.iter().enumerate() {
+            for (c, (_, name)) in plan.cameras.iter().enumerate() {
+                let key = plan.lerobot_key(name);
                 videos.push(video(format!("viewbank.{key}.mask"), c, true));
             }
         }

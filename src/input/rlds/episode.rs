@@ -4,11 +4,11 @@
 
 use super::example::{self, Feature};
 use super::features::{Kind, Spec};
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 
 /// A decoded episode record.
 pub struct Episode {
-    features: HashMap<String, Feature>,
+    features: BTreeMap<String, Feature>,
     /// Steps in the episode.
     pub steps: usize,
 }

@@ -1,9 +1,11 @@
 //! `tf.train.Example` (tensorflow/core/example/{example,feature}.proto) as `prost` messages
 //! written by hand — no protoc, no build script — and its features as the lists RLDS readers
-//! need. `repeated float` / `repeated int64` decode packed or not, as protobuf requires.
+//! need. `repeated float` / `repeated int64` decode packed or not, as protobuf requires. The
+//! features map is a `BTreeMap`, so an encoded Example has its keys in sorted order: the
+//! export writes the same bytes every time.
 
 use prost::Message;
-use std::collections::HashMap;
+use std::collections::BTreeMap;
 
 /// `message BytesList { repeated bytes value = 1; }`
 #[derive(Clone, PartialEq, Message)]
@@ -55,8 +57,8 @@ pub struct Feature {
 #[derive(Clone, PartialEq, Message)]
 pub struct Features {
     /// Features by key.
-    #[prost(map = "string, message", tag = "1")]
-    pub feature: HashMap<String, Feature>,
+    #[prost(btree_map = "string, message", tag = "1")]
+    pub feature: BTreeMap<String, Feature>,
 }
 
 /// `message Example { Features features = 1; }`
@@ -68,12 +70,41 @@ pub struct Example {
 }
 
 /// A decoded Example's features by key.
-pub fn decode(bytes: &[u8]) -> Result<HashMap<String, Feature>, String> {
+pub fn decode(bytes: &[u8]) -> Result<BTreeMap<String, Feature>, String> {
     let ex = Example::decode(bytes).map_err(|e| format!("not a tf.train.Example: {e}"))?;
     Ok(ex.features.map(|f| f.feature).unwrap_or_default())
 }
 
+/// `features` encoded as a `tf.train.Example` (keys in sorted order).
+pub fn encode(features: BTreeMap<String, Feature>) -> Vec<u8> {
+    Example {
+        features: Some(Features { feature: features }),
+    }
+    .encode_to_vec()
+}
+
 impl Feature {
+    /// A `bytes_list` feature.
+    pub fn from_bytes(value: Vec<Vec<u8>>) -> Feature {
+        Feature {
+            kind: Some(Kind::BytesList(BytesList { value })),
+        }
+    }
+
+    /// A `float_list` feature.
+    pub fn from_floats(value: Vec<f32>) -> Feature {
+        Feature {
+            kind: Some(Kind::FloatList(FloatList { value })),
+        }
+    }
+
+    /// An `int64_list` feature.
+    pub fn from_ints(value: Vec<i64>) -> Feature {
+        Feature {
+            kind: Some(Kind::Int64List(Int64List { value })),
+        }
+    }
+
     /// The list's kind in messages.
     pub fn kind_name(&self) -> &'static str {
         match &self.kind {

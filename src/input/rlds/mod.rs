@@ -26,6 +26,7 @@ use crate::input::frame::{Actions, Dataset, DepthAt, EpisodeSpan, Frame, ImageAt
 use crate::input::lerobot::LeRobotOptions;
 use episode::Episode;
 use features::{Kind, Spec};
+pub use plan::OBSERVATION;
 use plan::{CameraPlan, camera_plan, camera_spec, images, vector};
 use std::collections::BTreeMap;
 use std::fs::File;
