@@ -24,6 +24,7 @@ impl RldsArgs {
         RldsOptions {
             action_key: self.action_key.clone(),
             state_key: self.state_key.clone(),
+            steps_table_dir: None,
         }
     }
 }

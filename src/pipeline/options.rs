@@ -300,7 +300,11 @@ impl CheckedOptions {
                 strict: self.opts.strict_manifest,
             },
             lerobot: self.opts.lerobot.clone(),
-            rlds: self.opts.rlds.clone(),
+            // The bank keeps an RLDS dataset's step table (src/input/rlds/table.rs).
+            rlds: RldsOptions {
+                steps_table_dir: Some(self.opts.out.clone()),
+                ..self.opts.rlds.clone()
+            },
         }
     }
 }

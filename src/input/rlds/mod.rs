@@ -11,15 +11,20 @@
 //! episode name is `episode_metadata/file_path` when the dataset has it, else
 //! `{shard file}:{record}`.
 //!
-//! **Reading.** Opening reads every record once (headers and both CRCs, the step counts and
-//! the features the run uses, checked); a window reads only the records of its episodes, and
-//! the decoder re-reads a record's images per camera when it gets to them.
+//! **Reading.** Opening needs every record's step count: from the step table kept in the bank
+//! ([`table`]) where it still describes the file, else by walking the record's protobuf
+//! framing without reading its data ([`walk`]). A window then reads only the TFRecord files
+//! and records of its episodes — each record whole, both CRCs, the features the run uses and
+//! the step count checked — and the decoder re-reads a record's images per camera when it
+//! gets to them.
 
 pub mod episode;
 pub mod example;
 pub mod features;
 mod plan;
+pub mod table;
 pub mod tfrecord;
+pub mod walk;
 
 use crate::error::{Error, Result};
 use crate::input::frame::{Actions, Dataset, DepthAt, EpisodeSpan, Frame, ImageAt};
@@ -52,6 +57,9 @@ pub struct RldsOptions {
     pub action_key: Option<String>,
     /// `--state-key`: the per-step state feature (default [`DEFAULT_STATE_KEY`] when present).
     pub state_key: Option<String>,
+    /// The directory that keeps the step table ([`table`]; `generate` sets the bank's);
+    /// `None`: count the steps on every open.
+    pub steps_table_dir: Option<PathBuf>,
 }
 
 impl RldsOptions {
@@ -280,55 +288,85 @@ pub fn open(root: &Path, opts: &LeRobotOptions, rlds: &RldsOptions) -> Result<Op
         h.update(&(b.len() as u64).to_le_bytes());
         h.update(b);
     }
-    opened.index(file_path.as_ref(), &mut h)?;
+    let features_blake3 = blake3::hash(&features_bytes).to_hex().to_string();
+    opened.index(file_path.as_ref(), &features_blake3, &mut h)?;
     opened.digest = h.finalize().to_hex().to_string();
     Ok(opened)
 }
 
 impl Opened {
-    /// Reads every record of every shard once: episodes, their steps and names, the run's
-    /// features checked; the shards' sizes go into the digest.
-    fn index(&mut self, file_path: Option<&Spec>, h: &mut blake3::Hasher) -> Result<()> {
+    /// Every record of every shard: its place, steps and episode name, from the step table
+    /// where it still describes the file, else counted by a header walk (and the table
+    /// updated); the shards' sizes go into the digest.
+    fn index(
+        &mut self,
+        file_path: Option<&Spec>,
+        features_blake3: &str,
+        h: &mut blake3::Hasher,
+    ) -> Result<()> {
+        let dir = self.rlds.steps_table_dir.clone();
+        let _lock = dir.as_deref().map(table::TableLock::acquire).transpose()?;
+        let cached = dir.as_ref().and_then(|d| {
+            table::StepTable::read(
+                &d.join(table::FILE_NAME),
+                &self.name,
+                &self.split,
+                features_blake3,
+            )
+        });
+        let mut fresh = table::StepTable::new(&self.name, &self.split, features_blake3);
+        let mut counted = false;
         let nc = self.cameras.len();
         let mut frames = 0usize;
         for (shard, (path, want)) in self.shards.iter().enumerate() {
-            let mut r = open_shard(path)?;
-            let len = file_len(path)?;
+            let (len, modified_ns) = table::file_state(path)?;
             h.update(&len.to_le_bytes());
-            let at = tfrecord::scan(&mut r, len).map_err(|m| dataset_err(path, m))?;
-            if at.len() as u64 != *want {
+            let file = path
+                .file_name()
+                .unwrap_or_default()
+                .to_string_lossy()
+                .into_owned();
+            let entry = match cached
+                .as_ref()
+                .and_then(|t| t.entry(&file, len, modified_ns))
+            {
+                Some(e) => e.clone(),
+                None => {
+                    counted = true;
+                    table::FileEntry {
+                        bytes: len,
+                        modified_ns,
+                        records: self.count_file(path, len, file_path)?,
+                    }
+                }
+            };
+            if entry.records.len() as u64 != *want {
                 return Err(dataset_err(
                     path,
                     format!(
                         "holds {} records; dataset_info.json's shardLengths says {want}",
-                        at.len()
+                        entry.records.len()
                     ),
                 ));
             }
-            for (record, &at) in at.iter().enumerate() {
-                let fail = |m: String| {
-                    dataset_err(path, format!("record {record} (byte {}): {m}", at.offset))
-                };
-                let bytes = tfrecord::read_record(&mut r, at, len).map_err(&fail)?;
-                let ep = Episode::decode(&bytes, &self.specs).map_err(&fail)?;
-                self.check_episode(&ep).map_err(&fail)?;
-                let name = match file_path {
-                    Some(s) => ep.texts(s).map_err(&fail)?.remove(0),
-                    None => format!(
-                        "{}:{record}",
-                        path.file_name().unwrap_or_default().to_string_lossy()
-                    ),
-                };
+            for (record, (offset, data_len, steps, name)) in entry.records.iter().enumerate() {
                 self.prefix.push(frames);
-                frames += ep.steps * nc;
+                frames += steps * nc;
                 self.episodes.push(EpisodeEntry {
                     shard,
                     record,
-                    at,
-                    steps: ep.steps,
-                    name,
+                    at: RecordAt {
+                        offset: *offset,
+                        len: *data_len,
+                    },
+                    steps: *steps,
+                    name: name.clone(),
                 });
             }
+            fresh.files.insert(file, entry);
+        }
+        if let Some(d) = dir.as_deref().filter(|_| counted) {
+            fresh.write(d)?;
         }
         if frames == 0 {
             return Err(dataset_err(
@@ -337,6 +375,60 @@ impl Opened {
             ));
         }
         Ok(())
+    }
+
+    /// The records of one shard file with their steps and names, by a header walk.
+    fn count_file(
+        &self,
+        path: &Path,
+        len: u64,
+        file_path: Option<&Spec>,
+    ) -> Result<Vec<table::RecordRow>> {
+        let step_keys: walk::StepKeys = self
+            .specs
+            .values()
+            .filter(|s| s.per_step)
+            .filter_map(|s| match &s.kind {
+                Kind::Image { .. } | Kind::Text => Some((s.key.clone(), 1)),
+                Kind::Tensor { .. } => s
+                    .numbers_per_item()
+                    .filter(|&n| n > 0)
+                    .map(|n| (s.key.clone(), n)),
+                Kind::Other(_) => None,
+            })
+            .collect();
+        // A small buffer: the walk reads a few short runs of each record and seeks over the
+        // rest, so a larger one would only read more of what it skips.
+        let f = crate::fsio::open_regular(path)
+            .map_err(|m| dataset_err(path, format!("cannot read: {m}")))?;
+        let mut r = BufReader::with_capacity(1024, f);
+        let at = tfrecord::scan(&mut r, len).map_err(|m| dataset_err(path, m))?;
+        let file = path.file_name().unwrap_or_default().to_string_lossy();
+        let mut out = Vec::with_capacity(at.len());
+        for (record, &at) in at.iter().enumerate() {
+            let fail =
+                |m: String| dataset_err(path, format!("record {record} (byte {}): {m}", at.offset));
+            let p = walk::probe(
+                &mut r,
+                at.offset + 12,
+                at.len,
+                &step_keys,
+                file_path.map(|s| s.key.as_str()),
+            )
+            .map_err(&fail)?;
+            let name = match (file_path, p.name) {
+                (Some(_), Some(n)) => n,
+                (Some(s), None) => {
+                    return Err(fail(format!(
+                        "features.json names `{}` but the record has no such feature",
+                        s.key
+                    )));
+                }
+                (None, _) => format!("{file}:{record}"),
+            };
+            out.push((at.offset, at.len, p.steps.unwrap_or(0), name));
+        }
+        Ok(out)
     }
 
     /// The features the run reads, each present with the right number of values.
@@ -402,10 +494,13 @@ impl Opened {
             let mut r = open_shard(path)?;
             let bytes = tfrecord::read_record(&mut r, entry.at, file_len(path)?).map_err(&fail)?;
             let ep = Episode::decode(&bytes, &self.specs).map_err(&fail)?;
+            self.check_episode(&ep).map_err(&fail)?;
             if ep.steps != entry.steps {
                 return Err(fail(format!(
-                    "has {} steps, {} when the dataset was opened",
-                    ep.steps, entry.steps
+                    "has {} steps, but {} were counted when the dataset was opened (a file changed without changing its size and time? remove {} from the bank to count again)",
+                    ep.steps,
+                    entry.steps,
+                    table::FILE_NAME
                 )));
             }
             let texts = match &self.instruction {
