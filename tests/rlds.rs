@@ -347,3 +347,203 @@ fn crc_corruption_and_truncation_are_refused_in_one_line() {
         lines[0]
     );
 }
+
+#[test]
+fn episodes_and_every_select_steps_as_for_lerobot() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cal = calibration();
+    let base = [
+        "--calibration",
+        cal.as_str(),
+        "--camera",
+        SIDE,
+        "--chunk",
+        "3",
+    ];
+    let full = tmp.path().join("full");
+    run_generate(&dataset(), &full, &base).expect_code(0);
+    let part = tmp.path().join("part");
+    let mut flags = base.to_vec();
+    flags.extend(["--episodes", "1", "--every", "2"]);
+    run_generate(&dataset(), &part, &flags).expect_code(0);
+    let frames = |bank: &Path| -> Vec<viewbank::bank::BankFrame> {
+        viewbank::bank::read_frames(bank)
+            .unwrap()
+            .map(|f| f.unwrap())
+            .collect()
+    };
+    let (all, some) = (frames(&full), frames(&part));
+    // Episode 1 of the split (6 steps): steps 0, 2, 4, numbered 0..3 in the bank.
+    let ids: Vec<&str> = some.iter().map(|f| f.id.as_str()).collect();
+    assert_eq!(
+        ids,
+        [
+            format!("{SIDE}/ep000001/000000"),
+            format!("{SIDE}/ep000001/000002"),
+            format!("{SIDE}/ep000001/000004")
+        ]
+    );
+    for (i, f) in some.iter().enumerate() {
+        assert_eq!(f.record.frame_index, i);
+        let same = all.iter().find(|g| g.id == f.id).unwrap();
+        // The same frame: image, views (seeded by the frame id), calibration, and the action
+        // chunk over the episode's real steps.
+        assert!(
+            f.record.source_image == same.record.source_image,
+            "{}",
+            f.id
+        );
+        assert!(f.record.views == same.record.views, "{}", f.id);
+        assert_eq!(f.record.cam_k_from_robot, same.record.cam_k_from_robot);
+        assert_eq!(f.record.actions, same.record.actions, "{}", f.id);
+        assert_eq!(f.record.action_valid, same.record.action_valid, "{}", f.id);
+        assert_eq!(f.episode, same.episode);
+    }
+    let source = viewbank::bank::read_index(&part)
+        .unwrap()
+        .config
+        .source
+        .unwrap();
+    assert_eq!(source["every"], 2);
+    assert_eq!(source["episodes"], serde_json::json!([1, 2]));
+    // A range that holds no episode is a usage error naming the split's.
+    let mut flags = base.to_vec();
+    flags.extend(["--episodes", "5.."]);
+    let run = run_generate(&dataset(), &tmp.path().join("none"), &flags);
+    run.expect_code(2);
+    assert!(
+        run.stderr
+            .contains("--episodes 5.. matches none of the split's 2 episodes"),
+        "{}",
+        run.stderr
+    );
+}
+
+/// fixtures/rlds/ragged_sim (written by tensorflow-datasets, with its decode): a ragged step
+/// feature `objects` (Sequence(Tensor((3,)))) and a variable-length episode list `tags`.
+fn ragged_dataset() -> PathBuf {
+    rlds_dir().join("ragged_sim/1.0.0")
+}
+
+#[test]
+fn ragged_features_read_as_tfds_decodes_them() {
+    use viewbank::input::rlds::{episode::Episode, features, tfrecord};
+    let ds = ragged_dataset();
+    let specs = features::parse(&std::fs::read(ds.join("features.json")).unwrap()).unwrap();
+    let objects = &specs["steps/observation/objects"];
+    assert!(objects.per_step);
+    assert!(matches!(objects.kind, features::Kind::Ragged { ref shape, .. } if shape == &[3]));
+    // The episode's `tags` list is not a step feature (it would count the steps wrongly).
+    assert!(!specs["episode_metadata/tags"].per_step);
+    assert!(matches!(
+        specs["episode_metadata/tags"].kind,
+        features::Kind::Other(_)
+    ));
+    let file = std::fs::read(ds.join("ragged_sim-train.tfrecord-00000-of-00001")).unwrap();
+    let n = file.len() as u64;
+    let mut cur = std::io::Cursor::new(&file[..]);
+    let at = tfrecord::scan(&mut cur, n).unwrap();
+    let want: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(rlds_dir().join("ragged_sim_decoded.json")).unwrap())
+            .unwrap();
+    assert_eq!(at.len(), 2);
+    for (a, w) in at.iter().zip(want.as_array().unwrap()) {
+        let bytes = tfrecord::read_record(&mut cur, *a, n).unwrap();
+        let ep = Episode::decode(&bytes, &specs).unwrap();
+        let rows = ep.ragged(objects).unwrap();
+        let want_rows: Vec<Vec<f64>> = w["objects"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|items| {
+                items
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .flat_map(|i| i.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))
+                    .collect()
+            })
+            .collect();
+        assert_eq!(ep.steps, want_rows.len());
+        assert_eq!(rows, want_rows);
+    }
+    // Corrupt row lengths (one more item than the flat values hold) are refused by name.
+    let mut features =
+        viewbank::input::rlds::example::decode(&tfrecord::read_record(&mut cur, at[1], n).unwrap())
+            .unwrap();
+    let rows_key = "steps/observation/objects/ragged_row_lengths_0";
+    let mut lengths: Vec<i64> = features[rows_key]
+        .numbers()
+        .unwrap()
+        .iter()
+        .map(|&x| x as i64)
+        .collect();
+    lengths[0] += 1;
+    features.insert(
+        rows_key.into(),
+        viewbank::input::rlds::example::Feature::from_ints(lengths),
+    );
+    let err = Episode::decode(&viewbank::input::rlds::example::encode(features), &specs)
+        .err()
+        .unwrap();
+    assert!(
+        err.contains("ragged_flat_values") && err.contains("says"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_dataset_with_ragged_features_generates_and_a_ragged_state_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cal = tmp.path().join("cameras.json");
+    std::fs::write(
+        &cal,
+        serde_json::json!({"image": {"width": 16, "height": 12,
+            "K": [[14.0, 0.0, 8.0], [0.0, 14.0, 6.0], [0.0, 0.0, 1.0]],
+            "cam_from_robot": [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 1.0], [0.0, 0.0, 0.0, 1.0]]}})
+        .to_string(),
+    )
+    .unwrap();
+    let cal = cal.display().to_string();
+    let bank = tmp.path().join("bank");
+    run_generate(
+        &ragged_dataset(),
+        &bank,
+        &["--calibration", &cal, "--chunk", "1"],
+    )
+    .expect_code(0);
+    // 3 + 4 steps, the actions as tfds decodes them (file order).
+    let want: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(rlds_dir().join("ragged_sim_decoded.json")).unwrap())
+            .unwrap();
+    let want_actions: Vec<f32> = want
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|e| e["action"].as_array().unwrap().clone())
+        .flat_map(|a| {
+            a.as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap() as f32)
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    assert_eq!(cat_f32(&bank, "actions"), want_actions);
+    let run = run_generate(
+        &ragged_dataset(),
+        &tmp.path().join("b2"),
+        &[
+            "--calibration",
+            &cal,
+            "--state-key",
+            "steps/observation/objects",
+        ],
+    );
+    run.expect_code(2);
+    assert!(
+        run.stderr.contains("ragged") && run.stderr.contains("expected a float vector per step"),
+        "{}",
+        run.stderr
+    );
+}

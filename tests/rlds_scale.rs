@@ -135,6 +135,15 @@ fn a_partition_task_reads_only_its_own_files_once_the_bank_has_the_step_table() 
     // The merged bank is byte for byte the unpartitioned one.
     common::assert_same_bank(&whole, &parted);
     common::assert_verifies(&parted);
+    // `--episodes` opens only the files holding them (shardLengths place the episodes), table
+    // or not: episodes 4..6 are files 2 and 3.
+    let picked = tmp.path().join("picked");
+    run_ok(&ds, &picked, &["--episodes", "4..8"]);
+    assert_eq!(
+        table(&picked)["files"].as_object().unwrap().len(),
+        2,
+        "only files 2 and 3 counted"
+    );
 }
 
 #[test]

@@ -166,7 +166,8 @@ impl GenerateOptions {
     /// The input format's own flags: only for that format, and in range.
     fn check_input_flags(&self, format: InputFormat) -> Result<()> {
         let flags = self.lerobot.given_flags();
-        // RLDS shares the camera, calibration and chunk flags; the rest are LeRobot's own.
+        // RLDS shares the camera, calibration, selection and chunk flags; the rest are
+        // LeRobot's own.
         let lerobot_only: Vec<&str> = flags
             .iter()
             .copied()
@@ -179,6 +180,8 @@ impl GenerateOptions {
                         | "--pose-column"
                         | "--pose-convention"
                         | "--chunk"
+                        | "--episodes"
+                        | "--every"
                 )
             })
             .collect();

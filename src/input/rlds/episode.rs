@@ -13,13 +13,121 @@ pub struct Episode {
     pub steps: usize,
 }
 
+/// The keys TFDS stores a ragged feature under.
+pub fn ragged_keys(key: &str) -> (String, String) {
+    (
+        format!("{key}/ragged_flat_values"),
+        format!("{key}/ragged_row_lengths_0"),
+    )
+}
+
+/// The step count of the ragged feature `s` (its row lengths), its flat values checked to be
+/// as many as the rows say; `None` when the record lacks it.
+fn ragged_steps(features: &BTreeMap<String, Feature>, s: &Spec) -> Result<Option<usize>, String> {
+    let (flat_key, rows_key) = ragged_keys(&s.key);
+    let Some(rows) = features.get(&rows_key) else {
+        return Ok(None);
+    };
+    let lengths = rows.numbers().ok_or_else(|| {
+        format!(
+            "feature `{rows_key}` is {}, expected int64 row lengths",
+            rows.kind_name()
+        )
+    })?;
+    let per = ragged_item(s);
+    let mut want = 0usize;
+    for &l in &lengths {
+        if l < 0.0 || l.fract() != 0.0 {
+            return Err(format!("feature `{rows_key}` has a row length {l}"));
+        }
+        want = want
+            .checked_add((l as usize).saturating_mul(per))
+            .ok_or_else(|| format!("feature `{rows_key}`: row lengths overflow"))?;
+    }
+    let have = features.get(&flat_key).map_or(0, Feature::len);
+    if have != want {
+        return Err(format!(
+            "feature `{flat_key}` has {have} values but `{rows_key}` says {want} ({} per item)",
+            per
+        ));
+    }
+    Ok(Some(lengths.len()))
+}
+
+/// Numbers in one item of a ragged feature (1 for a scalar item).
+fn ragged_item(s: &Spec) -> usize {
+    match &s.kind {
+        Kind::Ragged { shape, .. } => shape
+            .iter()
+            .map(|&d| usize::try_from(d).unwrap_or(0))
+            .product(),
+        _ => 0,
+    }
+}
+
 impl Episode {
+    /// A ragged step feature's values: per step, the numbers of that step's items (flattened).
+    pub fn ragged(&self, spec: &Spec) -> Result<Vec<Vec<f64>>, String> {
+        let (flat_key, rows_key) = ragged_keys(&spec.key);
+        let missing = || {
+            format!(
+                "features.json names `{}` but the record has no `{rows_key}`",
+                spec.key
+            )
+        };
+        let rows = self.features.get(&rows_key).ok_or_else(missing)?;
+        let lengths = rows.numbers().unwrap_or_default();
+        if lengths.len() != self.steps {
+            return Err(format!(
+                "feature `{rows_key}` has {} rows, expected {} steps",
+                lengths.len(),
+                self.steps
+            ));
+        }
+        let flat = match self.features.get(&flat_key) {
+            Some(f) => f.numbers().ok_or_else(|| {
+                format!(
+                    "feature `{flat_key}` is {}, expected numbers",
+                    f.kind_name()
+                )
+            })?,
+            None => Vec::new(),
+        };
+        let per = ragged_item(spec);
+        let mut out = Vec::with_capacity(lengths.len());
+        let mut at = 0usize;
+        for l in lengths {
+            let n = (l as usize).saturating_mul(per);
+            let row = flat
+                .get(at..at + n)
+                .ok_or_else(|| format!("feature `{flat_key}` ends inside step {}", out.len()))?;
+            out.push(row.to_vec());
+            at += n;
+        }
+        Ok(out)
+    }
+
     /// Decodes `bytes` and counts its steps from the per-step features of `specs` present in
     /// the record, which must agree.
     pub fn decode(bytes: &[u8], specs: &BTreeMap<String, Spec>) -> Result<Episode, String> {
         let features = example::decode(bytes)?;
         let mut steps: Option<(usize, &str)> = None;
         for s in specs.values().filter(|s| s.per_step) {
+            if let Kind::Ragged { .. } = s.kind {
+                if let Some(t) = ragged_steps(&features, s)? {
+                    match steps {
+                        None => steps = Some((t, &s.key)),
+                        Some((t0, k0)) if t0 != t => {
+                            return Err(format!(
+                                "feature `{}` has {t} steps but `{k0}` has {t0}",
+                                s.key
+                            ));
+                        }
+                        Some(_) => {}
+                    }
+                }
+                continue;
+            }
             let Some(f) = features.get(&s.key) else {
                 continue;
             };
@@ -29,7 +137,7 @@ impl Episode {
                     Some(0) | None => continue,
                     Some(n) => n,
                 },
-                Kind::Other(_) => continue,
+                Kind::Ragged { .. } | Kind::Other(_) => continue,
             };
             if f.len() % per != 0 {
                 return Err(format!(

@@ -24,6 +24,15 @@ pub enum Kind {
     },
     /// Text (`tfds.features.Text`): one UTF-8 byte string per step.
     Text,
+    /// A ragged step feature (`Sequence(Tensor(shape))` inside the steps): a variable number
+    /// of `shape` items per step, stored as `KEY/ragged_flat_values` (every step's items,
+    /// stacked) and `KEY/ragged_row_lengths_0` (items per step).
+    Ragged {
+        /// One item's shape.
+        shape: Vec<i64>,
+        /// Its dtype.
+        dtype: String,
+    },
     /// A feature kind this reader does not read (ragged tensors, nested sequences, ...).
     Other(String),
 }
@@ -62,6 +71,11 @@ impl Spec {
             Kind::Image { shape, encoding } => format!("a {scope} image {shape:?} ({encoding})"),
             Kind::Tensor { shape, dtype } => format!("a {scope} {dtype} tensor {shape:?}"),
             Kind::Text => format!("{scope} text"),
+            Kind::Ragged { shape, dtype } => {
+                format!(
+                    "a ragged {scope} {dtype} feature (a variable number of {shape:?} items per step)"
+                )
+            }
             Kind::Other(c) => format!("a {scope} {c}"),
         }
     }
@@ -109,10 +123,41 @@ fn walk(v: &Value, prefix: &str, depth: u32, out: &mut Vec<Spec>) -> Result<(), 
         let inner = s
             .get("feature")
             .ok_or_else(|| format!("`{key}`: sequence has no `feature`"))?;
-        if depth > 0 {
-            out.push(leaf(Kind::Other("nested sequence".into())));
-        } else {
+        let tensor = inner.get("tensor").filter(|t| {
+            t.get("encoding")
+                .and_then(Value::as_str)
+                .is_none_or(|e| e == "none" || e.is_empty())
+        });
+        let dtype = |t: &Value| {
+            t.get("dtype")
+                .and_then(Value::as_str)
+                .unwrap_or("")
+                .to_string()
+        };
+        if depth == 0 && (class == "Dataset" || key == "steps") {
+            // The episode's steps.
             walk(inner, prefix, depth + 1, out)?;
+        } else if let Some(t) = tensor {
+            if depth > 0 {
+                out.push(leaf(Kind::Ragged {
+                    shape: dims(t),
+                    dtype: dtype(t),
+                }));
+            } else {
+                // An episode's variable-length list: one stacked list.
+                let mut shape = vec![-1];
+                shape.extend(dims(t));
+                out.push(leaf(Kind::Tensor {
+                    shape,
+                    dtype: dtype(t),
+                }));
+            }
+        } else {
+            out.push(leaf(Kind::Other(if depth > 0 {
+                "nested sequence".into()
+            } else {
+                "variable-length sequence".into()
+            })));
         }
     } else if let Some(i) = v.get("image") {
         out.push(leaf(Kind::Image {

@@ -84,6 +84,8 @@ pub fn is_rlds(root: &Path) -> bool {
 
 /// One episode's record.
 struct EpisodeEntry {
+    /// Its position in the split (the `ep` of its frame ids).
+    position: usize,
     shard: usize,
     record: usize,
     at: RecordAt,
@@ -314,11 +316,23 @@ impl Opened {
                 features_blake3,
             )
         });
-        let mut fresh = table::StepTable::new(&self.name, &self.split, features_blake3);
+        // Entries of files this run does not look at (--episodes) are kept.
+        let mut fresh = cached
+            .clone()
+            .unwrap_or_else(|| table::StepTable::new(&self.name, &self.split, features_blake3));
         let mut counted = false;
         let nc = self.cameras.len();
+        let every = self.opts.every.max(1);
+        let selected = self.opts.episodes.map_or(0..u64::MAX, |r| r.start..r.end);
         let mut frames = 0usize;
+        let mut first_position = 0u64;
         for (shard, (path, want)) in self.shards.iter().enumerate() {
+            // `shardLengths` places the file's episodes in the split without opening it.
+            let positions = first_position..first_position.saturating_add(*want);
+            first_position = positions.end;
+            if positions.end <= selected.start || positions.start >= selected.end {
+                continue;
+            }
             let (len, modified_ns) = table::file_state(path)?;
             h.update(&len.to_le_bytes());
             let file = path
@@ -350,9 +364,14 @@ impl Opened {
                 ));
             }
             for (record, (offset, data_len, steps, name)) in entry.records.iter().enumerate() {
+                let position = positions.start + record as u64;
+                if !selected.contains(&position) {
+                    continue;
+                }
                 self.prefix.push(frames);
-                frames += steps * nc;
+                frames += steps.div_ceil(every) * nc;
                 self.episodes.push(EpisodeEntry {
+                    position: position as usize,
                     shard,
                     record,
                     at: RecordAt {
@@ -367,6 +386,17 @@ impl Opened {
         }
         if let Some(d) = dir.as_deref().filter(|_| counted) {
             fresh.write(d)?;
+        }
+        if let Some(r) = self.opts.episodes.filter(|_| self.episodes.is_empty()) {
+            let end = if r.end == u64::MAX {
+                String::new()
+            } else {
+                r.end.to_string()
+            };
+            return Err(Error::Config(format!(
+                "no frames selected: --episodes {}..{end} matches none of the split's {first_position} episodes (0..{first_position})",
+                r.start
+            )));
         }
         if frames == 0 {
             return Err(dataset_err(
@@ -390,6 +420,7 @@ impl Opened {
             .filter(|s| s.per_step)
             .filter_map(|s| match &s.kind {
                 Kind::Image { .. } | Kind::Text => Some((s.key.clone(), 1)),
+                Kind::Ragged { .. } => Some((episode::ragged_keys(&s.key).1, 1)),
                 Kind::Tensor { .. } => s
                     .numbers_per_item()
                     .filter(|&n| n > 0)
@@ -448,34 +479,37 @@ impl Opened {
         Ok(())
     }
 
-    /// Frames in the whole split.
+    /// Frames of an episode: its steps 0, N, 2N, … (`--every N`), one per camera.
+    fn frames_of(&self, e: &EpisodeEntry) -> usize {
+        e.steps.div_ceil(self.opts.every.max(1)) * self.cameras.len()
+    }
+
+    /// Frames in the whole selection (every selected episode of the split).
     pub fn total_frames(&self) -> usize {
-        self.episodes.iter().map(|e| e.steps).sum::<usize>() * self.cameras.len()
+        self.episodes.iter().map(|e| self.frames_of(e)).sum()
     }
 
     /// Every episode's frames (each record's steps times the cameras, together).
     pub fn episode_spans(&self) -> Vec<EpisodeSpan> {
-        let nc = self.cameras.len();
         self.episodes
             .iter()
             .zip(&self.prefix)
             .map(|(e, &before)| EpisodeSpan {
                 episode: e.name.clone(),
-                frames: before..before + e.steps * nc,
+                frames: before..before + self.frames_of(e),
             })
             .collect()
     }
 
     /// Loads the frames `window` as a [`Dataset`], reading only the records of its episodes.
     pub fn load(&self, window: Range<usize>) -> Result<Dataset> {
-        let nc = self.cameras.len();
         let mut frames = Vec::with_capacity(window.len());
         let first = self
             .prefix
             .partition_point(|&p| p <= window.start)
             .saturating_sub(1);
         for (e, entry) in self.episodes.iter().enumerate().skip(first) {
-            let span = self.prefix[e]..self.prefix[e] + entry.steps * nc;
+            let span = self.prefix[e]..self.prefix[e] + self.frames_of(entry);
             if span.start >= window.end {
                 break;
             }
@@ -516,7 +550,7 @@ impl Opened {
                 None => None,
             };
             let loaded = LoadedEpisode {
-                position: e,
+                position: entry.position,
                 entry,
                 path,
                 ep,
@@ -542,10 +576,11 @@ impl Opened {
         })
     }
 
-    /// The frame at position `pos`, the `at`-th of its episode's frames (step-major).
+    /// The frame at position `pos`, the `at`-th of its episode's frames (step-major; step
+    /// `k · --every` for the k-th).
     fn frame(&self, l: &LoadedEpisode, pos: usize, at: usize) -> Result<Frame> {
         let nc = self.cameras.len();
-        let (step, c) = (at / nc, at % nc);
+        let (step, c) = ((at / nc) * self.opts.every.max(1), at % nc);
         let (e, entry, path) = (l.position, l.entry, l.path);
         let cam = &self.cameras[c];
         let id = format!("{}/ep{e:06}/{step:06}", cam.name);
@@ -651,6 +686,8 @@ impl Opened {
             "action_key": self.action.as_ref().map(|(s, _)| s.key.clone()),
             "state_key": self.state.as_ref().map(|(s, _)| s.key.clone()),
             "chunk": self.action.as_ref().map(|_| self.opts.chunk),
+            "every": self.opts.every,
+            "episodes": self.opts.episodes.map(|r| serde_json::json!([r.start, r.end])),
             "calibration": {
                 "table": self.opts.calibration.is_some(),
                 "intrinsics_columns": cols(|c| &c.k_column),
