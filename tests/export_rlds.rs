@@ -37,7 +37,7 @@ fn tfds_python() -> PathBuf {
     p
 }
 
-/// A bank of the committed RLDS fixture (both cameras, the state, 2 views).
+/// A bank of the committed RLDS fixture (both exterior cameras, the state, 2 views).
 fn rlds_bank(dir: &Path) -> PathBuf {
     let bank = dir.join("bank");
     let ds = repo().join("fixtures/rlds/tabletop_sim/1.0.0");
@@ -52,6 +52,10 @@ fn rlds_bank(dir: &Path) -> PathBuf {
             &plane_model(),
             "--state-key",
             "steps/observation/cartesian_position",
+            "--camera",
+            "exterior_image_1_left",
+            "--camera",
+            "exterior_image_2_left",
             "--views",
             "2",
             "--min-coverage",

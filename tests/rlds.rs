@@ -269,6 +269,21 @@ fn step_and_episode_columns_give_the_table_calibration() {
 #[test]
 fn usage_errors_name_the_ways_and_exit_2() {
     let tmp = tempfile::tempdir().unwrap();
+    // Every step image by default: the uncalibrated wrist camera (as DROID's) is refused,
+    // naming it and the ways out, --camera among them.
+    let run = run_generate(
+        &dataset(),
+        &tmp.path().join("w"),
+        &["--calibration", &calibration()],
+    );
+    run.expect_code(2);
+    assert!(
+        run.stderr
+            .contains("camera `wrist_image_left` has no calibration")
+            && run.stderr.contains("--camera"),
+        "{}",
+        run.stderr
+    );
     let run = run_generate(&dataset(), &tmp.path().join("a"), &["--camera", FRONT]);
     run.expect_code(2);
     assert!(
@@ -293,6 +308,8 @@ fn usage_errors_name_the_ways_and_exit_2() {
         &[
             "--calibration",
             &calibration(),
+            "--camera",
+            FRONT,
             "--action-key",
             "steps/nope",
         ],
@@ -319,7 +336,7 @@ fn crc_corruption_and_truncation_are_refused_in_one_line() {
     let run = run_generate(
         &ds,
         &tmp.path().join("b1"),
-        &["--calibration", &calibration()],
+        &["--calibration", &calibration(), "--camera", FRONT],
     );
     run.expect_code(1);
     let lines = run.stderr_lines();
@@ -336,7 +353,7 @@ fn crc_corruption_and_truncation_are_refused_in_one_line() {
     let run = run_generate(
         &ds,
         &tmp.path().join("b2"),
-        &["--calibration", &calibration()],
+        &["--calibration", &calibration(), "--camera", FRONT],
     );
     run.expect_code(1);
     let lines = run.stderr_lines();

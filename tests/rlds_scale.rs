@@ -73,6 +73,10 @@ fn flags(extra: &[&str]) -> Vec<String> {
         "0.05",
         "--frames-per-shard",
         "22",
+        "--camera",
+        "exterior_image_1_left",
+        "--camera",
+        "exterior_image_2_left",
         "-q",
     ]
     .map(String::from)

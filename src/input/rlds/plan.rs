@@ -30,7 +30,7 @@ pub(super) struct CameraPlan {
     pub(super) pose_column: Option<Spec>,
 }
 
-const CALIBRATION_WAYS: &str = "give it with --calibration cameras.json (keyed by the feature name, with or without steps/observation/), or columns --intrinsics-column [CAMERA=]FEATURE and --pose-column [CAMERA=]FEATURE (a steps/... or episode_metadata/... feature) with --pose-convention (docs/RLDS.md)";
+const CALIBRATION_WAYS: &str = "give it with --calibration cameras.json (keyed by the feature name, with or without steps/observation/), or columns --intrinsics-column [CAMERA=]FEATURE and --pose-column [CAMERA=]FEATURE (a steps/... or episode_metadata/... feature) with --pose-convention, or leave it out by naming the cameras to use with --camera (docs/RLDS.md)";
 
 /// The feature `name` (a key, or an observation's short name) when it is a step image.
 pub(super) fn camera_spec<'a>(
