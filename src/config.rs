@@ -39,6 +39,10 @@ pub struct BankConfig {
     /// the point splat, so points banks keep their bytes.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub render: Option<crate::render::Renderer>,
+    /// How the views' holes were filled (`generate --fill-holes`); absent for black holes,
+    /// so banks made without it keep their bytes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fill_holes: Option<crate::fill::FillHoles>,
     /// The input's own settings when it is not viewbank's directory format (a LeRobot
     /// dataset: cameras, frame selection, chunk, calibration route, task strings); absent
     /// otherwise, so directory banks keep their bytes.

@@ -118,6 +118,13 @@ impl InspectReport {
         if let Some(r) = &self.config.render {
             let _ = writeln!(s, "render        {}", r.describe());
         }
+        if let Some(f) = &self.config.fill_holes {
+            let _ = writeln!(
+                s,
+                "holes         filled ({}; the masks mark them 0)",
+                f.name()
+            );
+        }
         if let Some(e) = &self.episode_views {
             let _ = writeln!(
                 s,

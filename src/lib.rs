@@ -20,6 +20,7 @@ pub mod config;
 pub mod digest;
 pub mod error;
 pub mod export;
+pub mod fill;
 pub mod fsio;
 pub mod geometry;
 pub mod imageio;

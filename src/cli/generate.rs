@@ -11,6 +11,13 @@ use viewbank::perturb::{PerturbPer, PerturbationBounds};
 use viewbank::pipeline::{self, GenerateOptions, GeometryRequest, Partition, generate};
 use viewbank::render::Renderer;
 
+/// `--fill-holes`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum FillHolesArg {
+    /// Push-pull interpolation from the seen pixels.
+    PushPull,
+}
+
 /// `--render`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum RenderKind {
@@ -118,6 +125,12 @@ pub struct GenerateArgs {
     /// focal length in pixels).
     #[arg(long, value_name = "K", default_value_t = viewbank::mesh::DEFAULT_FOOTPRINT_K)]
     pub mesh_footprint_k: f32,
+    /// Fill the pixels no surface reached (disocclusions, unseen borders) instead of leaving
+    /// them black: `push-pull` interpolates them from the seen pixels around them (a smooth
+    /// pyramid blend; seen pixels keep their colour). The masks still mark them 0, so they say
+    /// which pixels were filled (docs/FORMAT.md, "Filled holes").
+    #[arg(long, value_name = "METHOD")]
+    pub fill_holes: Option<FillHolesArg>,
     /// Replace the bank in --out (of this or another config). The new bank is built beside
     /// the old one (BANK/.viewbank-overwrite) and swapped in only when complete, so a failed
     /// run keeps the old bank.
@@ -193,6 +206,9 @@ impl GenerateArgs {
             lerobot: self.lerobot.options(),
             rlds: self.rlds.options(),
             render: self.renderer()?,
+            fill_holes: self
+                .fill_holes
+                .map(|FillHolesArg::PushPull| viewbank::fill::FillHoles::PushPull),
             geometry: Some(GeometryRequest {
                 kind: self.geometry,
                 model: self.model.model.is_some(),

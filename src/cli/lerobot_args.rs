@@ -9,7 +9,7 @@ use viewbank::input::lerobot::{
 /// How to read a LeRobot dataset (a directory with meta/info.json; v2.1 or v3.0).
 #[derive(Args, Debug, Clone)]
 #[command(
-    next_help_heading = "LeRobot datasets (--camera, --calibration, the columns and --chunk: RLDS too)"
+    next_help_heading = "LeRobot datasets (--camera, --calibration, the columns, --every, --episodes and --chunk: RLDS too)"
 )]
 pub struct LeRobotArgs {
     /// A video or image feature to use, e.g. observation.images.front (repeat for several;
@@ -37,10 +37,11 @@ pub struct LeRobotArgs {
     /// scipy's extrinsic "xyz" Euler angles, radians).
     #[arg(long, value_name = "CONVENTION", default_value = "robot_from_cam")]
     pub pose_convention: PoseConvention,
-    /// Use every N-th frame of each episode (frames 0, N, 2N, ...).
+    /// Use every N-th frame of each episode (frames 0, N, 2N, ...; RLDS: steps).
     #[arg(long, value_name = "N", default_value_t = 1)]
     pub every: usize,
-    /// Episodes to use: A..B (B excluded), A..=B, A.. or A.
+    /// Episodes to use: A..B (B excluded), A..=B, A.. or A (LeRobot: episode_index; RLDS: the
+    /// position in the split).
     #[arg(long, value_name = "A..B")]
     pub episodes: Option<EpisodeRange>,
     /// Action rows per frame: the `action` column of this and the next T−1 rows of the

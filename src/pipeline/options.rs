@@ -72,6 +72,8 @@ pub struct GenerateOptions {
     /// The renderer of the views (`--render`; the CLI's default is the mesh, this struct's
     /// [`GenerateOptions::new`] keeps the point splat for library callers).
     pub render: Renderer,
+    /// `--fill-holes`: how the pixels no surface reached are filled (`None`: black).
+    pub fill_holes: Option<crate::fill::FillHoles>,
     /// The geometry flags as given (the CLI's); [`GenerateOptions::checked`] settles them into
     /// [`CheckedOptions::geometry_kind`], from which the caller builds the source. `None`: the
     /// caller picks the source itself (library use).
@@ -112,6 +114,7 @@ impl GenerateOptions {
             rlds: RldsOptions::default(),
             geometry: None,
             render: Renderer::Points,
+            fill_holes: None,
         }
     }
 

@@ -264,6 +264,7 @@ impl<'a> Plan<'a> {
             resize: opts.resize.map(|(w, h)| [w, h]),
             geometry: geometry.describe(),
             render: opts.render.for_config(),
+            fill_holes: opts.fill_holes,
             source: dataset.source.clone(),
         };
         let source_pixels = dataset

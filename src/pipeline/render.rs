@@ -137,7 +137,16 @@ pub(crate) fn render_frame(
         }),
         lerobot: frame.lerobot,
     };
-    for c in kept {
+    for mut c in kept {
+        match plan.opts.fill_holes {
+            Some(crate::fill::FillHoles::PushPull) => crate::fill::push_pull(
+                &mut c.buffers.rgb,
+                &c.buffers.mask,
+                plan.out_w as usize,
+                plan.out_h as usize,
+            ),
+            None => {}
+        }
         record.views.push(c.buffers.rgb);
         record.masks.push(c.buffers.mask);
         record.coverage.push(c.coverage);

@@ -7,7 +7,7 @@
 //! within the tolerance the input was accepted at ([`ROTATION_TOL`]); every ΔT is within the
 //! config's translation and rotation bounds; `cam_k_from_robot = cam_k_from_cam ·
 //! cam_from_robot`; coverage equals the mask mean and reaches the minimum; masks are 0/1 and
-//! invalid pixels are black. Then the index's totals and coverage summary are recomputed.
+//! invalid pixels are black (unless the config records `--fill-holes`). Then the index's totals and coverage summary are recomputed.
 //! A bank made with `--perturb-per episode` also gets the checks of `episodes.rs` (one ΔT per
 //! episode and slot; a view may be below the minimum only in a slot recorded as not reaching
 //! it).
@@ -491,7 +491,8 @@ fn check_pixels(
                 "frame {frame_id} view {v}: mask holds values other than 0/1"
             ));
         }
-        if lit_invalid {
+        // With --fill-holes the invalid pixels hold the fill (the mask still marks them).
+        if lit_invalid && index.config.fill_holes.is_none() {
             p.push(format!(
                 "frame {frame_id} view {v}: invalid pixels are not black"
             ));
