@@ -42,6 +42,7 @@ fn maker(dir: &std::path::Path) -> Arc<BatchMaker> {
         spec,
         norm,
         mask_channel: false,
+        hole_augment: viewbank_train::loader::HoleAugment::default(),
     })
 }
 

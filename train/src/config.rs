@@ -137,6 +137,10 @@ pub struct TrainConfig {
     /// The view's validity mask as a 4th input channel (checkpoints without it: off).
     #[serde(default)]
     pub mask_channel: bool,
+    /// `--hole-augment P`: probability that an original view gets a synthesized view's holes
+    /// (checkpoints without it: 0).
+    #[serde(default)]
+    pub hole_augment: f64,
 }
 
 fn robot_frame() -> TargetFrame {
@@ -187,6 +191,7 @@ impl TrainConfig {
             film: false,
             coord_channels: false,
             mask_channel: false,
+            hole_augment: 0.0,
         }
     }
 
@@ -273,6 +278,12 @@ impl TrainConfig {
             if !(v > 0.0 && v.is_finite()) {
                 return bad(format!("--{name} must be > 0, got {v}"));
             }
+        }
+        if !(0.0..=1.0).contains(&self.hole_augment) {
+            return bad(format!(
+                "--hole-augment must be a probability in [0, 1], got {}",
+                self.hole_augment
+            ));
         }
         Ok(())
     }

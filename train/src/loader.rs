@@ -58,6 +58,23 @@ pub struct BatchMaker {
     pub norm: Normalizer,
     /// Append each view's validity mask as a 4th image plane (all 1 for the original view).
     pub mask_channel: bool,
+    /// `--hole-augment`: the probability that an item's original view gets the holes of a
+    /// random synthesized view of the bank (0 = never), and the seed of those draws.
+    pub hole_augment: HoleAugment,
+}
+
+/// Hole-shaped masks on original views (`--hole-augment P`, issue #26): with probability
+/// `p` an original view takes the mask of a synthesized view drawn uniformly from the whole
+/// bank (any frame, any slot: a real hole shape) — its pixels outside that mask become black,
+/// or are filled the way the bank filled its views (`fill_holes` in its config), and with the
+/// mask channel its mask plane is that mask — so holes stop telling originals from
+/// synthesized views. Draws come from `(seed, HOLES, batch · 2^20 + position)`.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct HoleAugment {
+    /// Probability per item.
+    pub p: f64,
+    /// The run's seed.
+    pub seed: u64,
 }
 
 impl BatchMaker {
@@ -82,12 +99,19 @@ impl BatchMaker {
             psi_s: Vec::with_capacity(n * 16),
             valid: Vec::with_capacity(n * t),
         };
-        for it in &items {
+        for (i, it) in items.iter().enumerate() {
             let bank = &self.bank;
-            push_chw(bank.source_image(it.frame), h, w, &mut hb.image_c);
+            let holes = self.holes_for(b, i);
+            match holes {
+                None => push_chw(bank.source_image(it.frame), h, w, &mut hb.image_c),
+                Some(mask) => {
+                    let img = self.with_holes(bank.source_image(it.frame), mask, h, w);
+                    push_chw(&img, h, w, &mut hb.image_c);
+                }
+            }
             push_chw(bank.view(it.frame, it.view), h, w, &mut hb.image_s);
             if self.mask_channel {
-                push_mask(None, h, w, &mut hb.image_c);
+                push_mask(holes, h, w, &mut hb.image_c);
                 push_mask(Some(bank.mask(it.frame, it.view)), h, w, &mut hb.image_s);
             }
             let state = bank.state(it.frame);
@@ -117,6 +141,44 @@ impl BatchMaker {
             hb.valid.extend(valid_mask(bank, it.frame));
         }
         Ok(hb)
+    }
+}
+
+impl BatchMaker {
+    /// The mask item `i` of batch `b` puts on its original view, when `--hole-augment` draws
+    /// one.
+    fn holes_for(&self, b: u64, i: usize) -> Option<&[u8]> {
+        use rand::Rng;
+        let n = self.bank.len();
+        let k = self.bank.views();
+        if self.hole_augment.p <= 0.0 || n == 0 || k == 0 {
+            return None;
+        }
+        let mut rng = crate::rng::rng_for(
+            self.hole_augment.seed,
+            crate::rng::HOLES,
+            (b << 20) | i as u64,
+        );
+        if rng.random::<f64>() >= self.hole_augment.p {
+            return None;
+        }
+        let frame = rng.random_range(0..n);
+        let view = rng.random_range(0..k);
+        Some(self.bank.mask(frame, view))
+    }
+
+    /// `rgb` with the pixels outside `mask` black, then filled as the bank fills its views.
+    fn with_holes(&self, rgb: &[u8], mask: &[u8], h: usize, w: usize) -> Vec<u8> {
+        let mut img = rgb[..3 * h * w].to_vec();
+        for (p, &m) in mask.iter().take(h * w).enumerate() {
+            if m == 0 {
+                img[3 * p..3 * p + 3].fill(0);
+            }
+        }
+        if let Some(viewbank::fill::FillHoles::PushPull) = self.bank.index.config.fill_holes {
+            viewbank::fill::push_pull(&mut img, mask, w, h);
+        }
+        img
     }
 }
 
@@ -244,6 +306,7 @@ mod tests {
             spec,
             norm,
             mask_channel: false,
+            hole_augment: HoleAugment::default(),
         })
     }
 
@@ -310,5 +373,69 @@ mod tests {
         assert_eq!(r.target_c, r.target_s);
         assert_eq!(&r.psi_s[..16], &crate::data::IDENTITY[..]);
         Ok(())
+    }
+
+    #[test]
+    fn hole_augment_puts_a_banks_hole_shape_on_the_original_and_is_deterministic() -> Result<()> {
+        let d = tempfile::tempdir().map_err(|e| TrainError::io("tempdir", "/tmp", e))?;
+        make_bank(d.path());
+        let plain = maker(d.path(), TargetFrame::Camera, 3)?;
+        let mut holed = maker(d.path(), TargetFrame::Camera, 3)?;
+        holed.mask_channel = true;
+        holed.hole_augment = HoleAugment { p: 1.0, seed: 3 };
+        let (h, w) = plain.bank.image_size();
+        let (a, b) = (
+            plain.make(2, &mut EpochCache::default())?,
+            holed.make(2, &mut EpochCache::default())?,
+        );
+        assert_eq!(
+            b,
+            holed.make(2, &mut EpochCache::default())?,
+            "deterministic"
+        );
+        // The synthesized views and the targets are untouched.
+        assert_eq!(a.target_c, b.target_c);
+        let (c3, c4) = (3 * h * w, 4 * h * w);
+        let mut masked_pixels = 0;
+        for (i, _) in a.items.iter().enumerate() {
+            let mask = &b.image_c[i * c4 + c3..(i + 1) * c4];
+            // The mask plane is some view's mask of the bank.
+            let is_a_bank_mask = (0..b_len(&holed)).any(|f| {
+                (0..holed.bank.views()).any(|k| {
+                    holed
+                        .bank
+                        .mask(f, k)
+                        .iter()
+                        .zip(mask)
+                        .all(|(&m, &p)| f32::from(m.min(1)) == p)
+                })
+            });
+            assert!(
+                is_a_bank_mask,
+                "item {i}: its mask plane is a mask of the bank"
+            );
+            for (p, &mp) in mask.iter().enumerate() {
+                for c in 0..3 {
+                    let got = b.image_c[i * c4 + c * h * w + p];
+                    let orig = a.image_c[i * c3 + c * h * w + p];
+                    if mp == 0.0 {
+                        assert_eq!(got, 0.0);
+                        masked_pixels += 1;
+                    } else {
+                        assert_eq!(got, orig);
+                    }
+                }
+            }
+        }
+        assert!(masked_pixels > 0, "the test bank's masks have holes");
+        // p = 0 changes nothing; p outside [0, 1] is refused by the config check.
+        let mut off = maker(d.path(), TargetFrame::Camera, 3)?;
+        off.hole_augment = HoleAugment { p: 0.0, seed: 3 };
+        assert_eq!(off.make(2, &mut EpochCache::default())?, a);
+        Ok(())
+    }
+
+    fn b_len(m: &BatchMaker) -> usize {
+        m.bank.len()
     }
 }

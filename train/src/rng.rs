@@ -17,6 +17,8 @@ pub const INIT: u64 = 4;
 pub const EVAL: u64 = 5;
 /// Stream tag: `eval --diagnose`'s pure-noise probes (index = bank frame index).
 pub const DIAGNOSE: u64 = 6;
+/// Stream tag: `--hole-augment`'s draws (index = batch · 2^20 + position in the batch).
+pub const HOLES: u64 = 7;
 
 fn splitmix64(mut z: u64) -> u64 {
     z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);

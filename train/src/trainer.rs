@@ -134,6 +134,10 @@ impl Trainer {
             spec,
             norm: norm.clone(),
             mask_channel: policy.mask_channel,
+            hole_augment: crate::loader::HoleAugment {
+                p: cfg.hole_augment,
+                seed: cfg.seed,
+            },
         });
         let ddpm = Ddpm::new(cfg.beta_schedule, cfg.ddpm_steps);
         Ok(Trainer {

@@ -236,7 +236,7 @@ fn eval_sampler_options_ema_and_diagnose() {
 
 /// Issue #16: `--mask-channel` (with the other two options, FiLM and coordinate channels) trains
 /// a policy that reads each view's validity mask as a 4th input channel (conv1 takes 3 + 1 + 2),
-/// and `eval` feeds it the masks.
+/// and `eval` feeds it the masks; with `--hole-augment` (issue #26), recorded in the checkpoint.
 #[test]
 fn mask_channel_trains_and_evaluates() {
     let bank = common::bank();
@@ -248,6 +248,7 @@ fn mask_channel_trains_and_evaluates() {
         .arg(run.path())
         .args(["--steps", "2", "--batch", "2", "--mask-channel"])
         .args(["--film", "true", "--coord-channels", "true"])
+        .args(["--hole-augment", "0.5"])
         .output()
         .unwrap_or_else(|e| panic!("{e}"));
     assert!(
@@ -263,6 +264,22 @@ fn mask_channel_trains_and_evaluates() {
     assert_eq!(meta["policy"]["mask_channel"], true);
     assert_eq!(meta["policy"]["film"], true);
     assert_eq!(meta["policy"]["coord_channels"], true);
+    assert_eq!(meta["train"]["hole_augment"], 0.5);
+    // A probability outside [0, 1] is a usage error.
+    let bad = bin()
+        .args(["train", "--bank"])
+        .arg(bank.path())
+        .arg("--out")
+        .arg(run.path().join("bad"))
+        .args(["--steps", "2", "--hole-augment", "1.5"])
+        .output()
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("--hole-augment must be a probability"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
     let eval = bin()
         .args(["eval", "--bank"])
         .arg(bank.path())

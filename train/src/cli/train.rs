@@ -103,6 +103,12 @@ pub struct TrainArgs {
     /// Give the policy each view's validity mask as a 4th input channel.
     #[arg(long)]
     mask_channel: bool,
+    /// With probability P, an item's original view gets the holes of a synthesized view drawn
+    /// from the whole bank: its pixels outside that view's mask black (or filled as the bank's
+    /// --fill-holes filled its views), and with --mask-channel that mask as its mask plane, so
+    /// that holes stop telling real views from synthesized ones (0 = off).
+    #[arg(long, value_name = "P", default_value_t = 0.0)]
+    hole_augment: f64,
     /// Fraction of episodes held out for eval (the last ones by name).
     #[arg(long, default_value_t = 0.2)]
     holdout: f64,
@@ -191,6 +197,7 @@ impl TrainArgs {
         c.film = self.film;
         c.coord_channels = self.coord_channels;
         c.mask_channel = self.mask_channel;
+        c.hole_augment = self.hole_augment;
         c.state_frame = match self.state_frame {
             StateFrameArg::Auto => self.variant.frame(),
             StateFrameArg::Camera => TargetFrame::Camera,
