@@ -70,19 +70,7 @@ fn lerobot_bank(dir: &Path, extra: &[&str]) -> PathBuf {
 }
 
 fn export(bank: &Path, out: &Path, extra: &[&str]) -> Value {
-    let mut args = vec![
-        "export".to_string(),
-        bank.display().to_string(),
-        "--to".into(),
-        "lerobot".into(),
-        "--out".into(),
-        out.display().to_string(),
-        "--json".into(),
-    ];
-    args.extend(extra.iter().map(|s| s.to_string()));
-    let run = viewbank(&args);
-    run.expect_code(0);
-    run.json()
+    common::export_json(bank, "lerobot", out, extra)
 }
 
 fn write_png(path: &Path, rgb: &[u8], w: u32, h: u32) {
@@ -426,25 +414,7 @@ fn directory_bank_exports_with_fps_and_loads() {
 }
 
 fn assert_refused(run: &common::Run, code: i32, words: &str, out: &Path) {
-    run.expect_code(code);
-    let lines: Vec<&str> = run
-        .stderr_lines()
-        .into_iter()
-        .filter(|l| l.starts_with("viewbank: error:"))
-        .collect();
-    assert_eq!(lines.len(), 1, "one error line: {}", run.stderr);
-    assert!(lines[0].contains(words), "{lines:?} should say {words:?}");
-    assert!(!out.exists(), "nothing under --out");
-    let parent = out.parent().unwrap();
-    let leftovers: Vec<_> = std::fs::read_dir(parent)
-        .unwrap()
-        .filter_map(|e| e.ok())
-        .filter(|e| e.file_name().to_string_lossy().contains("viewbank-export"))
-        .collect();
-    assert!(
-        leftovers.is_empty(),
-        "temporary directory left: {leftovers:?}"
-    );
+    common::assert_export_refused(run, code, words, out);
 }
 
 #[test]

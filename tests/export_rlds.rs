@@ -89,19 +89,7 @@ fn lerobot_bank(dir: &Path) -> PathBuf {
 }
 
 fn export(bank: &Path, out: &Path, extra: &[&str]) -> Value {
-    let mut args = vec![
-        "export".to_string(),
-        bank.display().to_string(),
-        "--to".into(),
-        "rlds".into(),
-        "--out".into(),
-        out.display().to_string(),
-        "--json".into(),
-    ];
-    args.extend(extra.iter().map(|s| s.to_string()));
-    let run = viewbank(&args);
-    run.expect_code(0);
-    run.json()
+    common::export_json(bank, "rlds", out, extra)
 }
 
 /// What tfds decoded: the JSON and the image bytes (scripts/rlds/check_export.py).
@@ -400,24 +388,7 @@ fn rlds_export_reads_back_through_our_own_reader() {
 }
 
 fn assert_refused(run: &common::Run, code: i32, words: &str, out: &Path) {
-    run.expect_code(code);
-    let lines: Vec<&str> = run
-        .stderr_lines()
-        .into_iter()
-        .filter(|l| l.starts_with("viewbank: error:"))
-        .collect();
-    assert_eq!(lines.len(), 1, "one error line: {}", run.stderr);
-    assert!(lines[0].contains(words), "{lines:?} should say {words:?}");
-    assert!(!out.exists(), "nothing under --out");
-    let leftovers: Vec<_> = std::fs::read_dir(out.parent().unwrap())
-        .unwrap()
-        .filter_map(|e| e.ok())
-        .filter(|e| e.file_name().to_string_lossy().contains("viewbank-export"))
-        .collect();
-    assert!(
-        leftovers.is_empty(),
-        "temporary directory left: {leftovers:?}"
-    );
+    common::assert_export_refused(run, code, words, out);
 }
 
 #[test]

@@ -398,3 +398,46 @@ pub fn write_rgb_png(path: &Path, width: u32, height: u32) {
 pub fn read_depth_png(path: &Path) -> image::ImageBuffer<image::Luma<u16>, Vec<u16>> {
     image::open(path).unwrap().into_luma16()
 }
+
+/// Runs `viewbank export BANK --to TO --out OUT --json [extra]`, expects exit 0 and returns
+/// the summary.
+#[allow(dead_code)]
+pub fn export_json(bank: &Path, to: &str, out: &Path, extra: &[&str]) -> Value {
+    let mut args = vec![
+        "export".to_string(),
+        bank.display().to_string(),
+        "--to".into(),
+        to.into(),
+        "--out".into(),
+        out.display().to_string(),
+        "--json".into(),
+    ];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let run = viewbank(&args);
+    run.expect_code(0);
+    run.json()
+}
+
+/// An export refused: exit `code`, one error line saying `words`, nothing under `out` and no
+/// temporary directory left beside it.
+#[allow(dead_code)]
+pub fn assert_export_refused(run: &Run, code: i32, words: &str, out: &Path) {
+    run.expect_code(code);
+    let lines: Vec<&str> = run
+        .stderr_lines()
+        .into_iter()
+        .filter(|l| l.starts_with("viewbank: error:"))
+        .collect();
+    assert_eq!(lines.len(), 1, "one error line: {}", run.stderr);
+    assert!(lines[0].contains(words), "{lines:?} should say {words:?}");
+    assert!(!out.exists(), "nothing under --out");
+    let leftovers: Vec<_> = std::fs::read_dir(out.parent().unwrap())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().contains("viewbank-export"))
+        .collect();
+    assert!(
+        leftovers.is_empty(),
+        "temporary directory left: {leftovers:?}"
+    );
+}

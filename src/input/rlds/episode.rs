@@ -65,6 +65,31 @@ fn ragged_item(s: &Spec) -> usize {
     }
 }
 
+/// The steps the per-step feature `s` tells in a record (`None`: absent, or a kind that does
+/// not tell them).
+fn step_count(features: &BTreeMap<String, Feature>, s: &Spec) -> Result<Option<usize>, String> {
+    let per = match &s.kind {
+        Kind::Ragged { .. } => return ragged_steps(features, s),
+        Kind::Image { .. } | Kind::Text => 1,
+        Kind::Tensor { .. } => match s.numbers_per_item() {
+            Some(0) | None => return Ok(None),
+            Some(n) => n,
+        },
+        Kind::Other(_) => return Ok(None),
+    };
+    let Some(f) = features.get(&s.key) else {
+        return Ok(None);
+    };
+    if f.len() % per != 0 {
+        return Err(format!(
+            "feature `{}` has {} values, not a multiple of its {per} per step",
+            s.key,
+            f.len()
+        ));
+    }
+    Ok(Some(f.len() / per))
+}
+
 impl Episode {
     /// A ragged step feature's values: per step, the numbers of that step's items (flattened).
     pub fn ragged(&self, spec: &Spec) -> Result<Vec<Vec<f64>>, String> {
@@ -113,40 +138,9 @@ impl Episode {
         let features = example::decode(bytes)?;
         let mut steps: Option<(usize, &str)> = None;
         for s in specs.values().filter(|s| s.per_step) {
-            if let Kind::Ragged { .. } = s.kind {
-                if let Some(t) = ragged_steps(&features, s)? {
-                    match steps {
-                        None => steps = Some((t, &s.key)),
-                        Some((t0, k0)) if t0 != t => {
-                            return Err(format!(
-                                "feature `{}` has {t} steps but `{k0}` has {t0}",
-                                s.key
-                            ));
-                        }
-                        Some(_) => {}
-                    }
-                }
-                continue;
-            }
-            let Some(f) = features.get(&s.key) else {
+            let Some(t) = step_count(&features, s)? else {
                 continue;
             };
-            let per = match &s.kind {
-                Kind::Image { .. } | Kind::Text => 1,
-                Kind::Tensor { .. } => match s.numbers_per_item() {
-                    Some(0) | None => continue,
-                    Some(n) => n,
-                },
-                Kind::Ragged { .. } | Kind::Other(_) => continue,
-            };
-            if f.len() % per != 0 {
-                return Err(format!(
-                    "feature `{}` has {} values, not a multiple of its {per} per step",
-                    s.key,
-                    f.len()
-                ));
-            }
-            let t = f.len() / per;
             match steps {
                 None => steps = Some((t, &s.key)),
                 Some((t0, k0)) if t0 != t => {
