@@ -86,7 +86,7 @@ def summarize(runs, positions):
         rows.append(row)
     order = {"ddpm": 0, "flow": 1}
     variants = ["robot-frame", "oc-vla", "oc-vla+synth", "oc-vla+equiv", "oc-vla++",
-                "oc-vla++@wide-bounds"]
+                "oc-vla++@wide-bounds", "oc-vla++@fill-holes", "oc-vla++@hole-augment"]
     rows.sort(key=lambda r: (order.get(r["generator"], 9),
                              variants.index(r["variant"]) if r["variant"] in variants else 9))
     return rows
@@ -230,6 +230,13 @@ def main():
         L.append(f"- Bounds row (`oc-vla++@wide-bounds`): oc-vla++ trained on a bank whose "
                  f"perturbations reach {s['wide_bounds']} (covering the evaluation offsets), "
                  "everything else as the `oc-vla++` row.\n")
+    if s.get("holes"):
+        L.append("- Hole rows (issue #26): `oc-vla++@fill-holes` trains on a bank made with "
+                 "`--fill-holes push-pull` (the holes filled from the seen pixels, the masks "
+                 "unchanged); `oc-vla++@hole-augment` trains on the plain bank with "
+                 "`viewbank-train --hole-augment` (" + s["holes"].split("; ")[-1] + ": real hole "
+                 "shapes put on that fraction of the original views); everything else as the "
+                 "`oc-vla++` row.\n")
     L.append("## Success rate (%)\n")
     head = "| generator | variant | seeds | " + " | ".join(f"pos {k}" for k in positions) + " |"
     L.append(head)
@@ -292,13 +299,15 @@ def main():
         if not base:
             continue
         b0 = base["pos"][0]["median_cm"][0]
-        for v in ("oc-vla+synth", "oc-vla+equiv", "oc-vla++", "oc-vla++@wide-bounds"):
+        for v in ("oc-vla+synth", "oc-vla+equiv", "oc-vla++", "oc-vla++@wide-bounds",
+                  "oc-vla++@fill-holes", "oc-vla++@hole-augment"):
             r = by.get((gen, v))
             if r:
                 m = r["pos"][0]["median_cm"][0]
                 L.append(f"- {gen} {v} at position 0: {m:.1f} cm vs oc-vla {b0:.1f} cm = "
                          f"{m / b0:.2f}× ({'within' if m <= 1.2 * b0 else 'NOT within'} 1.2×)")
-        for v in ("oc-vla++", "oc-vla++@wide-bounds"):
+        for v in ("oc-vla++", "oc-vla++@wide-bounds", "oc-vla++@fill-holes",
+                  "oc-vla++@hole-augment"):
             r = by.get((gen, v))
             for k in (2, 3):
                 if r and k in r["pos"] and k in base["pos"]:

@@ -47,7 +47,7 @@ if [ "$SMOKE" = 1 ]; then
   TRAIN_SCENES=8 EVAL_SCENES=2 WIDTH=64 HEIGHT=48 RESIZE=32x24 VIEWS=2
   STEPS=2 BATCH=4 LR=1e-3
   HEADLINE="ddpm:robot-frame ddpm:oc-vla ddpm:oc-vla++" OTHERS="" SEEDS="0"
-  WIDE_DEFAULT="ddpm:oc-vla++"
+  WIDE_DEFAULT="ddpm:oc-vla++" HOLES_DEFAULT="ddpm:oc-vla++"
   EVIDENCE=$OUT/EVIDENCE.md IMG=$OUT/evidence.png
 else
   OUT=${OUT:-runs/evidence}
@@ -58,7 +58,7 @@ else
   HEADLINE="flow:robot-frame flow:oc-vla flow:oc-vla++"
   OTHERS="flow:oc-vla+synth flow:oc-vla+equiv ddpm:robot-frame ddpm:oc-vla ddpm:oc-vla++"
   SEEDS="0 1 2"
-  WIDE_DEFAULT="flow:oc-vla++"
+  WIDE_DEFAULT="flow:oc-vla++" HOLES_DEFAULT="flow:oc-vla++"
   EVIDENCE=docs/EVIDENCE.md IMG=docs/img/evidence.png
 fi
 # Global overrides (the same for every variant; never tune per variant): EVIDENCE_STEPS,
@@ -70,6 +70,11 @@ POOL=spatial-softmax MAX_T=0.15 MAX_R=10 POSITIONS="0 1 2 3"
 # The bounds row: oc-vla++ on a bank whose perturbations cover the evaluation offsets (up to
 # 30.5 cm / 23.4 deg), next to the paper's 15 cm / 10 deg. EVIDENCE_WIDE="" drops it.
 WIDE=${EVIDENCE_WIDE-$WIDE_DEFAULT} WIDE_T=0.35 WIDE_R=25
+# The hole treatments (issue #26), one seed each: the variant on a bank whose holes are filled
+# at generation (`--fill-holes push-pull`, label @fill-holes), and on the plain bank with
+# hole-shaped masks put on half the original views (`--hole-augment 0.5`, @hole-augment).
+# EVIDENCE_HOLES="" drops them.
+HOLES=${EVIDENCE_HOLES-$HOLES_DEFAULT} HOLE_AUGMENT=0.5
 VIEWBANK=${VIEWBANK:-$ROOT/target/release/viewbank}
 VIEWBANK_TRAIN=${VIEWBANK_TRAIN:-$ROOT/target/release/viewbank-train}
 PY=${PYTHON:-$ROOT/.venv/bin/python}
@@ -108,6 +113,9 @@ bank train "$OUT/data/train" --views "$VIEWS"
 if [ -n "$WIDE" ]; then
   BANK_T=$WIDE_T BANK_R=$WIDE_R bank train-wide "$OUT/data/train" --views "$VIEWS"
 fi
+if [ -n "$HOLES" ]; then
+  bank train-filled "$OUT/data/train" --views "$VIEWS" --fill-holes push-pull
+fi
 for k in $POSITIONS; do
   bank "eval-pos$k" "$OUT/data/eval-pos$k" --views 1 --min-coverage 0
 done
@@ -117,16 +125,18 @@ cat > "$OUT/settings.json" <<EOF
 {"resize": "$RESIZE", "views": $VIEWS, "max_translation_m": $MAX_T, "max_rotation_deg": $MAX_R,
  "pool": "$POOL", "steps": $STEPS, "batch": $BATCH, "lr": $LR,
  "seeds": "$SEEDS for the headline rows${OTHERS:+, 0 for the others}",
- "wide_bounds": "${WIDE:+$WIDE_T m / $WIDE_R deg}"}
+ "wide_bounds": "${WIDE:+$WIDE_T m / $WIDE_R deg}",
+ "holes": "${HOLES:+fill-holes push-pull; hole-augment $HOLE_AUGMENT}"}
 EOF
 
-train_eval() {  # train_eval GEN VARIANT SEED [BANK [LABEL]]
+train_eval() {  # train_eval GEN VARIANT SEED [BANK [LABEL [TRAIN FLAGS...]]]
   local gen=$1 variant=$2 seed=$3 bank=${4:-train} label=${5:-$2}
+  shift $(( $# < 5 ? $# : 5 ))
   local run=$OUT/runs/$gen/$label/seed$seed ev=$OUT/eval/$gen/$label/seed$seed
   log "training $gen $label seed $seed"
   "$VIEWBANK_TRAIN" train --bank "$OUT/banks/$bank" --out "$run" --variant "$variant" \
     --generator "$gen" --steps "$STEPS" --batch "$BATCH" --lr "$LR" --seed "$seed" \
-    --pool "$POOL" --holdout 0 --checkpoint-every "$STEPS" --resume
+    --pool "$POOL" --holdout 0 --checkpoint-every "$STEPS" --resume "$@"
   mkdir -p "$ev"
   for k in $POSITIONS; do
     "$VIEWBANK_TRAIN" eval --bank "$OUT/banks/eval-pos$k" --checkpoint "$run" --split all \
@@ -139,6 +149,10 @@ for seed in $SEEDS; do
 done
 for gv in $OTHERS; do train_eval "${gv%%:*}" "${gv#*:}" 0; done
 for gv in $WIDE; do train_eval "${gv%%:*}" "${gv#*:}" 0 train-wide "${gv#*:}@wide-bounds"; done
+for gv in $HOLES; do
+  train_eval "${gv%%:*}" "${gv#*:}" 0 train-filled "${gv#*:}@fill-holes"
+  train_eval "${gv%%:*}" "${gv#*:}" 0 train "${gv#*:}@hole-augment" --hole-augment "$HOLE_AUGMENT"
+done
 
 WALL=$(( $(date +%s) - START ))
 SMOKE_FLAG=()

@@ -59,12 +59,25 @@ fn bank(data: &Path, out: &Path, views: u32, min_coverage: f64) {
 
 /// [`bank`] with other perturbation bounds (the bounds row's bank: 0.35 m, 25°).
 fn bank_with_bounds(data: &Path, out: &Path, views: u32, min_coverage: f64, t_m: f64, r_deg: f64) {
+    bank_full(data, out, views, min_coverage, (t_m, r_deg), None);
+}
+
+/// [`bank`] with everything said: bounds and hole filling (the hole rows' bank).
+fn bank_full(
+    data: &Path,
+    out: &Path,
+    views: u32,
+    min_coverage: f64,
+    (t_m, r_deg): (f64, f64),
+    fill_holes: Option<viewbank::fill::FillHoles>,
+) {
     let defaults = viewbank::pipeline::GenerateOptions::new(data, out);
     let opts = viewbank::pipeline::GenerateOptions {
         resize: Some((32, 24)),
         views,
         min_coverage,
         threads: 1,
+        fill_holes,
         bounds: viewbank::perturb::PerturbationBounds {
             max_translation_m: t_m,
             max_rotation_deg: r_deg,
@@ -125,6 +138,14 @@ fn evidence_smoke_run_writes_every_variant_and_position() {
         0.6,
         0.35,
         25.0,
+    );
+    bank_full(
+        &out.join("data/train"),
+        &out.join("banks/train-filled"),
+        2,
+        0.6,
+        (0.15, 10.0),
+        Some(viewbank::fill::FillHoles::PushPull),
     );
     for k in 0..4 {
         bank(
@@ -195,6 +216,21 @@ fn evidence_smoke_run_writes_every_variant_and_position() {
         );
     }
     assert!(md.contains("| ddpm | oc-vla++@wide-bounds | 1 |"), "{md}");
+    // Issue #26: the hole rows — a filled bank, and hole-shaped masks on the originals.
+    let filled = json(&out.join("banks/train-filled/index.json"));
+    assert_eq!(filled["config"]["fill_holes"], "push-pull");
+    for label in ["oc-vla++@fill-holes", "oc-vla++@hole-augment"] {
+        for k in 0..4 {
+            let r = json(&out.join(format!("eval/ddpm/{label}/seed0/pos{k}.json")));
+            assert_eq!(r["frames"], 2, "{label}");
+        }
+        assert!(md.contains(&format!("| ddpm | {label} | 1 |")), "{md}");
+    }
+    let ck = json(&out.join("runs/ddpm/oc-vla++@hole-augment/seed0/step-00000002/checkpoint.json"));
+    assert_eq!(ck["train"]["hole_augment"], 0.5);
+    let ck = json(&out.join("runs/ddpm/oc-vla++@fill-holes/seed0/step-00000002/checkpoint.json"));
+    assert_eq!(ck["train"]["hole_augment"], 0.0);
+    assert!(md.contains("Hole rows (issue #26)"), "{md}");
     assert!(md.contains("translation error, median (cm)"), "{md}");
     // The diagnose table and the issue's targets, as arithmetic on the tables.
     assert!(md.contains("Is the policy using the image?"), "{md}");
