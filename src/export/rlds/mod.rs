@@ -6,7 +6,8 @@
 //! are PNG, so every exported frame is the bank's exactly.
 //!
 //! Written in one pass per copy over the bank ([`super::rows::Rows`]); memory holds one
-//! episode's encoded images. A shard file rolls over once it holds `shard_bytes`; files are
+//! episode's PNG-encoded images and at most [`RAW_BATCH`] raw ones waiting to be encoded (in
+//! parallel). A shard file rolls over once it holds `shard_bytes`; files are
 //! named `-XXXXX-of-YYYYY` when their number is known, at the end.
 
 pub mod meta;
@@ -26,6 +27,9 @@ use std::path::{Path, PathBuf};
 /// The default size at which a shard file rolls over (TFDS aims at 64 MiB to 1 GiB).
 pub const DEFAULT_SHARD_MB: f64 = 256.0;
 
+/// Raw images gathered before they are PNG-encoded together, in parallel.
+pub const RAW_BATCH: usize = 16;
+
 /// What an RLDS export wrote.
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct RldsFiles {
@@ -42,9 +46,11 @@ struct EpisodeBuf {
     copy: usize,
     pos: usize,
     steps: usize,
-    /// Per exported camera: raw RGB (or mask) images waiting to be PNG-encoded, then the PNGs.
+    /// Per exported camera: the PNGs of its images and masks, in step order.
     images: Vec<Vec<Vec<u8>>>,
     masks: Vec<Vec<Vec<u8>>>,
+    /// Raw images waiting to be encoded: (camera, is a mask, pixels), in push order.
+    raw: Vec<(usize, bool, Vec<u8>)>,
     state: Vec<f32>,
     action: Vec<f32>,
     texts: Vec<Vec<u8>>,
@@ -135,7 +141,7 @@ impl<'a> RldsWriter<'a> {
                     current = Some(self.begin_episode(copy, pos));
                 }
                 if let Some(ep) = current.as_mut() {
-                    self.push_row(ep, &row);
+                    self.push_row(ep, &row)?;
                 }
                 self.progress.frame_done(1, false);
             }
@@ -155,6 +161,7 @@ impl<'a> RldsWriter<'a> {
             steps: 0,
             images: vec![Vec::new(); n],
             masks: vec![Vec::new(); n],
+            raw: Vec::new(),
             state: Vec::new(),
             action: Vec::new(),
             texts: Vec::new(),
@@ -163,7 +170,25 @@ impl<'a> RldsWriter<'a> {
         }
     }
 
-    fn push_row(&self, ep: &mut EpisodeBuf, row: &Row) {
+    /// PNG-encodes the raw images waiting, in parallel, into their cameras' lists.
+    fn encode_raw(&self, ep: &mut EpisodeBuf) -> Result<()> {
+        let (w, h) = (self.plan.width, self.plan.height);
+        let raw = std::mem::take(&mut ep.raw);
+        let pngs: Vec<Vec<u8>> = raw
+            .par_iter()
+            .map(|(_, mask, px)| png(px, w, h, if *mask { 1 } else { 3 }))
+            .collect::<Result<_>>()?;
+        for ((c, mask, _), p) in raw.into_iter().zip(pngs) {
+            if mask {
+                ep.masks[c].push(p);
+            } else {
+                ep.images[c].push(p);
+            }
+        }
+        Ok(())
+    }
+
+    fn push_row(&self, ep: &mut EpisodeBuf, row: &Row) -> Result<()> {
         let copy = ep.copy;
         ep.steps += 1;
         let first = &row.frames[0].record;
@@ -185,7 +210,7 @@ impl<'a> RldsWriter<'a> {
             } else {
                 (&rec.views[copy - 1], &rec.cam_k_from_robot[copy - 1])
             };
-            ep.images[c].push(rgb.clone());
+            ep.raw.push((c, false, rgb.clone()));
             if self.masks {
                 let mask = if copy == 0 {
                     vec![255u8; rgb.len() / 3]
@@ -195,11 +220,15 @@ impl<'a> RldsWriter<'a> {
                         .map(|&m| if m != 0 { 255 } else { 0 })
                         .collect()
                 };
-                ep.masks[c].push(mask);
+                ep.raw.push((c, true, mask));
             }
             ep.cam_from_robot[c].extend(mat(cam_from_robot));
             ep.intrinsics[c].extend(mat(&rec.intrinsics.matrix()));
         }
+        if ep.raw.len() >= RAW_BATCH {
+            self.encode_raw(ep)?;
+        }
+        Ok(())
     }
 
     /// The step and episode features of the dataset (features.json), in key order.
@@ -257,26 +286,20 @@ impl<'a> RldsWriter<'a> {
         (steps, episode)
     }
 
-    fn end_episode(&mut self, ep: EpisodeBuf) -> Result<()> {
-        let (w, h) = (self.plan.width, self.plan.height);
+    fn end_episode(&mut self, mut ep: EpisodeBuf) -> Result<()> {
+        self.encode_raw(&mut ep)?;
         let t = ep.steps;
         let name = &self.plan.episodes[ep.pos].name;
         let mut f: BTreeMap<String, Feature> = BTreeMap::new();
-        let encode = |images: &[Vec<u8>], channels: u8| -> Result<Vec<Vec<u8>>> {
-            images
-                .par_iter()
-                .map(|img| png(img, w, h, channels))
-                .collect()
-        };
         for (c, key) in self.keys.iter().enumerate() {
             f.insert(
                 format!("steps/observation/{key}"),
-                Feature::from_bytes(encode(&ep.images[c], 3)?),
+                Feature::from_bytes(std::mem::take(&mut ep.images[c])),
             );
             if self.masks {
                 f.insert(
                     format!("steps/viewbank/{key}/mask"),
-                    Feature::from_bytes(encode(&ep.masks[c], 1)?),
+                    Feature::from_bytes(std::mem::take(&mut ep.masks[c])),
                 );
             }
             f.insert(
