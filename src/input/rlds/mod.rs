@@ -211,7 +211,8 @@ fn shard_files(root: &Path, info: &serde_json::Value, path: &Path) -> Result<Spl
 }
 
 /// Opens `root` for a run: reads the metadata, checks the cameras, calibration and features
-/// the run uses, and reads every record once to count its steps (see the module docs).
+/// the run uses, and gets every selected episode's step count from the step table or a
+/// header walk (see the module docs).
 pub fn open(root: &Path, opts: &LeRobotOptions, rlds: &RldsOptions) -> Result<Opened> {
     let info_path = root.join("dataset_info.json");
     let info_bytes = crate::input::confine::read_regular(&info_path)?;
