@@ -108,94 +108,111 @@ impl Rows {
                 }
             }
         }
+        match self.source {
+            RowSource::LeRobot { .. } => self.lerobot_row(frames),
+            RowSource::Dir => self.dir_row(frames),
+            RowSource::Rlds { .. } => self.rlds_row(frames),
+        }
+    }
+
+    /// A LeRobot row: one frame per camera of the same LeRobot `index`, in the config's order.
+    fn lerobot_row(&self, frames: Vec<BankFrame>) -> Result<Option<Row>> {
+        let RowSource::LeRobot { cameras, tasks, .. } = &self.source else {
+            return Err(Error::Internal("lerobot_row on another source".into()));
+        };
         let first = &frames[0];
-        match &self.source {
-            RowSource::LeRobot { cameras, tasks, .. } => {
-                let row = first.record.lerobot.ok_or_else(|| {
-                    self.bad(
-                        &first.id,
-                        "a LeRobot bank's frame without its LeRobot row".into(),
-                    )
-                })?;
-                for (f, cam) in frames.iter().zip(cameras) {
-                    let same = f.record.lerobot.as_ref().map(|r| r.index) == Some(row.index);
-                    if !same || !f.id.starts_with(&format!("{cam}/")) {
-                        return Err(self.bad(
-                            &f.id,
-                            format!(
-                                "expected camera {cam} of row {} here (every row holds one frame per camera, in the config's camera order)",
-                                row.index
-                            ),
-                        ));
-                    }
-                }
-                let task = tasks.get(&row.task_index).cloned().ok_or_else(|| {
-                    self.bad(
-                        &first.id,
-                        format!(
-                            "task_index {} is not among the config's tasks",
-                            row.task_index
-                        ),
-                    )
-                })?;
-                Ok(Some(Row {
-                    episode: row.episode_index,
-                    episode_name: format!("ep{:06}", row.episode_index),
-                    source_position: row.frame_index,
-                    timestamp: Some(row.timestamp),
-                    task,
-                    frames,
-                }))
-            }
-            RowSource::Dir => {
-                let name = first.episode.clone().ok_or_else(|| {
-                    self.bad(
-                        &first.id,
-                        "has no episode; export needs episodes (the manifest's `episode`)".into(),
-                    )
-                })?;
-                let next = self.names.len() as i64;
-                let episode = *self.names.entry(name.clone()).or_insert(next);
-                Ok(Some(Row {
-                    episode,
-                    episode_name: name,
-                    source_position: first.record.frame_index as i64,
-                    timestamp: None,
-                    task: first.instruction.clone().unwrap_or_default(),
-                    frames,
-                }))
-            }
-            RowSource::Rlds { cameras } => {
-                let at = rlds_position(&first.id).ok_or_else(|| {
-                    self.bad(
-                        &first.id,
-                        "an RLDS bank's frame id is not {camera}/ep{episode}/{step}".into(),
-                    )
-                })?;
-                for (f, cam) in frames.iter().zip(cameras) {
-                    if rlds_position(&f.id) != Some(at) || !f.id.starts_with(&format!("{cam}/")) {
-                        return Err(self.bad(
-                            &f.id,
-                            format!(
-                                "expected camera {cam} of episode {} step {} here (every step holds one frame per camera, in the config's camera order)",
-                                at.0, at.1
-                            ),
-                        ));
-                    }
-                }
-                Ok(Some(Row {
-                    episode: at.0,
-                    episode_name: first
-                        .episode
-                        .clone()
-                        .unwrap_or_else(|| format!("ep{:06}", at.0)),
-                    source_position: at.1,
-                    timestamp: None,
-                    task: first.instruction.clone().unwrap_or_default(),
-                    frames,
-                }))
+        let row = first.record.lerobot.ok_or_else(|| {
+            self.bad(
+                &first.id,
+                "a LeRobot bank's frame without its LeRobot row".into(),
+            )
+        })?;
+        for (f, cam) in frames.iter().zip(cameras) {
+            let same = f.record.lerobot.as_ref().map(|r| r.index) == Some(row.index);
+            if !same || !f.id.starts_with(&format!("{cam}/")) {
+                return Err(self.bad(
+                    &f.id,
+                    format!(
+                        "expected camera {cam} of row {} here (every row holds one frame per camera, in the config's camera order)",
+                        row.index
+                    ),
+                ));
             }
         }
+        let task = tasks.get(&row.task_index).cloned().ok_or_else(|| {
+            self.bad(
+                &first.id,
+                format!(
+                    "task_index {} is not among the config's tasks",
+                    row.task_index
+                ),
+            )
+        })?;
+        Ok(Some(Row {
+            episode: row.episode_index,
+            episode_name: format!("ep{:06}", row.episode_index),
+            source_position: row.frame_index,
+            timestamp: Some(row.timestamp),
+            task,
+            frames,
+        }))
+    }
+
+    /// A directory-format row: one frame, its episode by name.
+    fn dir_row(&mut self, frames: Vec<BankFrame>) -> Result<Option<Row>> {
+        let first = &frames[0];
+        let name = first.episode.clone().ok_or_else(|| {
+            self.bad(
+                &first.id,
+                "has no episode; export needs episodes (the manifest's `episode`)".into(),
+            )
+        })?;
+        let next = self.names.len() as i64;
+        let episode = *self.names.entry(name.clone()).or_insert(next);
+        Ok(Some(Row {
+            episode,
+            episode_name: name,
+            source_position: first.record.frame_index as i64,
+            timestamp: None,
+            task: first.instruction.clone().unwrap_or_default(),
+            frames,
+        }))
+    }
+
+    /// An RLDS row: one frame per camera of the same episode and step, in the config's order.
+    fn rlds_row(&self, frames: Vec<BankFrame>) -> Result<Option<Row>> {
+        let RowSource::Rlds { cameras } = &self.source else {
+            return Err(Error::Internal("rlds_row on another source".into()));
+        };
+        let first = &frames[0];
+        let at = rlds_position(&first.id).ok_or_else(|| {
+            self.bad(
+                &first.id,
+                "an RLDS bank's frame id is not {camera}/ep{episode}/{step}".into(),
+            )
+        })?;
+        for (f, cam) in frames.iter().zip(cameras) {
+            if rlds_position(&f.id) != Some(at) || !f.id.starts_with(&format!("{cam}/")) {
+                return Err(self.bad(
+                    &f.id,
+                    format!(
+                        "expected camera {cam} of episode {} step {} here (every step holds one frame per camera, in the config's camera order)",
+                        at.0, at.1
+                    ),
+                ));
+            }
+        }
+        Ok(Some(Row {
+            episode: at.0,
+            episode_name: first
+                .episode
+                .clone()
+                .unwrap_or_else(|| format!("ep{:06}", at.0)),
+            source_position: at.1,
+            timestamp: None,
+            task: first.instruction.clone().unwrap_or_default(),
+            frames,
+        }))
     }
 }
 
