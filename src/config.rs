@@ -43,6 +43,11 @@ pub struct BankConfig {
     /// so banks made without it keep their bytes.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fill_holes: Option<crate::fill::FillHoles>,
+    /// Where the views came from when `viewbank replace-views` put images rendered elsewhere
+    /// in place of the synthesized ones (the BLAKE3 of those files); absent for generated
+    /// banks, so they keep their bytes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replaced_views: Option<crate::replace::ReplacedViews>,
     /// The input's own settings when it is not viewbank's directory format (a LeRobot
     /// dataset: cameras, frame selection, chunk, calibration route, task strings); absent
     /// otherwise, so directory banks keep their bytes.

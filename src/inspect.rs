@@ -125,6 +125,13 @@ impl InspectReport {
                 f.name()
             );
         }
+        if let Some(r) = &self.config.replaced_views {
+            let _ = writeln!(
+                s,
+                "views         replaced by images rendered elsewhere (viewbank replace-views; blake3 {}); masks all 1",
+                &r.blake3[..r.blake3.len().min(16)]
+            );
+        }
         if let Some(e) = &self.episode_views {
             let _ = writeln!(
                 s,

@@ -34,6 +34,7 @@ pub mod pipeline;
 pub mod preview;
 pub mod progress;
 pub mod render;
+pub mod replace;
 pub mod schema;
 pub mod splat;
 pub mod transform;

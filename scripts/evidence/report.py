@@ -86,10 +86,58 @@ def summarize(runs, positions):
         rows.append(row)
     order = {"ddpm": 0, "flow": 1}
     variants = ["robot-frame", "oc-vla", "oc-vla+synth", "oc-vla+equiv", "oc-vla++",
-                "oc-vla++@wide-bounds", "oc-vla++@fill-holes", "oc-vla++@hole-augment"]
+                "oc-vla++@points", "oc-vla++@oracle", "oc-vla++@fill-holes",
+                "oc-vla++@hole-augment", "oc-vla++@wide-bounds"]
     rows.sort(key=lambda r: (order.get(r["generator"], 9),
                              variants.index(r["variant"]) if r["variant"] in variants else 9))
     return rows
+
+
+def targets(rows, positions):
+    """The issue #26 targets as arithmetic on the success table (means over seeds; "spread" is
+    the larger of the two rows' sample standard deviations, 0 for one seed)."""
+    L = ["## The issue's targets, checked\n",
+         "Arithmetic on the success table above (percentage points, means over seeds). "
+         "\"By more than the spread\": the difference of the means exceeds the larger of the two "
+         "rows' sample standard deviations over seeds (a one-seed row has none).\n"]
+    for gen in sorted({r["generator"] for r in rows}):
+        by = {r["variant"]: r for r in rows if r["generator"] == gen}
+        succ = {v: {k: tuple(100 * x for x in r["pos"][k]["success"]) for k in positions}
+                for v, r in by.items()}
+        rf, base = succ.get("robot-frame"), succ.get("oc-vla")
+        if rf:
+            m = rf[0][0]
+            L.append(f"- {gen} robot-frame at position 0: {m:.0f} % "
+                     f"({'meets' if m >= 60 else 'does NOT meet'} >= 60 %)")
+        if not base:
+            continue
+        for v in succ:
+            if v in ("robot-frame", "oc-vla"):
+                continue
+            d = succ[v][0][0] - base[0][0]
+            L.append(f"- {gen} {v} at position 0: {succ[v][0][0]:.0f} % vs oc-vla "
+                     f"{base[0][0]:.0f} % = {d:+.0f} points "
+                     f"({'within' if abs(d) <= 5 else 'NOT within'} 5)")
+        pairs = [("oc-vla", "robot-frame")] + [(v, "oc-vla") for v in succ
+                                               if v.startswith("oc-vla++")]
+        for k in (2, 3):
+            if k not in positions:
+                continue
+            for a, b in pairs:
+                if a in succ and b in succ:
+                    (ma, sa), (mb, sb) = succ[a][k], succ[b][k]
+                    d, sp = ma - mb, max(sa, sb)
+                    verdict = ("beats it by more than the spread" if d > sp
+                               else "does NOT beat it by more than the spread")
+                    L.append(f"- {gen} position {k}: {a} {ma:.0f} % vs {b} {mb:.0f} %: "
+                             f"{d:+.0f} points, spread {sp:.0f} ({verdict})")
+        if "oc-vla++" in succ and "oc-vla++@oracle" in succ:
+            gaps = ", ".join(f"{succ['oc-vla++@oracle'][k][0] - succ['oc-vla++'][k][0]:+.0f}"
+                             for k in positions)
+            L.append(f"- {gen} oracle views minus mesh views (oc-vla++), positions "
+                     f"{positions[0]}-{positions[-1]}: {gaps} points")
+    L.append("")
+    return L
 
 
 def plot(rows, offsets, path, title, key="success", scale=100.0, y_max=100.0, y_step=20,
@@ -237,6 +285,16 @@ def main():
                  "`viewbank-train --hole-augment` (" + s["holes"].split("; ")[-1] + ": real hole "
                  "shapes put on that fraction of the original views); everything else as the "
                  "`oc-vla++` row.\n")
+    if s.get("renderers"):
+        L.append("- Renderer rows (issue #26): `oc-vla++@points` trains on a bank drawn by the point "
+                 "splat (`--render points`, same frames, seed and bounds); `oc-vla++@oracle` on "
+                 "the oracle bank: the mesh bank's frames and sampled poses (`cam_k_from_robot`), "
+                 "each view rendered exactly by the scene's own ray caster at the dataset's size "
+                 "and resized as the originals are (`scripts/evidence/oracle.py`, then `viewbank "
+                 "replace-views`; `viewbank verify` accepts it) - no holes, no cracks, no black "
+                 "borders; everything else as the `oc-vla++` row.\n")
+    if s.get("jobs"):
+        L.append(f"- Budget: {s['jobs']} runs at a time, {s['threads']} thread(s) each.\n")
     L.append("## Success rate (%)\n")
     head = "| generator | variant | seeds | " + " | ".join(f"pos {k}" for k in positions) + " |"
     L.append(head)
@@ -289,32 +347,7 @@ def main():
                           f"{d['spread_ratio'][0]:.2f}"]
             L.append(f"| {r['generator']} | {r['variant']} | " + " | ".join(cells) + " |")
         L.append("")
-    L.append("## The issue's targets, checked\n")
-    L.append("Arithmetic on the median table above (means over seeds), per generator: every "
-             "paired-view variant within 1.2× of oc-vla's median final error at position 0, and "
-             "oc-vla++ below oc-vla at positions 2 and 3.\n")
-    by = {(r["generator"], r["variant"]): r for r in rows}
-    for gen in sorted({r["generator"] for r in rows}):
-        base = by.get((gen, "oc-vla"))
-        if not base:
-            continue
-        b0 = base["pos"][0]["median_cm"][0]
-        for v in ("oc-vla+synth", "oc-vla+equiv", "oc-vla++", "oc-vla++@wide-bounds",
-                  "oc-vla++@fill-holes", "oc-vla++@hole-augment"):
-            r = by.get((gen, v))
-            if r:
-                m = r["pos"][0]["median_cm"][0]
-                L.append(f"- {gen} {v} at position 0: {m:.1f} cm vs oc-vla {b0:.1f} cm = "
-                         f"{m / b0:.2f}× ({'within' if m <= 1.2 * b0 else 'NOT within'} 1.2×)")
-        for v in ("oc-vla++", "oc-vla++@wide-bounds", "oc-vla++@fill-holes",
-                  "oc-vla++@hole-augment"):
-            r = by.get((gen, v))
-            for k in (2, 3):
-                if r and k in r["pos"] and k in base["pos"]:
-                    m, o = r["pos"][k]["median_cm"][0], base["pos"][k]["median_cm"][0]
-                    L.append(f"- {gen} {v} at position {k}: {m:.1f} cm vs oc-vla {o:.1f} cm "
-                             f"({'beats' if m < o else 'does NOT beat'} oc-vla)")
-    L.append("")
+    L.extend(targets(rows, positions))
     L.append("For comparison, the paper's table (success from position 0 to 3): Dita base "
              "61.7 → 31.7 %, OC-VLA 68.3 → 40.8 %, OC-VLA++ 68.3 → 48.3 %.\n")
     L.append("## Reading\n")

@@ -5,24 +5,29 @@
 # position, and write the report (scripts/evidence/report.py).
 #
 #   bash scripts/evidence/run.sh            # full run: writes docs/EVIDENCE.md, docs/img/evidence.png
-#   bash scripts/evidence/run.sh --smoke    # tiny sizes, 3 ddpm variants + bounds row, 1 seed; only under --out
+#   bash scripts/evidence/run.sh --smoke    # tiny sizes, every row kind, 1 seed, 2 steps; only under --out
 #
 # Flags: --smoke, --out DIR (default runs/evidence, or runs/evidence-smoke), --no-build,
 # --stop-after data|banks. Environment: VIEWBANK, VIEWBANK_TRAIN (binaries; default
 # target/release/...), PYTHON (default .venv/bin/python). Rerunning resumes: finished datasets,
 # banks (index.json present) and runs (train --resume) are reused.
 #
-# Full-run sizing: 400 training scenes rendered 128x96, bank --resize 64x48 with 4 views, eval on
-# 50 held-out scenes x 4 positions (with --diagnose), 2000 steps of batch 32 per run, peak lr
-# 1e-3, spatial-softmax pooling. Seeds 0 1 2 for the headline rows (flow: robot-frame, oc-vla,
-# oc-vla++), seed 0 for the others (flow: oc-vla+synth, oc-vla+equiv; ddpm: robot-frame,
-# oc-vla, oc-vla++) and the bounds row (flow oc-vla++ on a 0.35 m / 25 deg bank): 15 runs.
-# Flow heads the grid because it beat DDPM in the previous grid and in the new recipe's
-# 1000-step pilot (docs/EVIDENCE.md). 2000 steps: the pilot of the defaults reached 5.1 cm at
-# position 0 by then (1000 steps: 13.0 cm).
-# Measured: the whole command took 25.0 min on a 2-CPU AMD EPYC VM (release build warm; ~41 ms
-# a single-view step, ~55-70 ms a paired one with mimalloc), well inside the 90-minute budget;
-# a cold release build adds ~6 min. Change EVIDENCE_STEPS / _BATCH only for ALL variants.
+# Full-run sizing (issue #26): 400 training scenes rendered 128x96, bank --resize 64x48 with 4
+# views, eval on 50 held-out scenes x 4 positions (with --diagnose), 8000 steps of batch 32 per
+# run, peak lr 2e-3, spatial-softmax pooling, flow generator. Rows: robot-frame, oc-vla and
+# oc-vla++ on the mesh bank with seeds 0 1 2; oc-vla++ with seed 0 on the points bank
+# (`--render points`), on the oracle bank (the same frames and sampled poses, views rendered
+# exactly by the scene's own ray caster: scripts/evidence/oracle.py + `viewbank replace-views`),
+# on the filled-holes bank, with --hole-augment, and on the wide-bounds bank: 14 runs.
+# Why these settings: robot-frame reached 9 % success at position 0 with 2000 steps at lr 1e-3
+# (the previous grid) and 52 % with 8000; with lr 2e-3 and 8000 steps 94 % (pilot, seed 0,
+# docs/EVIDENCE.md). Fewer rows with more steps: the ddpm rows and the oc-vla+synth /
+# oc-vla+equiv ablations of the previous grid are gone (EVIDENCE_OTHERS brings them back).
+# Runs go two at a time, one thread each (EVIDENCE_JOBS, EVIDENCE_THREADS): on the 2-CPU VM
+# two one-thread runs finish in ~1.05x the time of one two-thread run (measured), so the grid
+# takes about half as long; a run's numbers do not depend on its thread count beyond float
+# summation order.
+# Change EVIDENCE_STEPS / _BATCH / _LR only for ALL variants.
 # report.py writes the reading section as a TODO: after a rerun, rewrite it by hand from the
 # new numbers (docs/EVIDENCE.md's reading belongs to the run it describes).
 set -euo pipefail
@@ -45,36 +50,37 @@ done
 if [ "$SMOKE" = 1 ]; then
   OUT=${OUT:-runs/evidence-smoke}
   TRAIN_SCENES=8 EVAL_SCENES=2 WIDTH=64 HEIGHT=48 RESIZE=32x24 VIEWS=2
-  STEPS=2 BATCH=4 LR=1e-3
-  HEADLINE="ddpm:robot-frame ddpm:oc-vla ddpm:oc-vla++" OTHERS="" SEEDS="0"
-  WIDE_DEFAULT="ddpm:oc-vla++" HOLES_DEFAULT="ddpm:oc-vla++"
+  STEPS=2 BATCH=4 LR=2e-3
+  HEADLINE="ddpm:robot-frame ddpm:oc-vla ddpm:oc-vla++" OTHERS_DEFAULT="" SEEDS="0"
+  ROW_DEFAULT="ddpm:oc-vla++"
   EVIDENCE=$OUT/EVIDENCE.md IMG=$OUT/evidence.png
 else
   OUT=${OUT:-runs/evidence}
   TRAIN_SCENES=400 EVAL_SCENES=50 WIDTH=128 HEIGHT=96 RESIZE=64x48 VIEWS=4
-  STEPS=2000 BATCH=32 LR=1e-3
-  # Flow is the headline generator: it did better than DDPM in the last grid and in the
-  # 1000-step pilot of the new recipe (docs/EVIDENCE.md); DDPM gets one seed.
+  STEPS=8000 BATCH=32 LR=2e-3
   HEADLINE="flow:robot-frame flow:oc-vla flow:oc-vla++"
-  OTHERS="flow:oc-vla+synth flow:oc-vla+equiv ddpm:robot-frame ddpm:oc-vla ddpm:oc-vla++"
-  SEEDS="0 1 2"
-  WIDE_DEFAULT="flow:oc-vla++" HOLES_DEFAULT="flow:oc-vla++"
+  OTHERS_DEFAULT="" SEEDS="0 1 2"
+  ROW_DEFAULT="flow:oc-vla++"
   EVIDENCE=docs/EVIDENCE.md IMG=docs/img/evidence.png
 fi
 # Global overrides (the same for every variant; never tune per variant): EVIDENCE_STEPS,
 # EVIDENCE_BATCH, EVIDENCE_LR, EVIDENCE_TRAIN_SCENES, EVIDENCE_EVAL_SCENES, EVIDENCE_SEEDS.
 STEPS=${EVIDENCE_STEPS:-$STEPS} BATCH=${EVIDENCE_BATCH:-$BATCH} LR=${EVIDENCE_LR:-$LR}
 TRAIN_SCENES=${EVIDENCE_TRAIN_SCENES:-$TRAIN_SCENES} EVAL_SCENES=${EVIDENCE_EVAL_SCENES:-$EVAL_SCENES}
-SEEDS=${EVIDENCE_SEEDS:-$SEEDS}
+SEEDS=${EVIDENCE_SEEDS:-$SEEDS} OTHERS=${EVIDENCE_OTHERS-$OTHERS_DEFAULT}
+JOBS=${EVIDENCE_JOBS:-2} THREADS=${EVIDENCE_THREADS:-1}
 POOL=spatial-softmax MAX_T=0.15 MAX_R=10 POSITIONS="0 1 2 3"
 # The bounds row: oc-vla++ on a bank whose perturbations cover the evaluation offsets (up to
 # 30.5 cm / 23.4 deg), next to the paper's 15 cm / 10 deg. EVIDENCE_WIDE="" drops it.
-WIDE=${EVIDENCE_WIDE-$WIDE_DEFAULT} WIDE_T=0.35 WIDE_R=25
+WIDE=${EVIDENCE_WIDE-$ROW_DEFAULT} WIDE_T=0.35 WIDE_R=25
 # The hole treatments (issue #26), one seed each: the variant on a bank whose holes are filled
 # at generation (`--fill-holes push-pull`, label @fill-holes), and on the plain bank with
 # hole-shaped masks put on half the original views (`--hole-augment 0.5`, @hole-augment).
 # EVIDENCE_HOLES="" drops them.
-HOLES=${EVIDENCE_HOLES-$HOLES_DEFAULT} HOLE_AUGMENT=0.5
+HOLES=${EVIDENCE_HOLES-$ROW_DEFAULT} HOLE_AUGMENT=0.5
+# The renderer rows (issue #26), one seed each: the variant on a points bank (`--render
+# points`, @points) and on the oracle bank (@oracle). EVIDENCE_RENDERERS="" drops them.
+RENDERERS=${EVIDENCE_RENDERERS-$ROW_DEFAULT}
 VIEWBANK=${VIEWBANK:-$ROOT/target/release/viewbank}
 VIEWBANK_TRAIN=${VIEWBANK_TRAIN:-$ROOT/target/release/viewbank-train}
 PY=${PYTHON:-$ROOT/.venv/bin/python}
@@ -116,6 +122,21 @@ fi
 if [ -n "$HOLES" ]; then
   bank train-filled "$OUT/data/train" --views "$VIEWS" --fill-holes push-pull
 fi
+if [ -n "$RENDERERS" ]; then
+  bank train-points "$OUT/data/train" --views "$VIEWS" --render points
+  if [ -f "$OUT/banks/train-oracle/index.json" ]; then
+    log "reusing bank train-oracle"
+  else
+    log "rendering the oracle views and writing bank train-oracle"
+    rm -rf "$OUT/oracle-views"
+    "$PY" scripts/evidence/oracle.py --data "$OUT/data" --bank "$OUT/banks/train" \
+      --out "$OUT/oracle-views"
+    "$VIEWBANK" replace-views "$OUT/banks/train" --from "$OUT/oracle-views" \
+      --out "$OUT/banks/train-oracle" --quiet
+    "$VIEWBANK" verify "$OUT/banks/train-oracle" > /dev/null
+    rm -rf "$OUT/oracle-views"
+  fi
+fi
 for k in $POSITIONS; do
   bank "eval-pos$k" "$OUT/data/eval-pos$k" --views 1 --min-coverage 0
 done
@@ -126,7 +147,8 @@ cat > "$OUT/settings.json" <<EOF
  "pool": "$POOL", "steps": $STEPS, "batch": $BATCH, "lr": $LR,
  "seeds": "$SEEDS for the headline rows${OTHERS:+, 0 for the others}",
  "wide_bounds": "${WIDE:+$WIDE_T m / $WIDE_R deg}",
- "holes": "${HOLES:+fill-holes push-pull; hole-augment $HOLE_AUGMENT}"}
+ "holes": "${HOLES:+fill-holes push-pull; hole-augment $HOLE_AUGMENT}",
+ "renderers": "${RENDERERS:+points; oracle}", "jobs": $JOBS, "threads": $THREADS}
 EOF
 
 train_eval() {  # train_eval GEN VARIANT SEED [BANK [LABEL [TRAIN FLAGS...]]]
@@ -144,15 +166,45 @@ train_eval() {  # train_eval GEN VARIANT SEED [BANK [LABEL [TRAIN FLAGS...]]]
     mv "$ev/pos$k.json.tmp" "$ev/pos$k.json"
   done
 }
-for seed in $SEEDS; do
-  for gv in $HEADLINE; do train_eval "${gv%%:*}" "${gv#*:}" "$seed"; done
+# The job list (longest first: the paired variants), then JOBS at a time, THREADS threads each;
+# a job's output goes to OUT/logs/, and any failed job fails the run after the others finish.
+JOBS_LIST=()
+add() { JOBS_LIST+=("$*"); }
+for gv in $HEADLINE; do
+  case $gv in *:robot-frame) ;; *) for seed in $SEEDS; do add "${gv%%:*} ${gv#*:} $seed"; done ;; esac
 done
-for gv in $OTHERS; do train_eval "${gv%%:*}" "${gv#*:}" 0; done
-for gv in $WIDE; do train_eval "${gv%%:*}" "${gv#*:}" 0 train-wide "${gv#*:}@wide-bounds"; done
+for gv in $RENDERERS; do
+  add "${gv%%:*} ${gv#*:} 0 train-points ${gv#*:}@points"
+  add "${gv%%:*} ${gv#*:} 0 train-oracle ${gv#*:}@oracle"
+done
 for gv in $HOLES; do
-  train_eval "${gv%%:*}" "${gv#*:}" 0 train-filled "${gv#*:}@fill-holes"
-  train_eval "${gv%%:*}" "${gv#*:}" 0 train "${gv#*:}@hole-augment" --hole-augment "$HOLE_AUGMENT"
+  add "${gv%%:*} ${gv#*:} 0 train-filled ${gv#*:}@fill-holes"
+  add "${gv%%:*} ${gv#*:} 0 train ${gv#*:}@hole-augment --hole-augment $HOLE_AUGMENT"
 done
+for gv in $WIDE; do add "${gv%%:*} ${gv#*:} 0 train-wide ${gv#*:}@wide-bounds"; done
+for gv in $OTHERS; do add "${gv%%:*} ${gv#*:} 0"; done
+for gv in $HEADLINE; do
+  case $gv in *:robot-frame) for seed in $SEEDS; do add "${gv%%:*} ${gv#*:} $seed"; done ;; esac
+done
+mkdir -p "$OUT/logs"
+running=0 failed=0 n=0
+finish_one() { if ! wait -n; then failed=$((failed + 1)); fi; running=$((running - 1)); }
+for job in "${JOBS_LIST[@]}"; do
+  [ "$running" -ge "$JOBS" ] && finish_one
+  n=$((n + 1))
+  # shellcheck disable=SC2086
+  set -- $job
+  logf="$OUT/logs/$1-${5:-$2}-seed$3.log"
+  log "job $n/${#JOBS_LIST[@]}: $job (log $logf)"
+  # shellcheck disable=SC2086
+  ( RAYON_NUM_THREADS=$THREADS CANDLE_NUM_THREADS=$THREADS train_eval $job ) > "$logf" 2>&1 &
+  running=$((running + 1))
+done
+while [ "$running" -gt 0 ]; do finish_one; done
+if [ "$failed" -gt 0 ]; then
+  log "$failed job(s) failed; see $OUT/logs/"
+  exit 1
+fi
 
 WALL=$(( $(date +%s) - START ))
 SMOKE_FLAG=()

@@ -13,6 +13,7 @@ mod lerobot_args;
 mod model_args;
 mod preview;
 mod progress;
+mod replace_views;
 mod rlds_args;
 mod values;
 mod verify;
@@ -49,6 +50,7 @@ enum Command {
     Doctor(doctor::DoctorArgs),
     Preview(preview::PreviewArgs),
     Export(export::ExportArgs),
+    ReplaceViews(replace_views::ReplaceViewsArgs),
 }
 
 /// Parses the command line, runs the subcommand and maps the outcome to an exit code.
@@ -70,6 +72,7 @@ pub fn main() -> ExitCode {
         Command::Doctor(a) => a.run(),
         Command::Preview(a) => a.run(),
         Command::Export(a) => a.run(),
+        Command::ReplaceViews(a) => a.run(),
     };
     match result {
         Ok(code) => ExitCode::from(code),

@@ -111,14 +111,14 @@ pub struct ExportSummary {
 }
 
 /// Checks that `out` may be created: absent, or an empty directory; its parent exists.
-fn check_out(out: &Path) -> Result<()> {
+pub(crate) fn check_out(out: &Path) -> Result<()> {
     if out.exists() {
         let empty = std::fs::read_dir(out)
             .map(|mut d| d.next().is_none())
             .unwrap_or(false);
         if !out.is_dir() || !empty {
             return Err(Error::Config(format!(
-                "--out {} exists and is not an empty directory; export creates a new dataset (remove it or pick another path)",
+                "--out {} exists and is not an empty directory; the output is always new (remove it or pick another path)",
                 out.display()
             )));
         }
@@ -139,7 +139,7 @@ fn check_out(out: &Path) -> Result<()> {
 
 /// The temporary directory an export of `out` builds in (a sibling, so the final rename
 /// stays on one file system).
-fn temp_dir(out: &Path) -> PathBuf {
+pub(crate) fn temp_dir(out: &Path, what: &str) -> PathBuf {
     let name = out
         .file_name()
         .map_or_else(|| "export".into(), |n| n.to_string_lossy().into_owned());
@@ -147,7 +147,7 @@ fn temp_dir(out: &Path) -> PathBuf {
         Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
         _ => PathBuf::from("."),
     };
-    parent.join(format!(".{name}.viewbank-export-{}", std::process::id()))
+    parent.join(format!(".{name}.viewbank-{what}-{}", std::process::id()))
 }
 
 /// Checks `--name`: a TFDS dataset name (`[a-z][a-z0-9_]*`).
@@ -189,7 +189,7 @@ pub fn export(opts: &ExportOptions, progress: &dyn Progress) -> Result<ExportSum
         ExportFormat::Rlds => None,
     };
     let plan = plan::plan(opts, &index)?;
-    let tmp = temp_dir(&opts.out);
+    let tmp = temp_dir(&opts.out, "export");
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(|e| Error::io("removing", &tmp, e))?;
     }

@@ -265,6 +265,7 @@ impl<'a> Plan<'a> {
             geometry: geometry.describe(),
             render: opts.render.for_config(),
             fill_holes: opts.fill_holes,
+            replaced_views: None,
             source: dataset.source.clone(),
         };
         let source_pixels = dataset
