@@ -7,7 +7,7 @@
 
 use crate::error::{Error, Result};
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Opens `path` for reading only if it is a regular file: the check is on the opened file
 /// (`fstat`), not on the path, so a swap between check and read cannot slip a FIFO, a device or
@@ -89,6 +89,47 @@ pub fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> Result<()> {
         return Err(Error::io("writing", fin, e));
     }
     Ok(())
+}
+
+/// Checks that a new output directory `out` may be created: absent, or an empty directory; its
+/// parent exists.
+pub fn check_new_dir(out: &Path) -> Result<()> {
+    if out.exists() {
+        let empty = std::fs::read_dir(out)
+            .map(|mut d| d.next().is_none())
+            .unwrap_or(false);
+        if !out.is_dir() || !empty {
+            return Err(Error::Config(format!(
+                "--out {} exists and is not an empty directory; the output is always new (remove it or pick another path)",
+                out.display()
+            )));
+        }
+    }
+    let parent = match out.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    if !parent.is_dir() {
+        return Err(Error::Config(format!(
+            "--out {}: the directory {} does not exist",
+            out.display(),
+            parent.display()
+        )));
+    }
+    Ok(())
+}
+
+/// The temporary directory a new output directory `out` is built in (a sibling, so the final rename
+/// stays on one file system).
+pub fn temp_dir_next_to(out: &Path, what: &str) -> PathBuf {
+    let name = out
+        .file_name()
+        .map_or_else(|| what.to_string(), |n| n.to_string_lossy().into_owned());
+    let parent = match out.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    parent.join(format!(".{name}.viewbank-{what}-{}", std::process::id()))
 }
 
 #[cfg(test)]

@@ -66,7 +66,7 @@ pub fn replace_views(
     out: &Path,
     progress: &dyn Progress,
 ) -> Result<ReplaceSummary> {
-    crate::export::check_out(out)?;
+    crate::fsio::check_new_dir(out)?;
     let index = crate::bank::read_index(bank)?;
     if index.config.replaced_views.is_some() {
         return Err(Error::bank_layout(
@@ -86,7 +86,7 @@ pub fn replace_views(
     config.replaced_views = Some(ReplacedViews {
         blake3: digest.clone(),
     });
-    let tmp = crate::export::temp_dir(out, "replace-views");
+    let tmp = crate::fsio::temp_dir_next_to(out, "replace-views");
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(|e| Error::io("removing", &tmp, e))?;
     }

@@ -6,7 +6,15 @@ use std::path::PathBuf;
 use std::process::Command;
 
 const COMMANDS: &[&str] = &[
-    "generate", "verify", "inspect", "index", "geometry", "doctor", "preview", "export",
+    "generate",
+    "verify",
+    "inspect",
+    "index",
+    "geometry",
+    "doctor",
+    "preview",
+    "export",
+    "replace-views",
 ];
 const BEGIN: &str = "<!-- BEGIN GENERATED HELP -->";
 const END: &str = "<!-- END GENERATED HELP -->";

@@ -18,7 +18,7 @@ pub mod table;
 use crate::error::{Error, Result};
 use crate::progress::Progress;
 pub use ffmpeg::VideoCodec;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// The format an export writes (`--to`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
@@ -110,46 +110,6 @@ pub struct ExportSummary {
     pub dropped_episodes: Vec<DroppedEpisode>,
 }
 
-/// Checks that `out` may be created: absent, or an empty directory; its parent exists.
-pub(crate) fn check_out(out: &Path) -> Result<()> {
-    if out.exists() {
-        let empty = std::fs::read_dir(out)
-            .map(|mut d| d.next().is_none())
-            .unwrap_or(false);
-        if !out.is_dir() || !empty {
-            return Err(Error::Config(format!(
-                "--out {} exists and is not an empty directory; the output is always new (remove it or pick another path)",
-                out.display()
-            )));
-        }
-    }
-    let parent = match out.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    if !parent.is_dir() {
-        return Err(Error::Config(format!(
-            "--out {}: the directory {} does not exist",
-            out.display(),
-            parent.display()
-        )));
-    }
-    Ok(())
-}
-
-/// The temporary directory an export of `out` builds in (a sibling, so the final rename
-/// stays on one file system).
-pub(crate) fn temp_dir(out: &Path, what: &str) -> PathBuf {
-    let name = out
-        .file_name()
-        .map_or_else(|| "export".into(), |n| n.to_string_lossy().into_owned());
-    let parent = match out.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    parent.join(format!(".{name}.viewbank-{what}-{}", std::process::id()))
-}
-
 /// Checks `--name`: a TFDS dataset name (`[a-z][a-z0-9_]*`).
 fn check_rlds_name(name: &str) -> Result<()> {
     let ok = name.chars().next().is_some_and(|c| c.is_ascii_lowercase())
@@ -173,7 +133,7 @@ enum Written {
 
 /// Runs an export (see the module doc).
 pub fn export(opts: &ExportOptions, progress: &dyn Progress) -> Result<ExportSummary> {
-    check_out(&opts.out)?;
+    crate::fsio::check_new_dir(&opts.out)?;
     if opts.format == ExportFormat::Rlds {
         check_rlds_name(&opts.rlds_name)?;
         if !(opts.shard_mb > 0.0 && opts.shard_mb.is_finite()) {
@@ -189,7 +149,7 @@ pub fn export(opts: &ExportOptions, progress: &dyn Progress) -> Result<ExportSum
         ExportFormat::Rlds => None,
     };
     let plan = plan::plan(opts, &index)?;
-    let tmp = temp_dir(&opts.out, "export");
+    let tmp = crate::fsio::temp_dir_next_to(&opts.out, "export");
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(|e| Error::io("removing", &tmp, e))?;
     }

@@ -9,6 +9,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use viewbank::render::Renderer;
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -51,18 +52,27 @@ fn run_sh(out: &Path, extra: &[&str]) {
 }
 
 /// What run.sh --smoke runs `viewbank generate` with: `--resize 32x24 --seed 0
-/// --max-translation 0.15 --max-rotation 10`, `--views 2` for training, `--views 1
-/// --min-coverage 0` per eval position.
+/// --max-translation 0.15 --max-rotation 10` and the CLI's default renderer (the mesh),
+/// `--views 2` for training, `--views 1 --min-coverage 0` per eval position.
 fn bank(data: &Path, out: &Path, views: u32, min_coverage: f64) {
     bank_with_bounds(data, out, views, min_coverage, 0.15, 10.0);
 }
 
 /// [`bank`] with other perturbation bounds (the bounds row's bank: 0.35 m, 25°).
 fn bank_with_bounds(data: &Path, out: &Path, views: u32, min_coverage: f64, t_m: f64, r_deg: f64) {
-    bank_full(data, out, views, min_coverage, (t_m, r_deg), None);
+    bank_full(
+        data,
+        out,
+        views,
+        min_coverage,
+        (t_m, r_deg),
+        None,
+        Renderer::default(),
+    );
 }
 
-/// [`bank`] with everything said: bounds and hole filling (the hole rows' bank).
+/// [`bank`] with everything said: bounds, hole filling (the hole rows' bank) and renderer
+/// (the points row's bank).
 fn bank_full(
     data: &Path,
     out: &Path,
@@ -70,6 +80,7 @@ fn bank_full(
     min_coverage: f64,
     (t_m, r_deg): (f64, f64),
     fill_holes: Option<viewbank::fill::FillHoles>,
+    render: Renderer,
 ) {
     let defaults = viewbank::pipeline::GenerateOptions::new(data, out);
     let opts = viewbank::pipeline::GenerateOptions {
@@ -78,6 +89,7 @@ fn bank_full(
         min_coverage,
         threads: 1,
         fill_holes,
+        render,
         bounds: viewbank::perturb::PerturbationBounds {
             max_translation_m: t_m,
             max_rotation_deg: r_deg,
@@ -146,7 +158,44 @@ fn evidence_smoke_run_writes_every_variant_and_position() {
         0.6,
         (0.15, 10.0),
         Some(viewbank::fill::FillHoles::PushPull),
+        Renderer::default(),
     );
+    bank_full(
+        &out.join("data/train"),
+        &out.join("banks/train-points"),
+        2,
+        0.6,
+        (0.15, 10.0),
+        None,
+        Renderer::Points,
+    );
+    // The oracle bank as run.sh makes it: oracle.py renders every view of the training bank
+    // exactly, replace-views (here the library's) puts them in a copy of the bank.
+    let views = out.join("oracle-views");
+    let res = Command::new(python())
+        .arg(root().join("scripts/evidence/oracle.py"))
+        .arg("--data")
+        .arg(out.join("data"))
+        .arg("--bank")
+        .arg(out.join("banks/train"))
+        .arg("--out")
+        .arg(&views)
+        .output()
+        .unwrap();
+    assert!(
+        res.status.success(),
+        "oracle.py: {}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    viewbank::replace::replace_views(
+        &out.join("banks/train"),
+        &views,
+        &out.join("banks/train-oracle"),
+        &viewbank::progress::NoProgress,
+    )
+    .unwrap();
+    let report = viewbank::verify::verify_bank(&out.join("banks/train-oracle")).unwrap();
+    assert!(report.ok(), "{:?}", report.problems);
     for k in 0..4 {
         bank(
             &out.join(format!("data/eval-pos{k}")),
@@ -238,10 +287,41 @@ fn evidence_smoke_run_writes_every_variant_and_position() {
         .lines()
         .find(|l| l.starts_with("- ddpm oc-vla++ at position 0:"))
         .unwrap_or_else(|| panic!("no target line: {md}"));
-    assert!(check.contains("within 1.2×"), "{check}");
+    assert!(check.contains("within 5)"), "{check}");
+    let check = md
+        .lines()
+        .find(|l| l.starts_with("- ddpm robot-frame at position 0:"))
+        .unwrap_or_else(|| panic!("no target line: {md}"));
+    assert!(check.contains("60 %"), "{check}");
     assert!(
         md.lines()
-            .any(|l| l.starts_with("- ddpm oc-vla++ at position 3:") && l.contains("oc-vla")),
+            .any(|l| l.starts_with("- ddpm position 3: oc-vla++ ")
+                && l.contains("more than the spread")),
+        "{md}"
+    );
+    // Issue #26: the renderer rows — a points bank and the oracle bank (the same poses, exact
+    // views: masks all 1) — and the oracle-minus-mesh line.
+    let points = json(&out.join("banks/train-points/index.json"));
+    assert!(
+        points["config"].get("render").is_none(),
+        "points banks record no render"
+    );
+    let oracle = json(&out.join("banks/train-oracle/index.json"));
+    let train = json(&out.join("banks/train/index.json"));
+    assert_eq!(oracle["coverage"]["min"], 1.0);
+    assert!(oracle["config"]["replaced_views"]["blake3"].is_string());
+    assert_eq!(oracle["frames_written"], train["frames_written"]);
+    for label in ["oc-vla++@points", "oc-vla++@oracle"] {
+        for k in 0..4 {
+            let r = json(&out.join(format!("eval/ddpm/{label}/seed0/pos{k}.json")));
+            assert_eq!(r["frames"], 2, "{label}");
+        }
+        assert!(md.contains(&format!("| ddpm | {label} | 1 |")), "{md}");
+    }
+    assert!(md.contains("Renderer rows (issue #26)"), "{md}");
+    assert!(
+        md.lines()
+            .any(|l| l.starts_with("- ddpm oracle views minus mesh views")),
         "{md}"
     );
     assert_eq!(data["robot_drawn"], true);
