@@ -25,8 +25,8 @@
 # oc-vla+equiv ablations of the previous grid are gone (EVIDENCE_OTHERS brings them back).
 # Runs go two at a time, one thread each (EVIDENCE_JOBS, EVIDENCE_THREADS): on the 2-CPU VM
 # two one-thread runs finish in ~1.05x the time of one two-thread run (measured), so the grid
-# takes about half as long; a run's numbers do not depend on its thread count beyond float
-# summation order.
+# takes about half as long; a run's weights do not depend on its thread count (30 steps of
+# oc-vla++ on 1 and 2 threads: byte-identical checkpoints).
 # Change EVIDENCE_STEPS / _BATCH / _LR only for ALL variants.
 # report.py writes the reading section as a TODO: after a rerun, rewrite it by hand from the
 # new numbers (docs/EVIDENCE.md's reading belongs to the run it describes).
@@ -166,7 +166,7 @@ train_eval() {  # train_eval GEN VARIANT SEED [BANK [LABEL [TRAIN FLAGS...]]]
     mv "$ev/pos$k.json.tmp" "$ev/pos$k.json"
   done
 }
-# The job list (longest first: the paired variants), then JOBS at a time, THREADS threads each;
+# The job list (the long runs first, robot-frame last), then JOBS at a time, THREADS threads each;
 # a job's output goes to OUT/logs/, and any failed job fails the run after the others finish.
 JOBS_LIST=()
 add() { JOBS_LIST+=("$*"); }
