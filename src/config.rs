@@ -47,7 +47,7 @@ pub struct BankConfig {
     /// in place of the synthesized ones (the BLAKE3 of those files); absent for generated
     /// banks, so they keep their bytes.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub replaced_views: Option<crate::replace::ReplacedViews>,
+    pub replaced_views: Option<ReplacedViews>,
     /// The input's own settings when it is not viewbank's directory format (a LeRobot
     /// dataset: cameras, frame selection, chunk, calibration route, task strings); absent
     /// otherwise, so directory banks keep their bytes.
@@ -88,4 +88,13 @@ impl BankConfig {
             .collect();
         diffs.join(", ")
     }
+}
+
+/// The provenance of a bank's views when `viewbank replace-views` put images rendered
+/// elsewhere in place of the synthesized ones (`crate::replace`).
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct ReplacedViews {
+    /// BLAKE3 (hex) of every replacement file, in bank order: for each written frame and view,
+    /// the file's path relative to `--from` and its bytes, each length-prefixed.
+    pub blake3: String,
 }

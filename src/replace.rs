@@ -18,7 +18,7 @@
 use crate::bank::reader::ShardData;
 use crate::bank::shard::{TensorData, write_shard};
 use crate::bank::{BankIndex, ShardEntry};
-use crate::config::BankConfig;
+use crate::config::{BankConfig, ReplacedViews};
 use crate::error::{Error, Result};
 use crate::imageio::{Rgb8, read_rgb, resize_rgb};
 use crate::progress::Progress;
@@ -26,14 +26,6 @@ use crate::schema::{TensorSpec, meta, tensor, tensor_def};
 use rayon::prelude::*;
 use std::borrow::Cow;
 use std::path::{Path, PathBuf};
-
-/// The provenance of replaced views, recorded in the config.
-#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub struct ReplacedViews {
-    /// BLAKE3 (hex) of every replacement file, in bank order: for each written frame and view,
-    /// the file's path relative to `--from` and its bytes, each length-prefixed.
-    pub blake3: String,
-}
 
 /// What [`replace_views`] did.
 #[derive(Clone, Debug, serde::Serialize)]
