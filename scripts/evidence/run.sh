@@ -27,6 +27,8 @@
 # two one-thread runs finish in ~1.05x the time of one two-thread run (measured), so the grid
 # takes about half as long; a run's weights do not depend on its thread count (30 steps of
 # oc-vla++ on 1 and 2 threads: byte-identical checkpoints).
+# Measured: 56.5 min for the whole command on the 2-CPU AMD EPYC VM (release build warm;
+# the data and most banks reused, ~1 min when made afresh); a cold release build adds ~6 min.
 # Change EVIDENCE_STEPS / _BATCH / _LR only for ALL variants.
 # report.py writes the reading section as a TODO: after a rerun, rewrite it by hand from the
 # new numbers (docs/EVIDENCE.md's reading belongs to the run it describes).
