@@ -83,6 +83,9 @@ HOLES=${EVIDENCE_HOLES-$ROW_DEFAULT} HOLE_AUGMENT=0.5
 # The renderer rows (issue #26), one seed each: the variant on a points bank (`--render
 # points`, @points) and on the oracle bank (@oracle). EVIDENCE_RENDERERS="" drops them.
 RENDERERS=${EVIDENCE_RENDERERS-$ROW_DEFAULT}
+# Seeds of the oracle row: 0 in the 60-minute grid; EVIDENCE_ORACLE_SEEDS="0 1 2" adds the two
+# seeds of docs/EVIDENCE.md's oracle table (two more oc-vla++ runs, ~10 min side by side).
+ORACLE_SEEDS=${EVIDENCE_ORACLE_SEEDS:-0}
 VIEWBANK=${VIEWBANK:-$ROOT/target/release/viewbank}
 VIEWBANK_TRAIN=${VIEWBANK_TRAIN:-$ROOT/target/release/viewbank-train}
 PY=${PYTHON:-$ROOT/.venv/bin/python}
@@ -177,7 +180,7 @@ for gv in $HEADLINE; do
 done
 for gv in $RENDERERS; do
   add "${gv%%:*} ${gv#*:} 0 train-points ${gv#*:}@points"
-  add "${gv%%:*} ${gv#*:} 0 train-oracle ${gv#*:}@oracle"
+  for seed in $ORACLE_SEEDS; do add "${gv%%:*} ${gv#*:} $seed train-oracle ${gv#*:}@oracle"; done
 done
 for gv in $HOLES; do
   add "${gv%%:*} ${gv#*:} 0 train-filled ${gv#*:}@fill-holes"

@@ -38,6 +38,7 @@ fn run_sh(out: &Path, extra: &[&str]) {
         .env_remove("EVIDENCE_TRAIN_SCENES")
         .env_remove("EVIDENCE_EVAL_SCENES")
         .env_remove("EVIDENCE_SEEDS")
+        .env_remove("EVIDENCE_ORACLE_SEEDS")
         .env("VIEWBANK_TRAIN", env!("CARGO_BIN_EXE_viewbank-train"))
         // Banks are made below with the library; a call of the binary would fail loudly.
         .env("VIEWBANK", "/nonexistent/viewbank")
