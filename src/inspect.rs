@@ -80,6 +80,28 @@ pub fn inspect_bank(bank: &Path) -> Result<InspectReport> {
 }
 
 impl InspectReport {
+    /// The lines of the settings that say how the views were made (renderer, hole filling,
+    /// replaced views), each only when the config records it.
+    fn write_view_settings(&self, s: &mut String) {
+        if let Some(r) = &self.config.render {
+            let _ = writeln!(s, "render        {}", r.describe());
+        }
+        if let Some(f) = &self.config.fill_holes {
+            let _ = writeln!(
+                s,
+                "holes         filled ({}; the masks mark them 0)",
+                f.name()
+            );
+        }
+        if let Some(r) = &self.config.replaced_views {
+            let _ = writeln!(
+                s,
+                "views         replaced by images rendered elsewhere (viewbank replace-views; blake3 {}); masks all 1",
+                &r.blake3[..r.blake3.len().min(16)]
+            );
+        }
+    }
+
     /// The human-readable text of `viewbank inspect`.
     pub fn to_text(&self) -> String {
         let mut s = String::new();
@@ -115,23 +137,7 @@ impl InspectReport {
             self.config.min_coverage,
             self.config.seed
         );
-        if let Some(r) = &self.config.render {
-            let _ = writeln!(s, "render        {}", r.describe());
-        }
-        if let Some(f) = &self.config.fill_holes {
-            let _ = writeln!(
-                s,
-                "holes         filled ({}; the masks mark them 0)",
-                f.name()
-            );
-        }
-        if let Some(r) = &self.config.replaced_views {
-            let _ = writeln!(
-                s,
-                "views         replaced by images rendered elsewhere (viewbank replace-views; blake3 {}); masks all 1",
-                &r.blake3[..r.blake3.len().min(16)]
-            );
-        }
+        self.write_view_settings(&mut s);
         if let Some(e) = &self.episode_views {
             let _ = writeln!(
                 s,
