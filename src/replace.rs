@@ -182,7 +182,7 @@ fn write_all(
                 ));
             };
             let data: Cow<'_, [u8]> = match name.as_str() {
-                tensor::VIEWS => Cow::Owned(views.clone()),
+                tensor::VIEWS => Cow::Borrowed(views.as_slice()),
                 tensor::MASKS => Cow::Owned(vec![1u8; f * k * (w * h) as usize]),
                 tensor::COVERAGE => Cow::Owned(crate::bank::shard::f32_bytes(std::iter::repeat_n(
                     1.0,
