@@ -375,6 +375,7 @@ pub fn render_mesh_view(
         project_at(scratch.level, surface, &view, scratch);
         let threshold = params.relative_threshold(surface.focal_px());
         scratch.patches.prepare(surface, threshold);
+        scratch.patches.project(scratch.level, &view);
         let verts = Projected {
             x: &scratch.vx,
             y: &scratch.vy,
@@ -467,42 +468,71 @@ fn round_nearest(x: f32) -> i32 {
     (f64::from(x) + MAGIC).to_bits() as i32
 }
 
-/// [`project_vertices`] compiled for `level` (the same arithmetic, so the same bits: Rust
+/// Projects every vertex of `surface` into `scratch.vx / vy / viz`, compiled for `level`.
+fn project_at(level: simd::Level, surface: &MeshSurface, view: &View, scratch: &mut MeshScratch) {
+    project_points_at(
+        level,
+        [&surface.x, &surface.y, &surface.z],
+        view,
+        [&mut scratch.vx, &mut scratch.vy],
+        &mut scratch.viz,
+    );
+}
+
+/// [`project_points`] compiled for `level` (the same arithmetic, so the same bits: Rust
 /// never fuses a multiply and an add).
 #[allow(unsafe_code)]
-fn project_at(level: simd::Level, surface: &MeshSurface, view: &View, scratch: &mut MeshScratch) {
+pub(crate) fn project_points_at(
+    level: simd::Level,
+    src: [&[f32]; 3],
+    view: &View,
+    out_xy: [&mut Vec<i32>; 2],
+    out_iz: &mut Vec<f32>,
+) {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    fn avx2(surface: &MeshSurface, view: &View, scratch: &mut MeshScratch) {
-        project_vertices(surface, view, scratch)
+    fn avx2(src: [&[f32]; 3], view: &View, out_xy: [&mut Vec<i32>; 2], out_iz: &mut Vec<f32>) {
+        project_points(src, view, out_xy, out_iz)
     }
     match level {
-        simd::Level::Baseline => project_vertices(surface, view, scratch),
+        simd::Level::Baseline => project_points(src, view, out_xy, out_iz),
         // SAFETY: `Avx2` comes only from `simd::available()`, which checked the CPU.
         #[cfg(target_arch = "x86_64")]
-        simd::Level::Avx2 => unsafe { avx2(surface, view, scratch) },
+        simd::Level::Avx2 => unsafe { avx2(src, view, out_xy, out_iz) },
     }
 }
 
-/// Projects every vertex of `surface` into `scratch.vx / vy / viz`.
-#[inline(always)]
+/// Projects every vertex of `surface` into `scratch.vx / vy / viz` at the baseline level.
+#[cfg(test)]
 fn project_vertices(surface: &MeshSurface, view: &View, scratch: &mut MeshScratch) {
-    let n = surface.z.len();
+    project_at(simd::Level::Baseline, surface, view, scratch);
+}
+
+/// Projects the points `(x, y, z)` of `src` into fixed-point x, y ([`Projected`]'s layout)
+/// and 1/z; a point with z ≤ 0 (an invalid source pixel) is unusable whatever it projects to.
+#[inline(always)]
+fn project_points(
+    src: [&[f32]; 3],
+    view: &View,
+    out_xy: [&mut Vec<i32>; 2],
+    out_iz: &mut Vec<f32>,
+) {
+    let [xs, ys, zs] = src;
+    let [out_x, out_y] = out_xy;
+    let n = zs.len();
     // Every entry is overwritten below: only the length needs setting.
-    scratch.vx.resize(n, 0);
-    scratch.vy.resize(n, 0);
-    scratch.viz.resize(n, 0.0);
-    let it = surface
-        .x
+    out_x.resize(n, 0);
+    out_y.resize(n, 0);
+    out_iz.resize(n, 0.0);
+    let it = xs
         .iter()
-        .zip(&surface.y)
-        .zip(&surface.z)
-        .zip(scratch.vx.iter_mut())
-        .zip(scratch.vy.iter_mut())
-        .zip(scratch.viz.iter_mut());
+        .zip(ys)
+        .zip(zs)
+        .zip(out_x.iter_mut())
+        .zip(out_y.iter_mut())
+        .zip(out_iz.iter_mut());
     for (((((&x, &y), &z), ox), oy), oiz) in it {
         let (px, py, iz) = view.project([x, y, z]);
-        // Invalid source pixels (z = 0) are unusable whatever they project to.
         *ox = if z > 0.0 { px } else { UNUSABLE };
         *oy = py;
         *oiz = iz;

@@ -81,6 +81,7 @@ pub(super) fn draw(
 ) {
     let mut patches = PatchCache::default();
     patches.prepare(surface, threshold);
+    patches.project(simd::best(), view);
     draw_at(
         surface,
         verts,
@@ -93,7 +94,7 @@ pub(super) fn draw(
 }
 
 /// Draws the whole mesh of `surface` into `target`, interior quads at `level`; `patches`
-/// must be prepared for `surface` and `threshold`.
+/// must be prepared for `surface` and `threshold` and projected into `view`.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn draw_at(
     surface: &MeshSurface,
@@ -244,19 +245,7 @@ impl Ctx<'_> {
                 &z[top + start..top + start + n + 1],
                 &z[bottom + start..bottom + start + n + 1],
             );
-            for i in 0..n {
-                let (za, zbb, zc, zd) = (zt[i], zt[i + 1], zb[i], zb[i + 1]);
-                let split_bc = (zbb - zc).abs() < (za - zd).abs();
-                let valid = za > 0.0 && zbb > 0.0 && zc > 0.0 && zd > 0.0;
-                // Both triangles kept: split a–d keeps abd and adc, split b–c abc and bdc;
-                // each holds the diagonal (p, q) and one of the other corners (r, s).
-                let (p, q) = if split_bc { (zbb, zc) } else { (za, zd) };
-                let (r, s) = if split_bc { (za, zd) } else { (zbb, zc) };
-                let ok1 = !cut([p, q, r], self.threshold);
-                let ok2 = !cut([p, q, s], self.threshold);
-                full[i] = valid & ok1 & ok2;
-                bc[i] = split_bc;
-            }
+            classify_run(zt, zb, self.threshold, &mut full[..n], &mut bc[..n]);
             for i in 0..n {
                 let qc = start + i;
                 let idx = [top + qc, top + qc + 1, bottom + qc, bottom + qc + 1];
@@ -390,33 +379,13 @@ impl Ctx<'_> {
             (q.qc, q.qr),
             "the patch cache does not follow the drawing order"
         );
-        for corner in &self.patches.corners[entry.corners.clone()] {
-            let Some(pv) = self.verts.get(corner.vertex as usize) else {
-                continue;
-            };
-            let pc = self.view.project(corner.centre);
-            if pc.0 == UNUSABLE {
+        let patches = self.patches;
+        for t in entry.tris.clone() {
+            if !patches.drawn[t] {
                 continue;
             }
-            let fc: Fixed = (i64::from(pc.0), i64::from(pc.1));
-            let (tc, tr) = TOWARD[corner.corner];
-            let positive = tc * tr > 0.0;
-            for (half, m) in corner.mid.iter().enumerate() {
-                let Some(m) = m else {
-                    continue;
-                };
-                let pm = self.view.project(*m);
-                if pm.0 == UNUSABLE {
-                    continue;
-                }
-                let fm: Fixed = (i64::from(pm.0), i64::from(pm.1));
-                let (tri, iz) = if (half == 0) == positive {
-                    ([pv.0, fm, fc], [pv.1, pm.2, pc.2])
-                } else {
-                    ([pv.0, fc, fm], [pv.1, pc.2, pm.2])
-                };
-                draw_triangle(target, self.view, &tri, iz, Shade::Flat(corner.colour));
-            }
+            let (v, iz) = patches.triangle(t);
+            draw_triangle(target, self.view, &v, iz, Shade::Flat(patches.colour[t]));
         }
     }
 }
@@ -461,18 +430,6 @@ fn classify(s: &MeshSurface, threshold: f32, qc: i64, qr: i64) -> Option<Quad> {
     Some(q)
 }
 
-/// Whether the interior quad with top-left corner `i` keeps both triangles (the
-/// classification of [`Ctx::interior_scalar`]; then it has no patches).
-fn full(s: &MeshSurface, threshold: f32, i: usize) -> bool {
-    let w = s.width as usize;
-    let (za, zbb, zc, zd) = (s.z[i], s.z[i + 1], s.z[i + w], s.z[i + w + 1]);
-    let split_bc = (zbb - zc).abs() < (za - zd).abs();
-    let valid = za > 0.0 && zbb > 0.0 && zc > 0.0 && zd > 0.0;
-    let (p, q) = if split_bc { (zbb, zc) } else { (za, zd) };
-    let (r, t) = if split_bc { (za, zd) } else { (zbb, zc) };
-    valid && !cut([p, q, r], threshold) && !cut([p, q, t], threshold)
-}
-
 /// The point `p` of a pixel moved by `(dc, dr)` pixels at the same depth `p[2]`:
 /// `unproject(col + dc, row + dr, z)`.
 fn offset(k: &Intrinsics, p: [f32; 3], dc: f64, dr: f64) -> [f32; 3] {
@@ -488,34 +445,47 @@ fn offset(k: &Intrinsics, p: [f32; 3], dc: f64, dr: f64) -> [f32; 3] {
 
 /// The boundary patches of one frame's mesh, in the source camera frame: they do not depend
 /// on the view, so a [`super::MeshScratch`] computes them once per surface and threshold and
-/// every view only projects and draws them.
+/// every view only projects their points (in one pass, [`PatchCache::project`]) and draws them.
 #[derive(Default)]
 pub(super) struct PatchCache {
     /// The surface and threshold (bits) they were computed for.
     key: Option<(u64, u32)>,
     /// Every quad drawn through [`Ctx::quad`] that has patches, in drawing order.
     quads: Vec<PatchQuad>,
-    corners: Vec<PatchCorner>,
+    /// The patch triangles, quad by quad (corners a..d, each its horizontal then vertical
+    /// half-cell), positively oriented in the source image: vertex 0 is the corner's own
+    /// vertex, 1 and 2 its component's centre and the edge point, in the order that keeps the
+    /// orientation; drawn in the corner's flat colour.
+    colour: Vec<u32>,
+    /// Vertex i of every triangle, source frame.
+    src: [Points; 3],
+    /// Vertex i of every triangle projected into the last view ([`Projected`]'s layout).
+    projected: [ProjectedPoints; 3],
+    /// Per triangle in the last view: every vertex usable and a sample in its bounding box.
+    drawn: Vec<bool>,
+}
+
+/// Points in the source camera frame, one array per coordinate.
+#[derive(Default)]
+struct Points {
+    x: Vec<f32>,
+    y: Vec<f32>,
+    z: Vec<f32>,
+}
+
+/// Projected points ([`Projected`]'s layout).
+#[derive(Default)]
+struct ProjectedPoints {
+    x: Vec<i32>,
+    y: Vec<i32>,
+    iz: Vec<f32>,
 }
 
 struct PatchQuad {
     qc: i64,
     qr: i64,
-    /// Its entries in `corners`.
-    corners: std::ops::Range<usize>,
-}
-
-/// The patches of one valid corner of a quad.
-struct PatchCorner {
-    /// Corner 0..4 of the quad (a, b, c, d).
-    corner: usize,
-    /// Its vertex (index into the surface).
-    vertex: u32,
-    colour: u32,
-    /// The corner's component's centre point.
-    centre: [f32; 3],
-    /// Per half-cell (horizontal, vertical) no emitted triangle covers: its edge point.
-    mid: [Option<[f32; 3]>; 2],
+    /// Its entries in `tris`.
+    tris: std::ops::Range<usize>,
 }
 
 impl PatchCache {
@@ -527,14 +497,28 @@ impl PatchCache {
         }
         self.key = None;
         self.quads.clear();
-        self.corners.clear();
+        self.colour.clear();
+        for p in &mut self.src {
+            for v in [&mut p.x, &mut p.y, &mut p.z] {
+                v.clear();
+            }
+        }
         let (w, h) = (i64::from(s.width), i64::from(s.height));
         if w > 0 && h > 0 {
+            let n = (w - 1).max(0) as usize;
+            let (mut full, mut bc) = (vec![false; n], vec![false; n]);
+            let wu = w as usize;
             // The quads in drawing order (`draw_at`: row by row from the ring's top-left).
             for qr in -1..h {
+                let interior_row = (0..h - 1).contains(&qr);
+                if interior_row {
+                    let r = qr as usize;
+                    let (top, bottom) = (&s.z[r * wu..(r + 1) * wu], &s.z[(r + 1) * wu..]);
+                    classify_run(top, &bottom[..wu], threshold, &mut full, &mut bc);
+                }
                 for qc in -1..w {
-                    let interior = (0..w - 1).contains(&qc) && (0..h - 1).contains(&qr);
-                    if interior && full(s, threshold, (qr * w + qc) as usize) {
+                    let interior = interior_row && (0..w - 1).contains(&qc);
+                    if interior && full[qc as usize] {
                         continue;
                     }
                     let Some(q) = classify(s, threshold, qc, qr) else {
@@ -543,89 +527,190 @@ impl PatchCache {
                     if q.emitted[0] && q.emitted[1] {
                         continue;
                     }
-                    let start = self.corners.len();
-                    patch_corners(s, threshold, &q, &mut self.corners);
+                    let start = self.colour.len();
+                    self.push_patches(s, threshold, &q);
                     self.quads.push(PatchQuad {
                         qc,
                         qr,
-                        corners: start..self.corners.len(),
+                        tris: start..self.colour.len(),
                     });
                 }
             }
         }
         self.key = Some(key);
     }
-}
 
-/// The patches for the half-cells of the valid corners of `q` that no emitted triangle
-/// covers.
-fn patch_corners(s: &MeshSurface, th: f32, q: &Quad, out: &mut Vec<PatchCorner>) {
-    let conn = |i: usize, j: usize| q.valid[i] && q.valid[j] && connected(q.z[i], q.z[j], th);
-    // Connected components of the corners (quad edges and the split's diagonal), labelled
-    // by their smallest corner.
-    let (p, pq) = DIAG[q.split];
-    let links = [(0, 1), (1, 3), (2, 3), (0, 2), (p, pq)];
-    let mut comp = [0usize, 1, 2, 3];
-    for _ in 0..3 {
-        for &(i, j) in &links {
-            if conn(i, j) {
-                let m = comp[i].min(comp[j]);
-                comp[i] = m;
-                comp[j] = m;
+    /// Projects the patch triangles into `view` and finds those that may cover a sample
+    /// (every view, before drawing).
+    pub(super) fn project(&mut self, level: Level, view: &View) {
+        for (src, out) in self.src.iter().zip(&mut self.projected) {
+            super::project_points_at(
+                level,
+                [&src.x, &src.y, &src.z],
+                view,
+                [&mut out.x, &mut out.y],
+                &mut out.iz,
+            );
+        }
+        let [p0, p1, p2] = &self.projected;
+        find_drawn(
+            level,
+            [&p0.x, &p1.x, &p2.x],
+            [&p0.y, &p1.y, &p2.y],
+            view,
+            &mut self.drawn,
+        );
+    }
+
+    /// Patch triangle `t` as [`PatchCache::project`] left it: fixed-point vertices and 1/z.
+    fn triangle(&self, t: usize) -> ([Fixed; 3], [f32; 3]) {
+        let p = &self.projected;
+        let v = |i: usize| (i64::from(p[i].x[t]), i64::from(p[i].y[t]));
+        ([v(0), v(1), v(2)], [p[0].iz[t], p[1].iz[t], p[2].iz[t]])
+    }
+
+    /// Adds a patch triangle.
+    fn push(&mut self, v: [[f32; 3]; 3], colour: u32) {
+        for (p, out) in v.iter().zip(&mut self.src) {
+            out.x.push(p[0]);
+            out.y.push(p[1]);
+            out.z.push(p[2]);
+        }
+        self.colour.push(colour);
+    }
+
+    /// The patches for the half-cells of the valid corners of `q` that no emitted triangle
+    /// covers.
+    fn push_patches(&mut self, s: &MeshSurface, th: f32, q: &Quad) {
+        let conn = |i: usize, j: usize| q.valid[i] && q.valid[j] && connected(q.z[i], q.z[j], th);
+        // Connected components of the corners (quad edges and the split's diagonal), labelled
+        // by their smallest corner.
+        let (p, pq) = DIAG[q.split];
+        let links = [(0, 1), (1, 3), (2, 3), (0, 2), (p, pq)];
+        let mut comp = [0usize, 1, 2, 3];
+        for _ in 0..3 {
+            for &(i, j) in &links {
+                if conn(i, j) {
+                    let m = comp[i].min(comp[j]);
+                    comp[i] = m;
+                    comp[j] = m;
+                }
+            }
+        }
+        let k = &s.k;
+        let point = |i: usize| s.point(q.idx[i]);
+        let centre = |v: usize| -> [f32; 3] {
+            if conn(p, pq) && comp[p] == comp[v] {
+                return mid(point(p), point(pq));
+            }
+            let (mut n, mut sum) = (0u32, 0f32);
+            for i in 0..4 {
+                if q.valid[i] && comp[i] == comp[v] {
+                    n += 1;
+                    sum += q.z[i];
+                }
+            }
+            if n == 1 {
+                let (tc, tr) = TOWARD[v];
+                return offset(k, point(v), tc, tr);
+            }
+            let z = f64::from(sum / n as f32);
+            let yr = (q.qr as f64 + 0.5 - k.cy) / k.fy;
+            let xr = (q.qc as f64 + 0.5 - k.cx - k.skew * yr) / k.fx;
+            [(xr * z) as f32, (yr * z) as f32, z as f32]
+        };
+        for v in 0..4 {
+            if !q.valid[v] {
+                continue;
+            }
+            let holders = HALF[q.split][v];
+            if q.emitted[holders[0]] && q.emitted[holders[1]] {
+                continue;
+            }
+            let (tc, tr) = TOWARD[v];
+            let positive = tc * tr > 0.0;
+            let c = centre(v);
+            for (half, &holder) in holders.iter().enumerate() {
+                if q.emitted[holder] {
+                    continue;
+                }
+                let n = if half == 0 { NH[v] } else { NV[v] };
+                let m = if conn(v, n) {
+                    mid(point(v), point(n))
+                } else if half == 0 {
+                    offset(k, point(v), tc, 0.0)
+                } else {
+                    offset(k, point(v), 0.0, tr)
+                };
+                let (p1, p2) = if (half == 0) == positive {
+                    (m, c)
+                } else {
+                    (c, m)
+                };
+                self.push([point(v), p1, p2], s.rgb[q.idx[v]]);
             }
         }
     }
-    let k = &s.k;
-    let point = |i: usize| s.point(q.idx[i]);
-    let centre = |v: usize| -> [f32; 3] {
-        if conn(p, pq) && comp[p] == comp[v] {
-            return mid(point(p), point(pq));
-        }
-        let (mut n, mut sum) = (0u32, 0f32);
-        for i in 0..4 {
-            if q.valid[i] && comp[i] == comp[v] {
-                n += 1;
-                sum += q.z[i];
-            }
-        }
-        if n == 1 {
-            let (tc, tr) = TOWARD[v];
-            return offset(k, point(v), tc, tr);
-        }
-        let z = f64::from(sum / n as f32);
-        let yr = (q.qr as f64 + 0.5 - k.cy) / k.fy;
-        let xr = (q.qc as f64 + 0.5 - k.cx - k.skew * yr) / k.fx;
-        [(xr * z) as f32, (yr * z) as f32, z as f32]
-    };
-    for v in 0..4 {
-        if !q.valid[v] {
-            continue;
-        }
-        let holders = HALF[q.split][v];
-        if q.emitted[holders[0]] && q.emitted[holders[1]] {
-            continue;
-        }
-        let (tc, tr) = TOWARD[v];
-        let mut corner = PatchCorner {
-            corner: v,
-            vertex: q.idx[v] as u32,
-            colour: s.rgb[q.idx[v]],
-            centre: centre(v),
-            mid: [None; 2],
-        };
-        for (half, &holder) in holders.iter().enumerate() {
-            if q.emitted[holder] {
-                continue;
-            }
-            let n = if half == 0 { NH[v] } else { NV[v] };
-            corner.mid[half] = Some(if conn(v, n) {
-                mid(point(v), point(n))
-            } else if half == 0 {
-                offset(k, point(v), tc, 0.0)
-            } else {
-                offset(k, point(v), 0.0, tr)
-            });
-        }
-        out.push(corner);
+}
+
+/// The branch-free classification of a run of interior quads (it vectorizes): for the quads
+/// whose corners a, b are `top[i], top[i + 1]` and c, d `bottom[i], bottom[i + 1]`, whether
+/// each keeps both triangles (`full`) and whether it is split on the diagonal b–c.
+fn classify_run(top: &[f32], bottom: &[f32], threshold: f32, full: &mut [bool], bc: &mut [bool]) {
+    let it = top
+        .windows(2)
+        .zip(bottom.windows(2))
+        .zip(full.iter_mut().zip(bc.iter_mut()));
+    for ((t, b), (full, bc)) in it {
+        let (za, zbb, zc, zd) = (t[0], t[1], b[0], b[1]);
+        let split_bc = (zbb - zc).abs() < (za - zd).abs();
+        let valid = za > 0.0 && zbb > 0.0 && zc > 0.0 && zd > 0.0;
+        // Both triangles kept: split a–d keeps abd and adc, split b–c abc and bdc; each
+        // holds the diagonal (p, q) and one of the other corners (r, s).
+        let (p, q) = if split_bc { (zbb, zc) } else { (za, zd) };
+        let (r, s) = if split_bc { (za, zd) } else { (zbb, zc) };
+        *full = valid & !cut([p, q, r], threshold) & !cut([p, q, s], threshold);
+        *bc = split_bc;
+    }
+}
+
+/// [`drawn_flags`] compiled for `level`.
+#[allow(unsafe_code)]
+fn find_drawn(level: Level, x: [&[i32]; 3], y: [&[i32]; 3], view: &View, out: &mut Vec<bool>) {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn avx2(x: [&[i32]; 3], y: [&[i32]; 3], view: &View, out: &mut Vec<bool>) {
+        drawn_flags(x, y, view, out)
+    }
+    match level {
+        Level::Baseline => drawn_flags(x, y, view, out),
+        // SAFETY: `Avx2` comes only from `simd::available()`, which checked the CPU.
+        #[cfg(target_arch = "x86_64")]
+        Level::Avx2 => unsafe { avx2(x, y, view, out) },
+    }
+}
+
+/// Per triangle (fixed-point vertex i at `x[i][t], y[i][t]`): whether every vertex is usable
+/// and its [`crate::mesh::raster::sample_box`] on the view's grid holds a sample (branch-free,
+/// so it vectorizes; the triangles it passes are drawn through the general path, which
+/// computes the same box).
+#[inline(always)]
+fn drawn_flags(x: [&[i32]; 3], y: [&[i32]; 3], view: &View, out: &mut Vec<bool>) {
+    let n = x[0].len();
+    out.resize(n, false);
+    let (w1, h1) = (view.width as i32 - 1, view.height as i32 - 1);
+    let sub = SUB as i32;
+    let (x0, x1, x2) = (&x[0][..n], &x[1][..n], &x[2][..n]);
+    let (y0, y1, y2) = (&y[0][..n], &y[1][..n], &y[2][..n]);
+    for (t, o) in out.iter_mut().enumerate() {
+        let (a, b, c) = (x0[t], x1[t], x2[t]);
+        let usable = (a != UNUSABLE) & (b != UNUSABLE) & (c != UNUSABLE);
+        let (min_x, max_x) = (a.min(b).min(c), a.max(b).max(c));
+        let (min_y, max_y) = (y0[t].min(y1[t]).min(y2[t]), y0[t].max(y1[t]).max(y2[t]));
+        let c0 = (min_x.wrapping_add(sub - 1) >> SUB_BITS).max(0);
+        let c1 = (max_x >> SUB_BITS).min(w1);
+        let r0 = (min_y.wrapping_add(sub - 1) >> SUB_BITS).max(0);
+        let r1 = (max_y >> SUB_BITS).min(h1);
+        *o = usable & (c0 <= c1) & (r0 <= r1);
     }
 }
