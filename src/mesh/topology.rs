@@ -199,10 +199,24 @@ impl Ctx<'_> {
     /// draws its fallback quads through the scalar paths, in quad order.
     #[inline(always)]
     fn commit(&self, qr: usize, qc0: usize, lanes: &Lanes, target: &mut Target<'_>) {
+        if lanes.fallback == 0 && lanes.two == 0 {
+            // The common chunk: one sample per covered lane, nothing for the scalar paths.
+            let mut todo = lanes.covered;
+            while todo != 0 {
+                let i = (todo.trailing_zeros() as usize) % LANES;
+                todo &= todo - 1;
+                target.store(
+                    lanes.index[0][i] as usize,
+                    lanes.depth[0][i],
+                    lanes.rgb[0][i],
+                );
+            }
+            return;
+        }
         let w = self.s.width as usize;
         let mut todo = lanes.fallback | lanes.covered;
         while todo != 0 {
-            let i = todo.trailing_zeros() as usize;
+            let i = (todo.trailing_zeros() as usize) % LANES;
             todo &= todo - 1;
             let qc = qc0 + i;
             if lanes.fallback >> i & 1 != 0 {
