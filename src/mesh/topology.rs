@@ -348,8 +348,20 @@ impl Ctx<'_> {
     }
 
     fn quad(&self, qc: i64, qr: i64, target: &mut Target<'_>) {
-        let Some(q) = classify(self.s, self.threshold, qc, qr) else {
-            return;
+        // Quads with patches were classified when the cache was prepared; any other quad
+        // drawn here has no valid corner (or, in tests drawing every quad this way, is full).
+        let cached = (self.patches.quads.get(self.next_patch.get()))
+            .filter(|e| (e.quad.qc, e.quad.qr) == (qc, qr));
+        let classified;
+        let q = match cached {
+            Some(entry) => &entry.quad,
+            None => match classify(self.s, self.threshold, qc, qr) {
+                Some(q) => {
+                    classified = q;
+                    &classified
+                }
+                None => return,
+            },
         };
         for (t, tri) in TRIS[q.split].iter().enumerate() {
             if q.emitted[t] {
@@ -357,7 +369,7 @@ impl Ctx<'_> {
             }
         }
         if !(q.emitted[0] && q.emitted[1]) {
-            self.patches(&q, target);
+            self.patches(q, target);
         }
     }
 
@@ -389,7 +401,7 @@ impl Ctx<'_> {
         self.next_patch.set(i + 1);
         let entry = &self.patches.quads[i];
         assert_eq!(
-            (entry.qc, entry.qr),
+            (entry.quad.qc, entry.quad.qr),
             (q.qc, q.qr),
             "the patch cache does not follow the drawing order"
         );
@@ -496,8 +508,8 @@ struct ProjectedPoints {
 }
 
 struct PatchQuad {
-    qc: i64,
-    qr: i64,
+    /// The quad, classified.
+    quad: Quad,
     /// Its entries in `tris`.
     tris: std::ops::Range<usize>,
 }
@@ -544,8 +556,7 @@ impl PatchCache {
                     let start = self.colour.len();
                     self.push_patches(s, threshold, &q);
                     self.quads.push(PatchQuad {
-                        qc,
-                        qr,
+                        quad: q,
                         tris: start..self.colour.len(),
                     });
                 }
