@@ -30,14 +30,20 @@ pub(crate) fn available() -> Vec<Level> {
     v
 }
 
+/// Quad flag: all four corners valid and connected (both triangles kept).
+pub(crate) const FULL: u8 = 1;
+/// Quad flag: split on the diagonal b–c.
+pub(crate) const SPLIT_BC: u8 = 2;
+
 /// Quads per kernel call.
 pub(crate) const LANES: usize = 8;
 
-/// The inputs of the kernel for one row of quads: source depth (0 = invalid), projected
-/// vertices and colours, each the whole grid; corner `a` of the quad in column `qc` is at
-/// `top + qc`, `b` at `top + qc + 1`, `c` and `d` the same from `bottom`.
+/// The inputs of the kernel for one row of quads: the quads' classification
+/// ([`FULL`], [`SPLIT_BC`], at each quad's corner a), projected vertices and colours, each the
+/// whole grid; corner `a` of the quad in column `qc` is at `top + qc`, `b` at `top + qc + 1`,
+/// `c` and `d` the same from `bottom`.
 pub(crate) struct Chunk<'a> {
-    pub(crate) z: &'a [f32],
+    pub(crate) flags: &'a [u8],
     pub(crate) x: &'a [i32],
     pub(crate) y: &'a [i32],
     pub(crate) iz: &'a [f32],
@@ -77,13 +83,12 @@ pub(crate) fn quads(
     level: Level,
     chunk: &Chunk<'_>,
     qc: usize,
-    threshold: f32,
     width: u32,
     height: u32,
     out: &mut Lanes,
 ) {
     let end = chunk.top.max(chunk.bottom) + qc + LANES + 1;
-    let len = (chunk.z.len().min(chunk.x.len()).min(chunk.y.len()))
+    let len = (chunk.flags.len().min(chunk.x.len()).min(chunk.y.len()))
         .min(chunk.iz.len().min(chunk.rgb.len()));
     assert!(end <= len, "quads {qc}.. are outside the grid");
     match level {
@@ -91,7 +96,7 @@ pub(crate) fn quads(
         // SAFETY: `Avx2` comes only from `available()`, which checked that this CPU has it;
         // the assertion above is the kernel's bounds precondition.
         #[cfg(target_arch = "x86_64")]
-        Level::Avx2 => unsafe { avx2::quads(chunk, qc, threshold, width, height, out) },
+        Level::Avx2 => unsafe { avx2::quads(chunk, qc, width, height, out) },
     }
 }
 
@@ -219,19 +224,6 @@ mod avx2 {
         _mm256_xor_si256(_mm256_or_si256(top, left), _mm256_set1_epi32(-1))
     }
 
-    /// The scalar `cut([p, q, r], threshold)` per lane (min and max with the same operand
-    /// order: `_mm256_min_ps(a, b)` is `a < b ? a : b`).
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    fn cut(p: __m256, q: __m256, r: __m256, threshold: __m256) -> __m256i {
-        let lo = _mm256_min_ps(_mm256_min_ps(p, q), r);
-        let hi = _mm256_max_ps(_mm256_max_ps(p, q), r);
-        _mm256_castps_si256(_mm256_cmp_ps::<_CMP_GT_OQ>(
-            _mm256_sub_ps(hi, lo),
-            _mm256_mul_ps(lo, threshold),
-        ))
-    }
-
     #[inline]
     #[target_feature(enable = "avx2")]
     fn mask(v: __m256i) -> u32 {
@@ -247,31 +239,22 @@ mod avx2 {
     pub(super) unsafe fn quads(
         chunk: &Chunk<'_>,
         qc: usize,
-        threshold: f32,
         width: u32,
         height: u32,
         out: &mut Lanes,
     ) {
         let ones = _mm256_set1_epi32(-1);
-        let zero_f = _mm256_setzero_ps();
-        // Classification (the scalar `interior_row`'s).
+        // Classification (computed once per surface).
+        // SAFETY: the caller's bound covers the 8 flags at `top + qc`.
+        let flags = _mm256_cvtepu8_epi32(unsafe {
+            _mm_loadl_epi64(chunk.flags.as_ptr().add(chunk.top + qc).cast())
+        });
+        let flag = |f: u8| {
+            let f = _mm256_set1_epi32(i32::from(f));
+            _mm256_cmpeq_epi32(_mm256_and_si256(flags, f), f)
+        };
+        let (full, split) = (flag(super::FULL), flag(super::SPLIT_BC));
         // SAFETY (every `corners_*` call): the caller's bound.
-        let [za, zb, zc, zd] = unsafe { corners_f(chunk, chunk.z, qc) };
-        let abs = |v: __m256| _mm256_andnot_ps(_mm256_set1_ps(-0.0), v);
-        let split = _mm256_castps_si256(_mm256_cmp_ps::<_CMP_LT_OQ>(
-            abs(_mm256_sub_ps(zb, zc)),
-            abs(_mm256_sub_ps(za, zd)),
-        ));
-        let gt0 = |v: __m256| _mm256_castps_si256(_mm256_cmp_ps::<_CMP_GT_OQ>(v, zero_f));
-        let valid = _mm256_and_si256(
-            _mm256_and_si256(gt0(za), gt0(zb)),
-            _mm256_and_si256(gt0(zc), gt0(zd)),
-        );
-        let (p, q) = (self_f(split, zb, za), self_f(split, zc, zd));
-        let (r, s) = (self_f(split, za, zb), self_f(split, zd, zc));
-        let th = _mm256_set1_ps(threshold);
-        let any_cut = _mm256_or_si256(cut(p, q, r, th), cut(p, q, s, th));
-        let full = _mm256_andnot_si256(any_cut, valid);
         // The scalar `full_quad`'s box.
         let [xa, xb, xc, xd] = unsafe { corners_i(chunk, chunk.x, qc) };
         let [ya, yb, yc, yd] = unsafe { corners_i(chunk, chunk.y, qc) };

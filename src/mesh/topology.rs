@@ -168,7 +168,7 @@ impl Ctx<'_> {
             let (top, bottom) = (qr * w, (qr + 1) * w);
             let (s, v) = (self.s, self.verts);
             let chunk = Chunk {
-                z: &s.z,
+                flags: &self.patches.flags,
                 x: v.x,
                 y: v.y,
                 iz: v.iz,
@@ -179,15 +179,7 @@ impl Ctx<'_> {
             let (vw, vh) = (self.view.width, self.view.height);
             let mut lanes = Lanes::default();
             while start + LANES < w {
-                simd::quads(
-                    self.level,
-                    &chunk,
-                    start,
-                    self.threshold,
-                    vw,
-                    vh,
-                    &mut lanes,
-                );
+                simd::quads(self.level, &chunk, start, vw, vh, &mut lanes);
                 self.commit(qr, start, &lanes, target);
                 start += LANES;
             }
@@ -245,36 +237,22 @@ impl Ctx<'_> {
     }
 
     /// The scalar path of [`Ctx::interior_row`] for the quads `(start..w−1, qr)`.
-    fn interior_scalar(&self, qr: usize, mut start: usize, target: &mut Target<'_>) {
+    fn interior_scalar(&self, qr: usize, start: usize, target: &mut Target<'_>) {
         let w = self.s.width as usize;
         let (top, bottom) = (qr * w, (qr + 1) * w);
-        let z = &self.s.z;
-        // Classification first, in a branch-free pass over chunks of the row (it vectorizes).
-        const CHUNK: usize = 256;
-        let mut full = [false; CHUNK];
-        let mut bc = [false; CHUNK];
-        while start < w - 1 {
-            let n = CHUNK.min(w - 1 - start);
-            let (zt, zb) = (
-                &z[top + start..top + start + n + 1],
-                &z[bottom + start..bottom + start + n + 1],
-            );
-            classify_run(zt, zb, self.threshold, &mut full[..n], &mut bc[..n]);
-            for i in 0..n {
-                let qc = start + i;
-                let idx = [top + qc, top + qc + 1, bottom + qc, bottom + qc + 1];
-                #[cfg(test)]
-                if target.general_only {
-                    self.quad(qc as i64, qr as i64, target);
-                    continue;
-                }
-                if full[i] {
-                    self.full_quad(&idx, usize::from(bc[i]), target);
-                } else {
-                    self.quad(qc as i64, qr as i64, target);
-                }
+        for qc in start..w - 1 {
+            let idx = [top + qc, top + qc + 1, bottom + qc, bottom + qc + 1];
+            #[cfg(test)]
+            if target.general_only {
+                self.quad(qc as i64, qr as i64, target);
+                continue;
             }
-            start += n;
+            let flags = self.patches.flags[top + qc];
+            if flags & simd::FULL != 0 {
+                self.full_quad(&idx, usize::from(flags & simd::SPLIT_BC != 0), target);
+            } else {
+                self.quad(qc as i64, qr as i64, target);
+            }
         }
     }
 
@@ -476,6 +454,8 @@ fn offset(k: &Intrinsics, p: [f32; 3], dc: f64, dr: f64) -> [f32; 3] {
 pub(super) struct PatchCache {
     /// The surface and threshold (bits) they were computed for.
     key: Option<(u64, u32)>,
+    /// Per interior quad, at its corner a's index: [`simd::FULL`] and [`simd::SPLIT_BC`].
+    flags: Vec<u8>,
     /// Every quad drawn through [`Ctx::quad`] that has patches, in drawing order.
     quads: Vec<PatchQuad>,
     /// The patch triangles, quad by quad (corners a..d, each its horizontal then vertical
@@ -524,6 +504,8 @@ impl PatchCache {
         self.key = None;
         self.quads.clear();
         self.colour.clear();
+        self.flags.clear();
+        self.flags.resize(s.z.len(), 0);
         for p in &mut self.src {
             for v in [&mut p.x, &mut p.y, &mut p.z] {
                 v.clear();
@@ -541,6 +523,11 @@ impl PatchCache {
                     let r = qr as usize;
                     let (top, bottom) = (&s.z[r * wu..(r + 1) * wu], &s.z[(r + 1) * wu..]);
                     classify_run(top, &bottom[..wu], threshold, &mut full, &mut bc);
+                    let flags = &mut self.flags[r * wu..r * wu + n];
+                    for ((f, &full), &bc) in flags.iter_mut().zip(&full).zip(&bc) {
+                        *f =
+                            if full { simd::FULL } else { 0 } | if bc { simd::SPLIT_BC } else { 0 };
+                    }
                 }
                 for qc in -1..w {
                     let interior = interior_row && (0..w - 1).contains(&qc);
