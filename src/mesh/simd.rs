@@ -254,8 +254,8 @@ mod avx2 {
             _mm256_cmpeq_epi32(_mm256_and_si256(flags, f), f)
         };
         let (full, split) = (flag(super::FULL), flag(super::SPLIT_BC));
-        // SAFETY (every `corners_*` call): the caller's bound.
         // The scalar `full_quad`'s box.
+        // SAFETY (every `corners_*` call): the caller's bound.
         let [xa, xb, xc, xd] = unsafe { corners_i(chunk, chunk.x, qc) };
         let [ya, yb, yc, yd] = unsafe { corners_i(chunk, chunk.y, qc) };
         let unusable_x = _mm256_set1_epi32(i32::MIN);
@@ -273,33 +273,28 @@ mod avx2 {
         let max4 = |a, b, c, d| _mm256_max_epi32(_mm256_max_epi32(a, b), _mm256_max_epi32(c, d));
         let round_up = _mm256_set1_epi32((1 << SUB_BITS) - 1);
         let zero = _mm256_setzero_si256();
-        let c0 = _mm256_max_epi32(
-            _mm256_srai_epi32::<{ SUB_BITS as i32 }>(_mm256_add_epi32(
-                min4(xa, xb, xc, xd),
-                round_up,
-            )),
-            zero,
+        // The box before clipping decides `big` (as in the scalar path: a quad reaching far
+        // outside the grid can have a small clipped box and vertices too far for i32 edges).
+        let ceil_sample =
+            |v: __m256i| _mm256_srai_epi32::<{ SUB_BITS as i32 }>(_mm256_add_epi32(v, round_up));
+        let floor_sample = |v: __m256i| _mm256_srai_epi32::<{ SUB_BITS as i32 }>(v);
+        let (c0u, c1u) = (
+            ceil_sample(min4(xa, xb, xc, xd)),
+            floor_sample(max4(xa, xb, xc, xd)),
         );
-        let c1 = _mm256_min_epi32(
-            _mm256_srai_epi32::<{ SUB_BITS as i32 }>(max4(xa, xb, xc, xd)),
-            _mm256_set1_epi32(width as i32 - 1),
+        let (r0u, r1u) = (
+            ceil_sample(min4(ya, yb, yc, yd)),
+            floor_sample(max4(ya, yb, yc, yd)),
         );
-        let r0 = _mm256_max_epi32(
-            _mm256_srai_epi32::<{ SUB_BITS as i32 }>(_mm256_add_epi32(
-                min4(ya, yb, yc, yd),
-                round_up,
-            )),
-            zero,
-        );
-        let r1 = _mm256_min_epi32(
-            _mm256_srai_epi32::<{ SUB_BITS as i32 }>(max4(ya, yb, yc, yd)),
-            _mm256_set1_epi32(height as i32 - 1),
-        );
+        let c0 = _mm256_max_epi32(c0u, zero);
+        let c1 = _mm256_min_epi32(c1u, _mm256_set1_epi32(width as i32 - 1));
+        let r0 = _mm256_max_epi32(r0u, zero);
+        let r1 = _mm256_min_epi32(r1u, _mm256_set1_epi32(height as i32 - 1));
         let empty = _mm256_or_si256(_mm256_cmpgt_epi32(c0, c1), _mm256_cmpgt_epi32(r0, r1));
         let one = _mm256_set1_epi32(1);
         let big = _mm256_or_si256(
-            _mm256_cmpgt_epi32(_mm256_sub_epi32(c1, c0), one),
-            _mm256_cmpgt_epi32(_mm256_sub_epi32(r1, r0), one),
+            _mm256_cmpgt_epi32(_mm256_sub_epi32(c1u, c0u), one),
+            _mm256_cmpgt_epi32(_mm256_sub_epi32(r1u, r0u), one),
         );
         // Fallback: not full, or unusable, or (not empty and big).
         let fallback = _mm256_or_si256(

@@ -676,3 +676,43 @@ fn a_scratch_reused_across_surfaces_and_params_gives_fresh_bytes() {
     let again = render(&surface, &m, &kk, w, h, &tight, &mut reused, 0);
     assert!(fresh.rgb == again.rgb && fresh.mask == again.mask);
 }
+
+#[test]
+fn a_quad_far_larger_than_its_clipped_box_takes_the_general_path() {
+    // A row of full quads seen from 1.1 mm: each projects about 900 pixels wide. The view is
+    // placed so that quad 5 (in the first 8-quad chunk) ends just right of and below sample
+    // (0, 0): its box clipped to the image is that one sample, but its vertices are some 900
+    // pixels away (edge functions relative to the box overflow i32), so every level must draw
+    // it as the general path does.
+    let src_k = Intrinsics {
+        fx: 100.0,
+        fy: 100.0,
+        cx: 5.5,
+        cy: 0.5,
+        skew: 0.0,
+    };
+    let rgb: Vec<u8> = (0..72).map(|i| (i * 37 % 251) as u8).collect();
+    let s = MeshSurface::from_depth(&[1.0; 24], &rgb, 12, 2, &src_k);
+    let out_k = Intrinsics {
+        cx: 0.3 - 454.5,
+        cy: 0.2 - 454.5,
+        ..src_k
+    };
+    let m = translation([0.0, 0.0, -0.9989]);
+    let p = MeshParams::default();
+    let mut general = MeshScratch {
+        general_only: true,
+        ..MeshScratch::default()
+    };
+    let reference = render(&s, &m, &out_k, 12, 2, &p, &mut general, 7);
+    assert_eq!(reference.mask[0], 1);
+    for level in simd::available() {
+        let mut scratch = MeshScratch {
+            level,
+            ..MeshScratch::default()
+        };
+        let out = render(&s, &m, &out_k, 12, 2, &p, &mut scratch, 7);
+        assert_eq!(out.mask, reference.mask, "level {level:?}");
+        assert_eq!(out.rgb, reference.rgb, "level {level:?}");
+    }
+}

@@ -277,21 +277,25 @@ impl Ctx<'_> {
         let min_y = ys[0].min(ys[1]).min(ys[2].min(ys[3]));
         let max_y = ys[0].max(ys[1]).max(ys[2].max(ys[3]));
         let sub = SUB as i32;
-        let c0 = ((min_x + sub - 1) >> SUB_BITS).max(0);
-        let c1 = (max_x >> SUB_BITS).min(width - 1);
-        let r0 = ((min_y + sub - 1) >> SUB_BITS).max(0);
-        let r1 = (max_y >> SUB_BITS).min(height - 1);
+        // The samples in the quad's bounding box, before and after clipping to the grid.
+        let (c0u, c1u) = ((min_x + sub - 1) >> SUB_BITS, max_x >> SUB_BITS);
+        let (r0u, r1u) = ((min_y + sub - 1) >> SUB_BITS, max_y >> SUB_BITS);
+        let (c0, c1) = (c0u.max(0), c1u.min(width - 1));
+        let (r0, r1) = (r0u.max(0), r1u.min(height - 1));
         if c0 > c1 || r0 > r1 {
             return;
         }
-        if c1 - c0 > 1 || r1 - r0 > 1 {
+        // The unclipped box decides: a quad reaching far outside the grid can have a small
+        // clipped box and vertices too far from it for i32 edge functions.
+        if c1u - c0u > 1 || r1u - r0u > 1 {
             for tri in &TRIS[split] {
                 self.smooth(idx, tri, target);
             }
             return;
         }
-        // At most 2×2 samples. Relative to the first one the coordinates are below 2^11, so
-        // the edge functions fit i32 (and f32, exactly): the same values as the general path.
+        // At most 2×2 samples, unclipped. Relative to the first one the coordinates are below
+        // 2^11, so the edge functions fit i32 (and f32, exactly): the same values as the
+        // general path.
         // The diagonal's edge function picks the one triangle a sample can be in, then that
         // triangle's edge test.
         let (ox, oy) = (c0 << SUB_BITS, r0 << SUB_BITS);
