@@ -345,6 +345,7 @@ mod avx2 {
     unsafe fn samples(bx: &Boxes, chunk: &Chunk<'_>, qc: usize, width: u32, out: &mut Lanes) {
         let ones = _mm256_set1_epi32(-1);
         let zero = _mm256_setzero_si256();
+        let one = _mm256_set1_epi32(1);
         let (split, simple) = (bx.split, bx.simple);
         let ([c0, c1], [r0, r1]) = (bx.c, bx.r);
         let ([xa, xb, xc, xd], [ya, yb, yc, yd]) = (bx.x, bx.y);
@@ -368,64 +369,67 @@ mod avx2 {
         // Edge tests for each sample of the box; a lane's first two covered samples (in
         // row-major order) go to slots 0 and 1, shaded afterwards in one pass per slot (most
         // lanes cover one sample); a lane that covers three or more takes the scalar path.
-        let empty_slot = Slot {
-            e: [zero; 3],
-            second: zero,
-            index: zero,
+        // Every simple lane's box holds sample (0, 0): its covered lanes fill slot 0.
+        let tri = Tri {
+            pa,
+            pb,
+            pc,
+            pd,
+            dp,
+            dq,
+            bias_d,
+            split,
+            not_split,
         };
-        let mut slots = [empty_slot; 2];
-        let (mut has1, mut has2, mut more) = (zero, zero, zero);
+        let first = tri.test::<0, 0>(simple);
+        let mut slots = [
+            Slot {
+                e: first.e,
+                second: first.second,
+                index: base,
+            },
+            Slot {
+                e: [zero; 3],
+                second: zero,
+                index: zero,
+            },
+        ];
+        let (mut has1, mut has2, mut more) = (first.inside, zero, zero);
         let w_vec = _mm256_set1_epi32(width as i32);
-        for sample in 0..4 {
-            let (col, row) = (sample & 1, sample >> 1);
-            let mut in_box = simple;
-            if col == 1 {
-                in_box = _mm256_and_si256(in_box, two_cols);
-            }
-            if row == 1 {
-                in_box = _mm256_and_si256(in_box, two_rows);
-            }
-            if mask(in_box) == 0 {
-                continue;
-            }
-            let px = _mm256_set1_epi32(col << SUB_BITS);
-            let py = _mm256_set1_epi32(row << SUB_BITS);
-            let second = _mm256_cmpgt_epi32(_mm256_add_epi32(edge(dp, dq, px, py), bias_d), ones);
-            let [m0, m1, m2] = vertex_masks(split, not_split, second);
-            let v0 = sel_p(m0, pb, pa);
-            let v1 = sel_p(m1, pd, pb);
-            let v2 = sel_p(m2, pd, pc);
-            let e = [
-                edge(v1, v2, px, py),
-                edge(v2, v0, px, py),
-                edge(v0, v1, px, py),
-            ];
-            let inside_bits = _mm256_or_si256(
-                _mm256_or_si256(
-                    _mm256_add_epi32(e[0], bias(v1, v2)),
-                    _mm256_add_epi32(e[1], bias(v2, v0)),
-                ),
-                _mm256_add_epi32(e[2], bias(v0, v1)),
-            );
-            let inside = _mm256_andnot_si256(_mm256_srai_epi32::<31>(inside_bits), in_box);
-            if mask(inside) == 0 {
-                continue;
-            }
-            let mut index = _mm256_add_epi32(base, _mm256_set1_epi32(col));
-            if row == 1 {
-                index = _mm256_add_epi32(index, w_vec);
-            }
+        let mut assign = |t: Tested, index: __m256i| {
+            let inside = t.inside;
             let to0 = _mm256_andnot_si256(has1, inside);
             let to1 = _mm256_and_si256(inside, _mm256_andnot_si256(has2, has1));
             more = _mm256_or_si256(more, _mm256_and_si256(inside, has2));
             has2 = _mm256_or_si256(has2, to1);
             has1 = _mm256_or_si256(has1, to0);
             for (slot, m) in slots.iter_mut().zip([to0, to1]) {
-                for (se, &ee) in slot.e.iter_mut().zip(&e) {
+                for (se, &ee) in slot.e.iter_mut().zip(&t.e) {
                     *se = sel(m, ee, *se);
                 }
-                slot.second = sel(m, second, slot.second);
+                slot.second = sel(m, t.second, slot.second);
                 slot.index = sel(m, index, slot.index);
+            }
+        };
+        let right = _mm256_and_si256(simple, two_cols);
+        if mask(right) != 0 {
+            let t = tri.test::<1, 0>(right);
+            if mask(t.inside) != 0 {
+                assign(t, _mm256_add_epi32(base, one));
+            }
+        }
+        let below = _mm256_and_si256(simple, two_rows);
+        if mask(below) != 0 {
+            let t = tri.test::<0, 1>(below);
+            if mask(t.inside) != 0 {
+                assign(t, _mm256_add_epi32(base, w_vec));
+            }
+            let diagonal = _mm256_and_si256(below, two_cols);
+            if mask(diagonal) != 0 {
+                let t = tri.test::<1, 1>(diagonal);
+                if mask(t.inside) != 0 {
+                    assign(t, _mm256_add_epi32(_mm256_add_epi32(base, w_vec), one));
+                }
             }
         }
         let covered = _mm256_andnot_si256(more, has1);
@@ -448,6 +452,63 @@ mod avx2 {
             store(&mut out.index[k], slot.index);
             store(&mut out.depth[k], depth);
             store(&mut out.rgb[k], rgb);
+        }
+    }
+
+    /// A lane's quad relative to its box's first sample, for the edge tests.
+    struct Tri {
+        pa: P,
+        pb: P,
+        pc: P,
+        pd: P,
+        /// The diagonal, directed as in the split's second triangle, and its bias.
+        dp: P,
+        dq: P,
+        bias_d: __m256i,
+        split: __m256i,
+        not_split: __m256i,
+    }
+
+    /// One box sample's edge test.
+    struct Tested {
+        /// The edge functions of the triangle the sample can be in.
+        e: [__m256i; 3],
+        /// Whether that is the split's second triangle.
+        second: __m256i,
+        /// The lanes (of those asked) whose triangle covers the sample.
+        inside: __m256i,
+    }
+
+    impl Tri {
+        /// The edge test of box sample (COL, ROW) in the lanes `in_box`: the scalar
+        /// `full_quad`'s, the diagonal first.
+        #[inline]
+        #[target_feature(enable = "avx2")]
+        fn test<const COL: i32, const ROW: i32>(&self, in_box: __m256i) -> Tested {
+            let ones = _mm256_set1_epi32(-1);
+            let px = _mm256_set1_epi32(COL << SUB_BITS);
+            let py = _mm256_set1_epi32(ROW << SUB_BITS);
+            let (dp, dq) = (self.dp, self.dq);
+            let second =
+                _mm256_cmpgt_epi32(_mm256_add_epi32(edge(dp, dq, px, py), self.bias_d), ones);
+            let [m0, m1, m2] = vertex_masks(self.split, self.not_split, second);
+            let v0 = sel_p(m0, self.pb, self.pa);
+            let v1 = sel_p(m1, self.pd, self.pb);
+            let v2 = sel_p(m2, self.pd, self.pc);
+            let e = [
+                edge(v1, v2, px, py),
+                edge(v2, v0, px, py),
+                edge(v0, v1, px, py),
+            ];
+            let inside_bits = _mm256_or_si256(
+                _mm256_or_si256(
+                    _mm256_add_epi32(e[0], bias(v1, v2)),
+                    _mm256_add_epi32(e[1], bias(v2, v0)),
+                ),
+                _mm256_add_epi32(e[2], bias(v0, v1)),
+            );
+            let inside = _mm256_andnot_si256(_mm256_srai_epi32::<31>(inside_bits), in_box);
+            Tested { e, second, inside }
         }
     }
 
