@@ -374,7 +374,7 @@ pub fn render_mesh_view(
         let view = View::new(cam_k_from_cam, &k_ss, ws, hs);
         project_at(scratch.level, surface, &view, scratch);
         let threshold = params.relative_threshold(surface.focal_px());
-        scratch.patches.prepare(surface, threshold);
+        scratch.patches.prepare(scratch.level, surface, threshold);
         scratch.patches.project(scratch.level, &view);
         let verts = Projected {
             x: &scratch.vx,

@@ -80,7 +80,7 @@ pub(super) fn draw(
     target: &mut Target<'_>,
 ) {
     let mut patches = PatchCache::default();
-    patches.prepare(surface, threshold);
+    patches.prepare(simd::best(), surface, threshold);
     patches.project(simd::best(), view);
     draw_at(
         surface,
@@ -500,7 +500,7 @@ struct PatchQuad {
 
 impl PatchCache {
     /// Makes the cache hold the patches of `s` at `threshold`.
-    pub(super) fn prepare(&mut self, s: &MeshSurface, threshold: f32) {
+    pub(super) fn prepare(&mut self, level: Level, s: &MeshSurface, threshold: f32) {
         let key = (s.id, threshold.to_bits());
         if self.key == Some(key) {
             return;
@@ -517,25 +517,14 @@ impl PatchCache {
         }
         let (w, h) = (i64::from(s.width), i64::from(s.height));
         if w > 0 && h > 0 {
-            let n = (w - 1).max(0) as usize;
-            let (mut full, mut bc) = (vec![false; n], vec![false; n]);
+            classify_rows_at(level, s, threshold, &mut self.flags);
             let wu = w as usize;
             // The quads in drawing order (`draw_at`: row by row from the ring's top-left).
             for qr in -1..h {
                 let interior_row = (0..h - 1).contains(&qr);
-                if interior_row {
-                    let r = qr as usize;
-                    let (top, bottom) = (&s.z[r * wu..(r + 1) * wu], &s.z[(r + 1) * wu..]);
-                    classify_run(top, &bottom[..wu], threshold, &mut full, &mut bc);
-                    let flags = &mut self.flags[r * wu..r * wu + n];
-                    for ((f, &full), &bc) in flags.iter_mut().zip(&full).zip(&bc) {
-                        *f =
-                            if full { simd::FULL } else { 0 } | if bc { simd::SPLIT_BC } else { 0 };
-                    }
-                }
                 for qc in -1..w {
                     let interior = interior_row && (0..w - 1).contains(&qc);
-                    if interior && full[qc as usize] {
+                    if interior && self.flags[qr as usize * wu + qc as usize] & simd::FULL != 0 {
                         continue;
                     }
                     let Some(q) = classify(s, threshold, qc, qr) else {
@@ -669,24 +658,46 @@ impl PatchCache {
     }
 }
 
-/// The branch-free classification of a run of interior quads (it vectorizes): for the quads
-/// whose corners a, b are `top[i], top[i + 1]` and c, d `bottom[i], bottom[i + 1]`, whether
-/// each keeps both triangles (`full`) and whether it is split on the diagonal b–c.
-fn classify_run(top: &[f32], bottom: &[f32], threshold: f32, full: &mut [bool], bc: &mut [bool]) {
-    let it = top
-        .windows(2)
-        .zip(bottom.windows(2))
-        .zip(full.iter_mut().zip(bc.iter_mut()));
-    for ((t, b), (full, bc)) in it {
-        let (za, zbb, zc, zd) = (t[0], t[1], b[0], b[1]);
-        let split_bc = (zbb - zc).abs() < (za - zd).abs();
-        let valid = za > 0.0 && zbb > 0.0 && zc > 0.0 && zd > 0.0;
-        // Both triangles kept: split a–d keeps abd and adc, split b–c abc and bdc; each
-        // holds the diagonal (p, q) and one of the other corners (r, s).
-        let (p, q) = if split_bc { (zbb, zc) } else { (za, zd) };
-        let (r, s) = if split_bc { (za, zd) } else { (zbb, zc) };
-        *full = valid & !cut([p, q, r], threshold) & !cut([p, q, s], threshold);
-        *bc = split_bc;
+/// [`classify_rows`] compiled for `level`.
+#[allow(unsafe_code)]
+fn classify_rows_at(level: Level, s: &MeshSurface, threshold: f32, flags: &mut [u8]) {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn avx2(s: &MeshSurface, threshold: f32, flags: &mut [u8]) {
+        classify_rows(s, threshold, flags)
+    }
+    match level {
+        Level::Baseline => classify_rows(s, threshold, flags),
+        // SAFETY: `Avx2` comes only from `simd::available()`, which checked the CPU.
+        #[cfg(target_arch = "x86_64")]
+        Level::Avx2 => unsafe { avx2(s, threshold, flags) },
+    }
+}
+
+/// The classification of every interior quad, branch-free (it vectorizes): at its corner a's
+/// index, [`simd::FULL`] when it keeps both triangles and [`simd::SPLIT_BC`] when it is split
+/// on the diagonal b–c. `flags` has one entry per pixel; the last column and row stay 0.
+#[inline(always)]
+fn classify_rows(s: &MeshSurface, threshold: f32, flags: &mut [u8]) {
+    let (w, h) = (s.width as usize, s.height as usize);
+    if w < 2 || h < 2 {
+        return;
+    }
+    let n = w - 1;
+    for (r, out) in flags.chunks_exact_mut(w).take(h - 1).enumerate() {
+        let (top, bottom) = (&s.z[r * w..r * w + w], &s.z[(r + 1) * w..(r + 1) * w + w]);
+        let (ta, tb, ba, bb) = (&top[..n], &top[1..], &bottom[..n], &bottom[1..]);
+        for i in 0..n {
+            let (za, zbb, zc, zd) = (ta[i], tb[i], ba[i], bb[i]);
+            let split_bc = (zbb - zc).abs() < (za - zd).abs();
+            let valid = za > 0.0 && zbb > 0.0 && zc > 0.0 && zd > 0.0;
+            // Both triangles kept: split a–d keeps abd and adc, split b–c abc and bdc; each
+            // holds the diagonal (p, q) and one of the other corners (r, s).
+            let (p, q) = if split_bc { (zbb, zc) } else { (za, zd) };
+            let (r, t) = if split_bc { (za, zd) } else { (zbb, zc) };
+            let full = valid & !cut([p, q, r], threshold) & !cut([p, q, t], threshold);
+            out[i] = (u8::from(full) * simd::FULL) | (u8::from(split_bc) * simd::SPLIT_BC);
+        }
     }
 }
 
