@@ -302,6 +302,10 @@ pub struct MeshScratch {
     /// Test builds: draw every quad through the general per-triangle raster.
     #[cfg(test)]
     general_only: bool,
+    /// Test builds: the z-buffer of the last view before it was resolved (depth and colour of
+    /// every sample, so tests compare depths too, not only the output bytes).
+    #[cfg(test)]
+    last_keys: Vec<u64>,
 }
 
 impl Default for MeshScratch {
@@ -318,6 +322,8 @@ impl Default for MeshScratch {
             hits: Vec::new(),
             #[cfg(test)]
             general_only: false,
+            #[cfg(test)]
+            last_keys: Vec::new(),
         }
     }
 }
@@ -398,6 +404,8 @@ pub fn render_mesh_view(
             &mut target,
         );
     }
+    #[cfg(test)]
+    scratch.last_keys.clone_from(&scratch.keys);
     let valid = resolve_at(
         scratch.level,
         &mut scratch.keys,

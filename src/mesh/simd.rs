@@ -100,6 +100,48 @@ pub(crate) fn quads(
     }
 }
 
+/// The patch triangles of a view (vertex i of triangle t at `x[i][t], y[i][t]`, fixed point or
+/// [`super::UNUSABLE`], with 1/z `iz[i][t]`).
+pub(crate) struct PatchTris<'a> {
+    pub(crate) x: [&'a [i32]; 3],
+    pub(crate) y: [&'a [i32]; 3],
+    pub(crate) iz: [&'a [f32]; 3],
+}
+
+/// What [`patch_samples`] found for 8 patch triangles (see `topology::PatchSamples`).
+#[derive(Default)]
+pub(crate) struct PatchLanes {
+    pub(crate) state: [u32; LANES],
+    pub(crate) index: [[u32; LANES]; 2],
+    pub(crate) depth: [[u32; LANES]; 2],
+}
+
+/// The samples of the patch triangles `t..t + 8` (the scalar `topology::patch_sample`, lane
+/// by lane, with the same operations); `level` must not be [`Level::Baseline`]. Panics if
+/// the triangles are not all there.
+#[allow(unsafe_code)]
+pub(crate) fn patch_samples(
+    level: Level,
+    tris: &PatchTris<'_>,
+    t: usize,
+    width: u32,
+    height: u32,
+    out: &mut PatchLanes,
+) {
+    let len = (tris.x.iter().chain(&tris.y).map(|v| v.len()))
+        .chain(tris.iz.iter().map(|v| v.len()))
+        .min()
+        .unwrap_or(0);
+    assert!(t + LANES <= len, "patch triangles {t}.. are not all there");
+    match level {
+        Level::Baseline => unreachable!("the baseline level has no kernel"),
+        // SAFETY: `Avx2` comes only from `available()`, which checked that this CPU has it;
+        // the assertion above is the kernel's bounds precondition.
+        #[cfg(target_arch = "x86_64")]
+        Level::Avx2 => unsafe { avx2::patch_samples(tris, t, width, height, out) },
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod avx2 {
@@ -534,6 +576,163 @@ mod avx2 {
             second,
             _mm256_andnot_si256(second, not_split),
         ]
+    }
+
+    /// The patch kernel: see [`super::patch_samples`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX2, and `t + 8` must not exceed the length of any of the arrays.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn patch_samples(
+        tris: &super::PatchTris<'_>,
+        t: usize,
+        width: u32,
+        height: u32,
+        out: &mut super::PatchLanes,
+    ) {
+        let ones = _mm256_set1_epi32(-1);
+        let zero = _mm256_setzero_si256();
+        let one = _mm256_set1_epi32(1);
+        // SAFETY (every load): the caller's bound.
+        let v: [P; 3] = std::array::from_fn(|i| unsafe {
+            P {
+                x: load_i(tris.x[i], t),
+                y: load_i(tris.y[i], t),
+            }
+        });
+        let unusable_x = _mm256_set1_epi32(i32::MIN);
+        let unusable = _mm256_or_si256(
+            _mm256_or_si256(
+                _mm256_cmpeq_epi32(v[0].x, unusable_x),
+                _mm256_cmpeq_epi32(v[1].x, unusable_x),
+            ),
+            _mm256_cmpeq_epi32(v[2].x, unusable_x),
+        );
+        let min3 = |a, b, c| _mm256_min_epi32(_mm256_min_epi32(a, b), c);
+        let max3 = |a, b, c| _mm256_max_epi32(_mm256_max_epi32(a, b), c);
+        let round_up = _mm256_set1_epi32((1 << SUB_BITS) - 1);
+        let ceil_sample =
+            |v: __m256i| _mm256_srai_epi32::<{ SUB_BITS as i32 }>(_mm256_add_epi32(v, round_up));
+        let floor_sample = |v: __m256i| _mm256_srai_epi32::<{ SUB_BITS as i32 }>(v);
+        let c0u = ceil_sample(min3(v[0].x, v[1].x, v[2].x));
+        let c1u = floor_sample(max3(v[0].x, v[1].x, v[2].x));
+        let r0u = ceil_sample(min3(v[0].y, v[1].y, v[2].y));
+        let r1u = floor_sample(max3(v[0].y, v[1].y, v[2].y));
+        let c0 = _mm256_max_epi32(c0u, zero);
+        let c1 = _mm256_min_epi32(c1u, _mm256_set1_epi32(width as i32 - 1));
+        let r0 = _mm256_max_epi32(r0u, zero);
+        let r1 = _mm256_min_epi32(r1u, _mm256_set1_epi32(height as i32 - 1));
+        let empty = _mm256_or_si256(_mm256_cmpgt_epi32(c0, c1), _mm256_cmpgt_epi32(r0, r1));
+        let big = _mm256_or_si256(
+            _mm256_cmpgt_epi32(_mm256_sub_epi32(c1u, c0u), one),
+            _mm256_cmpgt_epi32(_mm256_sub_epi32(r1u, r0u), one),
+        );
+        let drawn = _mm256_andnot_si256(_mm256_or_si256(unusable, empty), ones);
+        let general = _mm256_and_si256(drawn, big);
+        let simple = _mm256_andnot_si256(big, drawn);
+        let three = _mm256_set1_epi32(3);
+        if mask(simple) == 0 {
+            store(&mut out.state, _mm256_and_si256(general, three));
+            return;
+        }
+        // Vertices relative to the box's first sample; the scalar raster's edge functions and
+        // biases (the edge opposite each vertex).
+        let (ox, oy) = (
+            _mm256_slli_epi32::<{ SUB_BITS as i32 }>(c0),
+            _mm256_slli_epi32::<{ SUB_BITS as i32 }>(r0),
+        );
+        let p: [P; 3] = std::array::from_fn(|i| P {
+            x: _mm256_sub_epi32(v[i].x, ox),
+            y: _mm256_sub_epi32(v[i].y, oy),
+        });
+        let b = [bias(p[1], p[2]), bias(p[2], p[0]), bias(p[0], p[1])];
+        let two_cols = _mm256_cmpgt_epi32(c1, c0);
+        let two_rows = _mm256_cmpgt_epi32(r1, r0);
+        let w_vec = _mm256_set1_epi32(width as i32);
+        let base = _mm256_add_epi32(_mm256_mullo_epi32(r0, w_vec), c0);
+        let test = |col: i32, row: i32, in_box: __m256i| {
+            let (px, py) = (
+                _mm256_set1_epi32(col << SUB_BITS),
+                _mm256_set1_epi32(row << SUB_BITS),
+            );
+            let e = [
+                edge(p[1], p[2], px, py),
+                edge(p[2], p[0], px, py),
+                edge(p[0], p[1], px, py),
+            ];
+            let bits = _mm256_or_si256(
+                _mm256_or_si256(_mm256_add_epi32(e[0], b[0]), _mm256_add_epi32(e[1], b[1])),
+                _mm256_add_epi32(e[2], b[2]),
+            );
+            (
+                e,
+                _mm256_andnot_si256(_mm256_srai_epi32::<31>(bits), in_box),
+            )
+        };
+        // Slots 0 and 1: a lane's first two covered samples in row-major order; three or more
+        // take the general path.
+        let mut slots = [([zero; 3], zero); 2];
+        let (mut has1, mut has2, mut more) = (zero, zero, zero);
+        for sample in 0..4 {
+            let (col, row) = (sample & 1, sample >> 1);
+            let mut in_box = simple;
+            if col == 1 {
+                in_box = _mm256_and_si256(in_box, two_cols);
+            }
+            if row == 1 {
+                in_box = _mm256_and_si256(in_box, two_rows);
+            }
+            if mask(in_box) == 0 {
+                continue;
+            }
+            let (e, inside) = test(col, row, in_box);
+            if mask(inside) == 0 {
+                continue;
+            }
+            let mut index = _mm256_add_epi32(base, _mm256_set1_epi32(col));
+            if row == 1 {
+                index = _mm256_add_epi32(index, w_vec);
+            }
+            let to0 = _mm256_andnot_si256(has1, inside);
+            let to1 = _mm256_and_si256(inside, _mm256_andnot_si256(has2, has1));
+            more = _mm256_or_si256(more, _mm256_and_si256(inside, has2));
+            has2 = _mm256_or_si256(has2, to1);
+            has1 = _mm256_or_si256(has1, to0);
+            for (slot, m) in slots.iter_mut().zip([to0, to1]) {
+                for (se, &ee) in slot.0.iter_mut().zip(&e) {
+                    *se = sel(m, ee, *se);
+                }
+                slot.1 = sel(m, index, slot.1);
+            }
+        }
+        // State: 3 for the general path, else the number of covered samples.
+        let count = _mm256_sub_epi32(_mm256_sub_epi32(zero, has1), has2);
+        let state = sel(
+            _mm256_or_si256(general, more),
+            three,
+            _mm256_and_si256(count, _mm256_and_si256(simple, three)),
+        );
+        store(&mut out.state, state);
+        // SAFETY: the caller's bound.
+        let iz: [__m256; 3] = std::array::from_fn(|i| unsafe { load_f(tris.iz[i], t) });
+        for (k, (e, index)) in slots.iter().enumerate() {
+            if mask(if k == 0 { has1 } else { has2 }) == 0 {
+                continue;
+            }
+            // The depth half of `Target::sample`, operation for operation.
+            let area = _mm256_cvtepi32_ps(_mm256_add_epi32(_mm256_add_epi32(e[0], e[1]), e[2]));
+            let a0 = _mm256_mul_ps(_mm256_cvtepi32_ps(e[0]), iz[0]);
+            let a1 = _mm256_mul_ps(_mm256_cvtepi32_ps(e[1]), iz[1]);
+            let a2 = _mm256_mul_ps(_mm256_cvtepi32_ps(e[2]), iz[2]);
+            let sum = _mm256_add_ps(_mm256_add_ps(a0, a1), a2);
+            let d = _mm256_div_ps(_mm256_set1_ps(1.0), _mm256_mul_ps(sum, area));
+            let z_inv = _mm256_mul_ps(_mm256_mul_ps(sum, sum), d);
+            store(&mut out.index[k], *index);
+            store(
+                &mut out.depth[k],
+                _mm256_xor_si256(_mm256_castps_si256(z_inv), ones),
+            );
+        }
     }
 
     /// Shading: the scalar `Target::sample`, operation for operation. Returns the depth half

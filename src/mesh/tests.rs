@@ -217,11 +217,14 @@ proptest! {
         let ko = kk.scaled(w, h, ow, oh);
         let m = translation([tx, 0.02, tz]) * rot_y(ry);
         let p = MeshParams::default();
-        let fast = render(&s, &m, &ko, ow, oh, &p, &mut MeshScratch::default(), 0);
+        let mut fast_scratch = MeshScratch::default();
+        let fast = render(&s, &m, &ko, ow, oh, &p, &mut fast_scratch, 0);
         let mut general = MeshScratch { general_only: true, ..MeshScratch::default() };
         let slow = render(&s, &m, &ko, ow, oh, &p, &mut general, 0);
         prop_assert_eq!(fast.valid, slow.valid);
         prop_assert!(fast.rgb == slow.rgb && fast.mask == slow.mask);
+        // The z-buffers too: every sample's depth bits, not only what the output shows.
+        prop_assert!(fast_scratch.last_keys == general.last_keys);
     }
 }
 
@@ -255,13 +258,14 @@ proptest! {
         let ko = kk.scaled(w, h, ow, oh);
         let m = translation([tx, 0.02, tz]) * rot_y(ry);
         let p = MeshParams::default();
-        let base = MeshScratch { level: simd::Level::Baseline, ..MeshScratch::default() };
-        let reference = render(&s, &m, &ko, ow, oh, &p, &mut { base }, 0);
+        let mut base = MeshScratch { level: simd::Level::Baseline, ..MeshScratch::default() };
+        let reference = render(&s, &m, &ko, ow, oh, &p, &mut base, 0);
         for level in simd::available() {
             let mut scratch = MeshScratch { level, ..MeshScratch::default() };
             let got = render(&s, &m, &ko, ow, oh, &p, &mut scratch, 7);
             prop_assert_eq!(got.valid, reference.valid, "level {:?}", level);
             prop_assert!(got.rgb == reference.rgb && got.mask == reference.mask, "level {:?}", level);
+            prop_assert!(scratch.last_keys == base.last_keys, "level {:?}: z-buffer", level);
         }
     }
 }

@@ -388,12 +388,24 @@ impl Ctx<'_> {
             "the patch cache does not follow the drawing order"
         );
         let patches = self.patches;
+        let found = &patches.samples;
         for t in entry.tris.clone() {
-            if !patches.drawn[t] {
+            let state = found.state[t];
+            if state == 0 {
                 continue;
             }
-            let (v, iz) = patches.triangle(t);
-            draw_triangle(target, self.view, &v, iz, Shade::Flat(patches.colour[t]));
+            #[cfg(test)]
+            let state = if target.general_only { GENERAL } else { state };
+            let colour = patches.colour[t];
+            if state == GENERAL {
+                let (v, iz) = patches.triangle(t);
+                draw_triangle(target, self.view, &v, iz, Shade::Flat(colour));
+                continue;
+            }
+            target.store(found.index[0][t] as usize, found.depth[0][t], colour);
+            if state == 2 {
+                target.store(found.index[1][t] as usize, found.depth[1][t], colour);
+            }
         }
     }
 }
@@ -471,9 +483,24 @@ pub(super) struct PatchCache {
     src: [Points; 3],
     /// Vertex i of every triangle projected into the last view ([`Projected`]'s layout).
     projected: [ProjectedPoints; 3],
-    /// Per triangle in the last view: every vertex usable and a sample in its bounding box.
-    drawn: Vec<bool>,
+    /// The triangles' samples in the last view.
+    samples: PatchSamples,
 }
+
+/// What the patch triangles cover in a view, found in one pass before drawing (8 triangles
+/// at a time where the CPU has AVX2): per triangle a state, 0 (nothing: a vertex unusable or
+/// no sample in its box), 1 or 2 (that many covered samples, in row-major order, with their
+/// z-buffer index and the depth half of their key) or [`GENERAL`] (draw it through the
+/// general raster: a box larger than 2×2 samples before clipping, or three or more samples).
+#[derive(Default)]
+struct PatchSamples {
+    state: Vec<u32>,
+    index: [Vec<u32>; 2],
+    depth: [Vec<u32>; 2],
+}
+
+/// [`PatchSamples`] state: the triangle goes through the general raster.
+const GENERAL: u32 = 3;
 
 /// Points in the source camera frame, one array per coordinate.
 #[derive(Default)]
@@ -558,13 +585,12 @@ impl PatchCache {
             );
         }
         let [p0, p1, p2] = &self.projected;
-        find_drawn(
-            level,
-            [&p0.x, &p1.x, &p2.x],
-            [&p0.y, &p1.y, &p2.y],
-            view,
-            &mut self.drawn,
-        );
+        let tris = simd::PatchTris {
+            x: [&p0.x, &p1.x, &p2.x],
+            y: [&p0.y, &p1.y, &p2.y],
+            iz: [&p0.iz, &p1.iz, &p2.iz],
+        };
+        patch_samples(level, &tris, view, &mut self.samples);
     }
 
     /// Patch triangle `t` as [`PatchCache::project`] left it: fixed-point vertices and 1/z.
@@ -701,43 +727,105 @@ fn classify_rows(s: &MeshSurface, threshold: f32, flags: &mut [u8]) {
     }
 }
 
-/// [`drawn_flags`] compiled for `level`.
-#[allow(unsafe_code)]
-fn find_drawn(level: Level, x: [&[i32]; 3], y: [&[i32]; 3], view: &View, out: &mut Vec<bool>) {
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    fn avx2(x: [&[i32]; 3], y: [&[i32]; 3], view: &View, out: &mut Vec<bool>) {
-        drawn_flags(x, y, view, out)
+/// Fills `out` for the patch triangles `tris` on the view's grid: groups of 8 through the
+/// kernel at `level`, the rest (and every triangle at the baseline level) through
+/// [`patch_sample`].
+fn patch_samples(level: Level, tris: &simd::PatchTris<'_>, view: &View, out: &mut PatchSamples) {
+    let n = tris.x[0].len();
+    out.state.resize(n, 0);
+    for v in out.index.iter_mut().chain(&mut out.depth) {
+        v.resize(n, 0);
     }
-    match level {
-        Level::Baseline => drawn_flags(x, y, view, out),
-        // SAFETY: `Avx2` comes only from `simd::available()`, which checked the CPU.
-        #[cfg(target_arch = "x86_64")]
-        Level::Avx2 => unsafe { avx2(x, y, view, out) },
+    let (width, height) = (view.width, view.height);
+    let mut t = 0;
+    if level != Level::Baseline {
+        let mut lanes = simd::PatchLanes::default();
+        while t + LANES <= n {
+            simd::patch_samples(level, tris, t, width, height, &mut lanes);
+            out.state[t..t + LANES].copy_from_slice(&lanes.state);
+            for k in 0..2 {
+                out.index[k][t..t + LANES].copy_from_slice(&lanes.index[k]);
+                out.depth[k][t..t + LANES].copy_from_slice(&lanes.depth[k]);
+            }
+            t += LANES;
+        }
+    }
+    for t in t..n {
+        let v = std::array::from_fn(|i| (tris.x[i][t], tris.y[i][t]));
+        let iz = std::array::from_fn(|i| tris.iz[i][t]);
+        let (state, index, depth) = patch_sample(v, iz, width, height);
+        out.state[t] = state;
+        for k in 0..2 {
+            out.index[k][t] = index[k];
+            out.depth[k][t] = depth[k];
+        }
     }
 }
 
-/// Per triangle (fixed-point vertex i at `x[i][t], y[i][t]`): whether every vertex is usable
-/// and its [`crate::mesh::raster::sample_box`] on the view's grid holds a sample (branch-free,
-/// so it vectorizes; the triangles it passes are drawn through the general path, which
-/// computes the same box).
-#[inline(always)]
-fn drawn_flags(x: [&[i32]; 3], y: [&[i32]; 3], view: &View, out: &mut Vec<bool>) {
-    let n = x[0].len();
-    out.resize(n, false);
-    let (w1, h1) = (view.width as i32 - 1, view.height as i32 - 1);
-    let sub = SUB as i32;
-    let (x0, x1, x2) = (&x[0][..n], &x[1][..n], &x[2][..n]);
-    let (y0, y1, y2) = (&y[0][..n], &y[1][..n], &y[2][..n]);
-    for (t, o) in out.iter_mut().enumerate() {
-        let (a, b, c) = (x0[t], x1[t], x2[t]);
-        let usable = (a != UNUSABLE) & (b != UNUSABLE) & (c != UNUSABLE);
-        let (min_x, max_x) = (a.min(b).min(c), a.max(b).max(c));
-        let (min_y, max_y) = (y0[t].min(y1[t]).min(y2[t]), y0[t].max(y1[t]).max(y2[t]));
-        let c0 = (min_x.wrapping_add(sub - 1) >> SUB_BITS).max(0);
-        let c1 = (max_x >> SUB_BITS).min(w1);
-        let r0 = (min_y.wrapping_add(sub - 1) >> SUB_BITS).max(0);
-        let r1 = (max_y >> SUB_BITS).min(h1);
-        *o = usable & (c0 <= c1) & (r0 <= r1);
+/// One patch triangle's [`PatchSamples`] entry: state, z-buffer indices and depth halves of
+/// the keys. The edge functions are the general raster's (in i32, relative to the box's
+/// first sample: the box before clipping holds at most 2×2 samples, so they fit), and the
+/// depth is [`super::Target::sample`]'s, operation for operation.
+fn patch_sample(
+    v: [(i32, i32); 3],
+    iz: [f32; 3],
+    width: u32,
+    height: u32,
+) -> (u32, [u32; 2], [u32; 2]) {
+    let none = (0, [0; 2], [0; 2]);
+    if v.iter().any(|p| p.0 == UNUSABLE) {
+        return none;
     }
+    let sub = SUB as i32;
+    let (min_x, max_x) = (
+        v[0].0.min(v[1].0).min(v[2].0),
+        v[0].0.max(v[1].0).max(v[2].0),
+    );
+    let (min_y, max_y) = (
+        v[0].1.min(v[1].1).min(v[2].1),
+        v[0].1.max(v[1].1).max(v[2].1),
+    );
+    let (c0u, c1u) = ((min_x + sub - 1) >> SUB_BITS, max_x >> SUB_BITS);
+    let (r0u, r1u) = ((min_y + sub - 1) >> SUB_BITS, max_y >> SUB_BITS);
+    let (c0, c1) = (c0u.max(0), c1u.min(width as i32 - 1));
+    let (r0, r1) = (r0u.max(0), r1u.min(height as i32 - 1));
+    if c0 > c1 || r0 > r1 {
+        return none;
+    }
+    if c1u - c0u > 1 || r1u - r0u > 1 {
+        return (GENERAL, [0; 2], [0; 2]);
+    }
+    let (ox, oy) = (c0 << SUB_BITS, r0 << SUB_BITS);
+    let p = v.map(|(x, y)| (x - ox, y - oy));
+    let b = [bias32(p[1], p[2]), bias32(p[2], p[0]), bias32(p[0], p[1])];
+    let (mut n, mut index, mut depth) = (0, [0u32; 2], [0u32; 2]);
+    for row in 0..=(r1 - r0) {
+        for col in 0..=(c1 - c0) {
+            let q = (col << SUB_BITS, row << SUB_BITS);
+            let e = [
+                edge32(p[1], p[2], q),
+                edge32(p[2], p[0], q),
+                edge32(p[0], p[1], q),
+            ];
+            if ((e[0] + b[0]) | (e[1] + b[1]) | (e[2] + b[2])) < 0 {
+                continue;
+            }
+            if n == 2 {
+                return (GENERAL, [0; 2], [0; 2]);
+            }
+            let area = (e[0] + e[1] + e[2]) as f32;
+            let a = [
+                e[0] as f32 * iz[0],
+                e[1] as f32 * iz[1],
+                e[2] as f32 * iz[2],
+            ];
+            let sum = a[0] + a[1] + a[2];
+            let d = 1.0 / (sum * area);
+            let z_inv = sum * sum * d;
+            index[n] = ((r0 + row) as u32) * width + (c0 + col) as u32;
+            depth[n] = u32::MAX.saturating_sub(z_inv.to_bits());
+            n += 1;
+        }
+    }
+    (n as u32, index, depth)
 }
