@@ -706,7 +706,20 @@ fn resolve_at(
         rgb_out: &mut [u8],
         mask_out: &mut [u8],
     ) -> u64 {
-        resolve(keys, sx, sy, width, height, rgb_out, mask_out)
+        if (sx, sy) != (1, 1) {
+            return resolve(keys, sx, sy, width, height, rgb_out, mask_out);
+        }
+        let (valid, done) = simd::resolve_groups(simd::Level::Avx2, keys, rgb_out, mask_out);
+        valid
+            + resolve(
+                &mut keys[done..],
+                1,
+                1,
+                1,
+                (width as usize * height as usize - done) as u32,
+                &mut rgb_out[3 * done..],
+                &mut mask_out[done..],
+            )
     }
     match level {
         simd::Level::Baseline => resolve(keys, sx, sy, width, height, rgb_out, mask_out),

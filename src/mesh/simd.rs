@@ -142,6 +142,44 @@ pub(crate) fn patch_samples(
     }
 }
 
+/// The resolve pass without supersampling, 8 samples at a time from the start (the
+/// caller's scalar loop does the rest): writes each sample's RGB (black when empty) and mask
+/// and resets its key to empty. Returns the number of valid samples and of samples done;
+/// `level` must not be [`Level::Baseline`]. Panics if the outputs do not match `keys`.
+#[allow(unsafe_code)]
+pub(crate) fn resolve_groups(
+    level: Level,
+    keys: &mut [u64],
+    rgb_out: &mut [u8],
+    mask_out: &mut [u8],
+) -> (u64, usize) {
+    assert!(rgb_out.len() == 3 * keys.len() && mask_out.len() == keys.len());
+    match level {
+        Level::Baseline => unreachable!("the baseline level has no kernel"),
+        // SAFETY: `Avx2` comes only from `available()`, which checked that this CPU has it;
+        // the assertion above is the kernel's bounds precondition.
+        #[cfg(target_arch = "x86_64")]
+        Level::Avx2 => unsafe { avx2::resolve_groups(keys, rgb_out, mask_out) },
+    }
+}
+
+/// Byte i of entry m is bit i of m: 8 mask bits as 8 mask bytes.
+const SPREAD: [u64; 256] = {
+    let mut t = [0u64; 256];
+    let mut m = 0;
+    while m < 256 {
+        let mut i = 0;
+        while i < 8 {
+            if m >> i & 1 != 0 {
+                t[m] |= 1 << (8 * i);
+            }
+            i += 1;
+        }
+        m += 1;
+    }
+    t
+};
+
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod avx2 {
@@ -733,6 +771,57 @@ mod avx2 {
                 _mm256_xor_si256(_mm256_castps_si256(z_inv), ones),
             );
         }
+    }
+
+    /// [`super::resolve_groups`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX2; `rgb_out` holds 3 and `mask_out` 1 byte per key.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn resolve_groups(
+        keys: &mut [u64],
+        rgb_out: &mut [u8],
+        mask_out: &mut [u8],
+    ) -> (u64, usize) {
+        let empty = _mm256_set1_epi64x(-1);
+        // Low dwords of 4 u64 to the low half; then bytes 0–2 of each dword packed per lane.
+        let low_dwords = _mm256_setr_epi32(0, 2, 4, 6, 1, 3, 5, 7);
+        let rgb_bytes = _mm256_setr_epi8(
+            0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, -1, -1, -1, -1, 0, 1, 2, 4, 5, 6, 8, 9, 10, 12,
+            13, 14, -1, -1, -1, -1,
+        );
+        let (mut valid, mut i) = (0u64, 0usize);
+        // Each group writes 28 RGB bytes (the last 4 rewritten by the next group or the
+        // caller's loop), so it stops while 32 remain.
+        while i + 8 <= keys.len() && 3 * i + 32 <= rgb_out.len() {
+            // SAFETY: i + 8 ≤ keys.len(); unaligned loads and stores.
+            let (k0, k1) = unsafe {
+                let p = keys.as_mut_ptr().add(i).cast::<__m256i>();
+                let k = (_mm256_loadu_si256(p), _mm256_loadu_si256(p.add(1)));
+                _mm256_storeu_si256(p, empty);
+                _mm256_storeu_si256(p.add(1), empty);
+                k
+            };
+            let (e0, e1) = (_mm256_cmpeq_epi64(k0, empty), _mm256_cmpeq_epi64(k1, empty));
+            let lo = _mm256_permutevar8x32_epi32(_mm256_andnot_si256(e0, k0), low_dwords);
+            let hi = _mm256_permutevar8x32_epi32(_mm256_andnot_si256(e1, k1), low_dwords);
+            let colours = _mm256_permute2x128_si256::<0x20>(lo, hi);
+            let packed = _mm256_shuffle_epi8(colours, rgb_bytes);
+            // SAFETY: 3i + 32 ≤ rgb_out.len(); i + 8 ≤ mask_out.len() (= keys.len()).
+            unsafe {
+                let out = rgb_out.as_mut_ptr().add(3 * i);
+                _mm_storeu_si128(out.cast(), _mm256_castsi256_si128(packed));
+                _mm_storeu_si128(out.add(12).cast(), _mm256_extracti128_si256::<1>(packed));
+            }
+            let empty_bits = (_mm256_movemask_pd(_mm256_castsi256_pd(e0))
+                | _mm256_movemask_pd(_mm256_castsi256_pd(e1)) << 4)
+                as usize;
+            let hit_bits = !empty_bits & 0xff;
+            mask_out[i..i + 8].copy_from_slice(&super::SPREAD[hit_bits].to_le_bytes());
+            valid += u64::from(hit_bits.count_ones());
+            i += 8;
+        }
+        (valid, i)
     }
 
     /// Shading: the scalar `Target::sample`, operation for operation. Returns the depth half
