@@ -338,17 +338,8 @@ mod avx2 {
         // SAFETY (every `corners_*` call): the caller's bound.
         let [xa, xb, xc, xd] = unsafe { corners_i(chunk, chunk.x, qc) };
         let [ya, yb, yc, yd] = unsafe { corners_i(chunk, chunk.y, qc) };
-        let unusable_x = _mm256_set1_epi32(i32::MIN);
-        let unusable = _mm256_or_si256(
-            _mm256_or_si256(
-                _mm256_cmpeq_epi32(xa, unusable_x),
-                _mm256_cmpeq_epi32(xb, unusable_x),
-            ),
-            _mm256_or_si256(
-                _mm256_cmpeq_epi32(xc, unusable_x),
-                _mm256_cmpeq_epi32(xd, unusable_x),
-            ),
-        );
+        // An unusable vertex (x = i32::MIN) needs no test of its own: with a usable one its
+        // box is far larger than 2×2 (`big`), with none it is empty.
         let min4 = |a, b, c, d| _mm256_min_epi32(_mm256_min_epi32(a, b), _mm256_min_epi32(c, d));
         let max4 = |a, b, c, d| _mm256_max_epi32(_mm256_max_epi32(a, b), _mm256_max_epi32(c, d));
         let round_up = _mm256_set1_epi32((1 << SUB_BITS) - 1);
@@ -376,10 +367,10 @@ mod avx2 {
             _mm256_cmpgt_epi32(_mm256_sub_epi32(c1u, c0u), one),
             _mm256_cmpgt_epi32(_mm256_sub_epi32(r1u, r0u), one),
         );
-        // Fallback: not full, or unusable, or (not empty and big).
+        // Fallback: not full, or (not empty and big).
         let fallback = _mm256_or_si256(
             _mm256_xor_si256(full, ones),
-            _mm256_or_si256(unusable, _mm256_andnot_si256(empty, big)),
+            _mm256_andnot_si256(empty, big),
         );
         let simple = _mm256_andnot_si256(_mm256_or_si256(fallback, empty), ones);
         out.full = mask(full);
@@ -856,13 +847,44 @@ mod avx2 {
         let c2 = sel(m2, cd, cc);
         let byte = _mm256_set1_epi32(0xff);
         let magic = _mm256_set1_ps(8_388_608.0);
-        let channel = |shift: i32| {
-            let f = |c: __m256i| {
-                _mm256_cvtepi32_ps(_mm256_and_si256(
-                    _mm256_srlv_epi32(c, _mm256_set1_epi32(shift)),
-                    byte,
-                ))
-            };
+        // Byte k of each colour as a dword (the colours' top byte is 0).
+        let channel = |k: i8| {
+            let z = -1i8;
+            let pick = _mm256_setr_epi8(
+                k,
+                z,
+                z,
+                z,
+                k + 4,
+                z,
+                z,
+                z,
+                k + 8,
+                z,
+                z,
+                z,
+                k + 12,
+                z,
+                z,
+                z,
+                k,
+                z,
+                z,
+                z,
+                k + 4,
+                z,
+                z,
+                z,
+                k + 8,
+                z,
+                z,
+                z,
+                k + 12,
+                z,
+                z,
+                z,
+            );
+            let f = |c: __m256i| _mm256_cvtepi32_ps(_mm256_shuffle_epi8(c, pick));
             let val = _mm256_mul_ps(
                 _mm256_add_ps(
                     _mm256_add_ps(_mm256_mul_ps(a0, f(c0)), _mm256_mul_ps(a1, f(c1))),
@@ -873,11 +895,8 @@ mod avx2 {
             _mm256_and_si256(_mm256_castps_si256(_mm256_add_ps(val, magic)), byte)
         };
         let rgb = _mm256_or_si256(
-            _mm256_or_si256(
-                channel(0),
-                _mm256_sllv_epi32(channel(8), _mm256_set1_epi32(8)),
-            ),
-            _mm256_sllv_epi32(channel(16), _mm256_set1_epi32(16)),
+            _mm256_or_si256(channel(0), _mm256_slli_epi32::<8>(channel(1))),
+            _mm256_slli_epi32::<16>(channel(2)),
         );
         (depth, rgb)
     }
