@@ -619,9 +619,8 @@ mod avx2 {
         height: u32,
         out: &mut super::PatchLanes,
     ) {
-        let ones = _mm256_set1_epi32(-1);
         let zero = _mm256_setzero_si256();
-        let one = _mm256_set1_epi32(1);
+        let three = _mm256_set1_epi32(3);
         // SAFETY (every load): the caller's bound.
         let v: [P; 3] = std::array::from_fn(|i| unsafe {
             P {
@@ -629,6 +628,53 @@ mod avx2 {
                 y: load_i(tris.y[i], t),
             }
         });
+        let bx = patch_box(&v, width, height);
+        if mask(bx.simple) == 0 {
+            store(&mut out.state, _mm256_and_si256(bx.general, three));
+            return;
+        }
+        let found = patch_slots(&v, &bx, width);
+        // State: 3 for the general path, else the number of covered samples.
+        let count = _mm256_sub_epi32(_mm256_sub_epi32(zero, found.has[0]), found.has[1]);
+        let state = sel(
+            _mm256_or_si256(bx.general, found.more),
+            three,
+            _mm256_and_si256(count, _mm256_and_si256(bx.simple, three)),
+        );
+        store(&mut out.state, state);
+        // SAFETY: the caller's bound.
+        let iz: [__m256; 3] = std::array::from_fn(|i| unsafe { load_f(tris.iz[i], t) });
+        for (k, (e, index)) in found.slots.iter().enumerate() {
+            if mask(found.has[k]) != 0 {
+                store(&mut out.index[k], *index);
+                store(&mut out.depth[k], flat_depth(e, iz));
+            }
+        }
+    }
+
+    /// The sample box of 8 patch triangles (the scalar `topology::patch_sample`'s).
+    struct PatchBox {
+        /// First column and row, clipped to the grid.
+        c0: __m256i,
+        r0: __m256i,
+        /// Whether the clipped box has a second column, a second row.
+        two_cols: __m256i,
+        two_rows: __m256i,
+        /// Lanes for the general raster: usable, a sample in the clipped box, and more than
+        /// 2×2 before clipping.
+        general: __m256i,
+        /// Lanes for the kernel: usable, a sample in the box, at most 2×2 before clipping.
+        simple: __m256i,
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn patch_box(v: &[P; 3], width: u32, height: u32) -> PatchBox {
+        let (ones, zero, one) = (
+            _mm256_set1_epi32(-1),
+            _mm256_setzero_si256(),
+            _mm256_set1_epi32(1),
+        );
         let unusable_x = _mm256_set1_epi32(i32::MIN);
         let unusable = _mm256_or_si256(
             _mm256_or_si256(
@@ -657,29 +703,62 @@ mod avx2 {
             _mm256_cmpgt_epi32(_mm256_sub_epi32(r1u, r0u), one),
         );
         let drawn = _mm256_andnot_si256(_mm256_or_si256(unusable, empty), ones);
-        let general = _mm256_and_si256(drawn, big);
-        let simple = _mm256_andnot_si256(big, drawn);
-        let three = _mm256_set1_epi32(3);
-        if mask(simple) == 0 {
-            store(&mut out.state, _mm256_and_si256(general, three));
-            return;
+        PatchBox {
+            c0,
+            r0,
+            two_cols: _mm256_cmpgt_epi32(c1, c0),
+            two_rows: _mm256_cmpgt_epi32(r1, r0),
+            general: _mm256_and_si256(drawn, big),
+            simple: _mm256_andnot_si256(big, drawn),
         }
-        // Vertices relative to the box's first sample; the scalar raster's edge functions and
-        // biases (the edge opposite each vertex).
+    }
+
+    /// What the edge tests of 8 patch triangles found.
+    struct PatchSlots {
+        /// Per slot (a lane's first and second covered sample in row-major order): the edge
+        /// functions and the z-buffer index.
+        slots: [([__m256i; 3], __m256i); 2],
+        /// Lanes with a sample in slot 0, slot 1.
+        has: [__m256i; 2],
+        /// Lanes with three or more (for the general path).
+        more: __m256i,
+    }
+
+    /// The edge tests of the box samples of the simple lanes: the scalar raster's edge
+    /// functions and biases (the edge opposite each vertex), relative to the box's first
+    /// sample.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn patch_slots(v: &[P; 3], bx: &PatchBox, width: u32) -> PatchSlots {
+        let zero = _mm256_setzero_si256();
         let (ox, oy) = (
-            _mm256_slli_epi32::<{ SUB_BITS as i32 }>(c0),
-            _mm256_slli_epi32::<{ SUB_BITS as i32 }>(r0),
+            _mm256_slli_epi32::<{ SUB_BITS as i32 }>(bx.c0),
+            _mm256_slli_epi32::<{ SUB_BITS as i32 }>(bx.r0),
         );
         let p: [P; 3] = std::array::from_fn(|i| P {
             x: _mm256_sub_epi32(v[i].x, ox),
             y: _mm256_sub_epi32(v[i].y, oy),
         });
         let b = [bias(p[1], p[2]), bias(p[2], p[0]), bias(p[0], p[1])];
-        let two_cols = _mm256_cmpgt_epi32(c1, c0);
-        let two_rows = _mm256_cmpgt_epi32(r1, r0);
         let w_vec = _mm256_set1_epi32(width as i32);
-        let base = _mm256_add_epi32(_mm256_mullo_epi32(r0, w_vec), c0);
-        let test = |col: i32, row: i32, in_box: __m256i| {
+        let base = _mm256_add_epi32(_mm256_mullo_epi32(bx.r0, w_vec), bx.c0);
+        let mut found = PatchSlots {
+            slots: [([zero; 3], zero); 2],
+            has: [zero; 2],
+            more: zero,
+        };
+        for sample in 0..4 {
+            let (col, row) = (sample & 1, sample >> 1);
+            let mut in_box = bx.simple;
+            if col == 1 {
+                in_box = _mm256_and_si256(in_box, bx.two_cols);
+            }
+            if row == 1 {
+                in_box = _mm256_and_si256(in_box, bx.two_rows);
+            }
+            if mask(in_box) == 0 {
+                continue;
+            }
             let (px, py) = (
                 _mm256_set1_epi32(col << SUB_BITS),
                 _mm256_set1_epi32(row << SUB_BITS),
@@ -693,28 +772,7 @@ mod avx2 {
                 _mm256_or_si256(_mm256_add_epi32(e[0], b[0]), _mm256_add_epi32(e[1], b[1])),
                 _mm256_add_epi32(e[2], b[2]),
             );
-            (
-                e,
-                _mm256_andnot_si256(_mm256_srai_epi32::<31>(bits), in_box),
-            )
-        };
-        // Slots 0 and 1: a lane's first two covered samples in row-major order; three or more
-        // take the general path.
-        let mut slots = [([zero; 3], zero); 2];
-        let (mut has1, mut has2, mut more) = (zero, zero, zero);
-        for sample in 0..4 {
-            let (col, row) = (sample & 1, sample >> 1);
-            let mut in_box = simple;
-            if col == 1 {
-                in_box = _mm256_and_si256(in_box, two_cols);
-            }
-            if row == 1 {
-                in_box = _mm256_and_si256(in_box, two_rows);
-            }
-            if mask(in_box) == 0 {
-                continue;
-            }
-            let (e, inside) = test(col, row, in_box);
+            let inside = _mm256_andnot_si256(_mm256_srai_epi32::<31>(bits), in_box);
             if mask(inside) == 0 {
                 continue;
             }
@@ -722,46 +780,34 @@ mod avx2 {
             if row == 1 {
                 index = _mm256_add_epi32(index, w_vec);
             }
+            let [has1, has2] = found.has;
             let to0 = _mm256_andnot_si256(has1, inside);
             let to1 = _mm256_and_si256(inside, _mm256_andnot_si256(has2, has1));
-            more = _mm256_or_si256(more, _mm256_and_si256(inside, has2));
-            has2 = _mm256_or_si256(has2, to1);
-            has1 = _mm256_or_si256(has1, to0);
-            for (slot, m) in slots.iter_mut().zip([to0, to1]) {
+            found.more = _mm256_or_si256(found.more, _mm256_and_si256(inside, has2));
+            found.has = [_mm256_or_si256(has1, to0), _mm256_or_si256(has2, to1)];
+            for (slot, m) in found.slots.iter_mut().zip([to0, to1]) {
                 for (se, &ee) in slot.0.iter_mut().zip(&e) {
                     *se = sel(m, ee, *se);
                 }
                 slot.1 = sel(m, index, slot.1);
             }
         }
-        // State: 3 for the general path, else the number of covered samples.
-        let count = _mm256_sub_epi32(_mm256_sub_epi32(zero, has1), has2);
-        let state = sel(
-            _mm256_or_si256(general, more),
-            three,
-            _mm256_and_si256(count, _mm256_and_si256(simple, three)),
-        );
-        store(&mut out.state, state);
-        // SAFETY: the caller's bound.
-        let iz: [__m256; 3] = std::array::from_fn(|i| unsafe { load_f(tris.iz[i], t) });
-        for (k, (e, index)) in slots.iter().enumerate() {
-            if mask(if k == 0 { has1 } else { has2 }) == 0 {
-                continue;
-            }
-            // The depth half of `Target::sample`, operation for operation.
-            let area = _mm256_cvtepi32_ps(_mm256_add_epi32(_mm256_add_epi32(e[0], e[1]), e[2]));
-            let a0 = _mm256_mul_ps(_mm256_cvtepi32_ps(e[0]), iz[0]);
-            let a1 = _mm256_mul_ps(_mm256_cvtepi32_ps(e[1]), iz[1]);
-            let a2 = _mm256_mul_ps(_mm256_cvtepi32_ps(e[2]), iz[2]);
-            let sum = _mm256_add_ps(_mm256_add_ps(a0, a1), a2);
-            let d = _mm256_div_ps(_mm256_set1_ps(1.0), _mm256_mul_ps(sum, area));
-            let z_inv = _mm256_mul_ps(_mm256_mul_ps(sum, sum), d);
-            store(&mut out.index[k], *index);
-            store(
-                &mut out.depth[k],
-                _mm256_xor_si256(_mm256_castps_si256(z_inv), ones),
-            );
-        }
+        found
+    }
+
+    /// The depth half of `Target::sample`'s key for edge functions `e` and vertex 1/z `iz`,
+    /// operation for operation.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn flat_depth(e: &[__m256i; 3], iz: [__m256; 3]) -> __m256i {
+        let area = _mm256_cvtepi32_ps(_mm256_add_epi32(_mm256_add_epi32(e[0], e[1]), e[2]));
+        let a0 = _mm256_mul_ps(_mm256_cvtepi32_ps(e[0]), iz[0]);
+        let a1 = _mm256_mul_ps(_mm256_cvtepi32_ps(e[1]), iz[1]);
+        let a2 = _mm256_mul_ps(_mm256_cvtepi32_ps(e[2]), iz[2]);
+        let sum = _mm256_add_ps(_mm256_add_ps(a0, a1), a2);
+        let d = _mm256_div_ps(_mm256_set1_ps(1.0), _mm256_mul_ps(sum, area));
+        let z_inv = _mm256_mul_ps(_mm256_mul_ps(sum, sum), d);
+        _mm256_xor_si256(_mm256_castps_si256(z_inv), _mm256_set1_epi32(-1))
     }
 
     /// [`super::resolve_groups`].
