@@ -639,12 +639,8 @@ impl Target<'_> {
         {
             self.hits[idx] += 1;
         }
-        let a = [e[0] * iz[0], e[1] * iz[1], e[2] * iz[2]];
-        let sum = a[0] + a[1] + a[2];
-        // One division for both quotients: 1/z = sum / area, colour = Σ a·c / sum.
-        let d = 1.0 / (sum * area);
-        let z_inv = sum * sum * d;
-        let depth_key = u64::from(u32::MAX.saturating_sub(z_inv.to_bits())) << 32;
+        let (a, d, depth) = depth_of(e, area, iz);
+        let depth_key = u64::from(depth) << 32;
         let slot = &mut self.keys[idx];
         if depth_key >= (*slot & DEPTH_HALF) {
             return;
@@ -685,6 +681,20 @@ impl Target<'_> {
     }
 }
 
+/// The depth half of a sample's key (`u32::MAX − bits(1/z)`) for barycentric weights `e`
+/// summing to `area` and vertex 1/z `iz`, with the terms [`Target::sample`] shades colour
+/// from: `a = e·iz` and `d = 1 / (Σa · area)`. Every scalar path computes depth here, and the
+/// AVX2 kernels with the same operations in the same order.
+#[inline(always)]
+pub(crate) fn depth_of(e: [f32; 3], area: f32, iz: [f32; 3]) -> ([f32; 3], f32, u32) {
+    let a = [e[0] * iz[0], e[1] * iz[1], e[2] * iz[2]];
+    let sum = a[0] + a[1] + a[2];
+    // One division for both quotients: 1/z = sum / area, colour = Σ a·c / sum.
+    let d = 1.0 / (sum * area);
+    let z_inv = sum * sum * d;
+    (a, d, u32::MAX.saturating_sub(z_inv.to_bits()))
+}
+
 /// [`resolve`] compiled for `level`.
 #[allow(unsafe_code, clippy::too_many_arguments)]
 fn resolve_at(
@@ -714,12 +724,8 @@ fn resolve_at(
         }
         let (valid, done) = simd::resolve_groups(simd::Level::Avx2, keys, rgb_out, mask_out);
         valid
-            + resolve(
+            + resolve_samples(
                 &mut keys[done..],
-                1,
-                1,
-                1,
-                (width as usize * height as usize - done) as u32,
                 &mut rgb_out[3 * done..],
                 &mut mask_out[done..],
             )
@@ -744,22 +750,10 @@ fn resolve(
     rgb_out: &mut [u8],
     mask_out: &mut [u8],
 ) -> u64 {
-    let mut valid = 0u64;
     if (sx, sy) == (1, 1) {
-        for ((slot, rgb), m) in keys
-            .iter_mut()
-            .zip(rgb_out.chunks_exact_mut(3))
-            .zip(mask_out.iter_mut())
-        {
-            let key = std::mem::replace(slot, EMPTY);
-            let hit = key != EMPTY;
-            let c = (key as u32) & 0u32.wrapping_sub(u32::from(hit));
-            rgb.copy_from_slice(&c.to_le_bytes()[..3]);
-            *m = u8::from(hit);
-            valid += u64::from(hit);
-        }
-        return valid;
+        return resolve_samples(keys, rgb_out, mask_out);
     }
+    let mut valid = 0u64;
     let (w, sx, sy) = (width as usize, sx as usize, sy as usize);
     let ws = w * sx;
     let needed = (sx * sy) as u32;
@@ -792,6 +786,25 @@ fn resolve(
             mask_out[pix] = u8::from(hit);
             valid += u64::from(hit);
         }
+    }
+    valid
+}
+
+/// [`resolve`] without supersampling: one sample a pixel.
+#[inline(always)]
+fn resolve_samples(keys: &mut [u64], rgb_out: &mut [u8], mask_out: &mut [u8]) -> u64 {
+    let mut valid = 0u64;
+    for ((slot, rgb), m) in keys
+        .iter_mut()
+        .zip(rgb_out.chunks_exact_mut(3))
+        .zip(mask_out.iter_mut())
+    {
+        let key = std::mem::replace(slot, EMPTY);
+        let hit = key != EMPTY;
+        let c = (key as u32) & 0u32.wrapping_sub(u32::from(hit));
+        rgb.copy_from_slice(&c.to_le_bytes()[..3]);
+        *m = u8::from(hit);
+        valid += u64::from(hit);
     }
     valid
 }

@@ -108,17 +108,24 @@ pub(crate) struct PatchTris<'a> {
     pub(crate) iz: [&'a [f32]; 3],
 }
 
-/// What [`patch_samples`] found for 8 patch triangles (see `topology::PatchSamples`).
+/// What the patch triangles cover in a view, found in one pass before drawing: per triangle
+/// a state, 0 (nothing: a vertex unusable or no sample in its box), 1 or 2 (that many
+/// covered samples, in row-major order, with their z-buffer index and the depth half of their
+/// key) or [`PATCH_GENERAL`] (draw it through the general raster: a box larger than 2×2
+/// samples before clipping, or three or more samples).
 #[derive(Default)]
-pub(crate) struct PatchLanes {
-    pub(crate) state: [u32; LANES],
-    pub(crate) index: [[u32; LANES]; 2],
-    pub(crate) depth: [[u32; LANES]; 2],
+pub(crate) struct PatchSamples {
+    pub(crate) state: Vec<u32>,
+    pub(crate) index: [Vec<u32>; 2],
+    pub(crate) depth: [Vec<u32>; 2],
 }
 
-/// The samples of the patch triangles `t..t + 8` (the scalar `topology::patch_sample`, lane
-/// by lane, with the same operations); `level` must not be [`Level::Baseline`]. Panics if
-/// the triangles are not all there.
+/// [`PatchSamples`] state: the triangle goes through the general raster.
+pub(crate) const PATCH_GENERAL: u32 = 3;
+
+/// The entries `t..t + 8` of `out` (the scalar `topology::patch_sample`, lane by lane, with
+/// the same operations); `level` must not be [`Level::Baseline`]. Panics if the triangles or
+/// the entries are not all there.
 #[allow(unsafe_code)]
 pub(crate) fn patch_samples(
     level: Level,
@@ -126,12 +133,14 @@ pub(crate) fn patch_samples(
     t: usize,
     width: u32,
     height: u32,
-    out: &mut PatchLanes,
+    out: &mut PatchSamples,
 ) {
     let len = (tris.x.iter().chain(&tris.y).map(|v| v.len()))
         .chain(tris.iz.iter().map(|v| v.len()))
+        .chain(out.index.iter().chain(&out.depth).map(|v| v.len()))
         .min()
-        .unwrap_or(0);
+        .unwrap_or(0)
+        .min(out.state.len());
     assert!(t + LANES <= len, "patch triangles {t}.. are not all there");
     match level {
         Level::Baseline => unreachable!("the baseline level has no kernel"),
@@ -342,30 +351,16 @@ mod avx2 {
         // box is far larger than 2×2 (`big`), with none it is empty.
         let min4 = |a, b, c, d| _mm256_min_epi32(_mm256_min_epi32(a, b), _mm256_min_epi32(c, d));
         let max4 = |a, b, c, d| _mm256_max_epi32(_mm256_max_epi32(a, b), _mm256_max_epi32(c, d));
-        let round_up = _mm256_set1_epi32((1 << SUB_BITS) - 1);
-        let zero = _mm256_setzero_si256();
-        // The box before clipping decides `big` (as in the scalar path: a quad reaching far
-        // outside the grid can have a small clipped box and vertices too far for i32 edges).
-        let ceil_sample =
-            |v: __m256i| _mm256_srai_epi32::<{ SUB_BITS as i32 }>(_mm256_add_epi32(v, round_up));
-        let floor_sample = |v: __m256i| _mm256_srai_epi32::<{ SUB_BITS as i32 }>(v);
-        let (c0u, c1u) = (
-            ceil_sample(min4(xa, xb, xc, xd)),
-            floor_sample(max4(xa, xb, xc, xd)),
-        );
-        let (r0u, r1u) = (
-            ceil_sample(min4(ya, yb, yc, yd)),
-            floor_sample(max4(ya, yb, yc, yd)),
-        );
-        let c0 = _mm256_max_epi32(c0u, zero);
-        let c1 = _mm256_min_epi32(c1u, _mm256_set1_epi32(width as i32 - 1));
-        let r0 = _mm256_max_epi32(r0u, zero);
-        let r1 = _mm256_min_epi32(r1u, _mm256_set1_epi32(height as i32 - 1));
-        let empty = _mm256_or_si256(_mm256_cmpgt_epi32(c0, c1), _mm256_cmpgt_epi32(r0, r1));
-        let one = _mm256_set1_epi32(1);
-        let big = _mm256_or_si256(
-            _mm256_cmpgt_epi32(_mm256_sub_epi32(c1u, c0u), one),
-            _mm256_cmpgt_epi32(_mm256_sub_epi32(r1u, r0u), one),
+        let SampleBoxes {
+            c: [c0, c1],
+            r: [r0, r1],
+            empty,
+            big,
+        } = sample_boxes(
+            [min4(xa, xb, xc, xd), max4(xa, xb, xc, xd)],
+            [min4(ya, yb, yc, yd), max4(ya, yb, yc, yd)],
+            width,
+            height,
         );
         // Fallback: not full, or (not empty and big).
         let fallback = _mm256_or_si256(
@@ -391,6 +386,75 @@ mod avx2 {
         };
         // SAFETY: the caller's bound.
         unsafe { samples(&boxes, chunk, qc, width, out) }
+    }
+
+    /// Per lane, the samples in a fixed-point bounding box: the first and last column and row
+    /// clipped to the grid, whether none is left, and whether the box held more than 2×2
+    /// samples before clipping (that decides, as in the scalar paths: a shape reaching far
+    /// outside the grid can have a small clipped box and vertices too far for i32 edges).
+    struct SampleBoxes {
+        c: [__m256i; 2],
+        r: [__m256i; 2],
+        empty: __m256i,
+        big: __m256i,
+    }
+
+    /// [`SampleBoxes`] of the bounding boxes `[min, max]` in x and y on a `width × height`
+    /// grid.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn sample_boxes(x: [__m256i; 2], y: [__m256i; 2], width: u32, height: u32) -> SampleBoxes {
+        let (zero, one) = (_mm256_setzero_si256(), _mm256_set1_epi32(1));
+        let round_up = _mm256_set1_epi32((1 << SUB_BITS) - 1);
+        let ceil_sample =
+            |v: __m256i| _mm256_srai_epi32::<{ SUB_BITS as i32 }>(_mm256_add_epi32(v, round_up));
+        let floor_sample = |v: __m256i| _mm256_srai_epi32::<{ SUB_BITS as i32 }>(v);
+        let (c0u, c1u) = (ceil_sample(x[0]), floor_sample(x[1]));
+        let (r0u, r1u) = (ceil_sample(y[0]), floor_sample(y[1]));
+        let c0 = _mm256_max_epi32(c0u, zero);
+        let c1 = _mm256_min_epi32(c1u, _mm256_set1_epi32(width as i32 - 1));
+        let r0 = _mm256_max_epi32(r0u, zero);
+        let r1 = _mm256_min_epi32(r1u, _mm256_set1_epi32(height as i32 - 1));
+        SampleBoxes {
+            c: [c0, c1],
+            r: [r0, r1],
+            empty: _mm256_or_si256(_mm256_cmpgt_epi32(c0, c1), _mm256_cmpgt_epi32(r0, r1)),
+            big: _mm256_or_si256(
+                _mm256_cmpgt_epi32(_mm256_sub_epi32(c1u, c0u), one),
+                _mm256_cmpgt_epi32(_mm256_sub_epi32(r1u, r0u), one),
+            ),
+        }
+    }
+
+    /// A lane's first two covered samples (in row-major order, slots 0 and 1) and whether it
+    /// has a third, as the edge tests find them.
+    struct Slots {
+        slot: [Slot; 2],
+        /// Lanes with a sample in slot 0, slot 1.
+        has: [__m256i; 2],
+        /// Lanes with three or more.
+        more: __m256i,
+    }
+
+    impl Slots {
+        /// Puts the samples of the lanes `inside` (edge functions `e`, `second`, z-buffer
+        /// `index`) into each lane's first free slot.
+        #[inline]
+        #[target_feature(enable = "avx2")]
+        fn assign(&mut self, e: [__m256i; 3], second: __m256i, index: __m256i, inside: __m256i) {
+            let [has1, has2] = self.has;
+            let to0 = _mm256_andnot_si256(has1, inside);
+            let to1 = _mm256_and_si256(inside, _mm256_andnot_si256(has2, has1));
+            self.more = _mm256_or_si256(self.more, _mm256_and_si256(inside, has2));
+            self.has = [_mm256_or_si256(has1, to0), _mm256_or_si256(has2, to1)];
+            for (slot, m) in self.slot.iter_mut().zip([to0, to1]) {
+                for (se, &ee) in slot.e.iter_mut().zip(&e) {
+                    *se = sel(m, ee, *se);
+                }
+                slot.second = sel(m, second, slot.second);
+                slot.index = sel(m, index, slot.index);
+            }
+        }
     }
 
     /// What [`quads`] found for the lanes that may take the fast path.
@@ -453,35 +517,25 @@ mod avx2 {
             not_split,
         };
         let first = tri.test::<0, 0>(simple);
-        let mut slots = [
-            Slot {
-                e: first.e,
-                second: first.second,
-                index: base,
-            },
-            Slot {
-                e: [zero; 3],
-                second: zero,
-                index: zero,
-            },
-        ];
-        let (mut has1, mut has2, mut more) = (first.inside, zero, zero);
-        let w_vec = _mm256_set1_epi32(width as i32);
-        let mut assign = |t: Tested, index: __m256i| {
-            let inside = t.inside;
-            let to0 = _mm256_andnot_si256(has1, inside);
-            let to1 = _mm256_and_si256(inside, _mm256_andnot_si256(has2, has1));
-            more = _mm256_or_si256(more, _mm256_and_si256(inside, has2));
-            has2 = _mm256_or_si256(has2, to1);
-            has1 = _mm256_or_si256(has1, to0);
-            for (slot, m) in slots.iter_mut().zip([to0, to1]) {
-                for (se, &ee) in slot.e.iter_mut().zip(&t.e) {
-                    *se = sel(m, ee, *se);
-                }
-                slot.second = sel(m, t.second, slot.second);
-                slot.index = sel(m, index, slot.index);
-            }
+        let empty_slot = Slot {
+            e: [zero; 3],
+            second: zero,
+            index: zero,
         };
+        let mut slots = Slots {
+            slot: [
+                Slot {
+                    e: first.e,
+                    second: first.second,
+                    index: base,
+                },
+                empty_slot,
+            ],
+            has: [first.inside, zero],
+            more: zero,
+        };
+        let w_vec = _mm256_set1_epi32(width as i32);
+        let mut assign = |t: Tested, index: __m256i| slots.assign(t.e, t.second, index, t.inside);
         let right = _mm256_and_si256(simple, two_cols);
         if mask(right) != 0 {
             let t = tri.test::<1, 0>(right);
@@ -503,6 +557,11 @@ mod avx2 {
                 }
             }
         }
+        let Slots {
+            slot: slots,
+            has: [has1, has2],
+            more,
+        } = slots;
         let covered = _mm256_andnot_si256(more, has1);
         out.fallback |= mask(more);
         out.covered = mask(covered);
@@ -610,27 +669,31 @@ mod avx2 {
     /// The patch kernel: see [`super::patch_samples`].
     ///
     /// # Safety
-    /// The CPU must have AVX2, and `t + 8` must not exceed the length of any of the arrays.
+    /// The CPU must have AVX2, and `t + 8` must not exceed the length of any of the arrays
+    /// of `tris` and `out`.
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn patch_samples(
         tris: &super::PatchTris<'_>,
         t: usize,
         width: u32,
         height: u32,
-        out: &mut super::PatchLanes,
+        out: &mut super::PatchSamples,
     ) {
         let zero = _mm256_setzero_si256();
         let three = _mm256_set1_epi32(3);
-        // SAFETY (every load): the caller's bound.
+        // SAFETY (every load and store): the caller's bound; unaligned.
         let v: [P; 3] = std::array::from_fn(|i| unsafe {
             P {
                 x: load_i(tris.x[i], t),
                 y: load_i(tris.y[i], t),
             }
         });
+        let put = |dst: &mut [u32], val: __m256i| unsafe {
+            _mm256_storeu_si256(dst.as_mut_ptr().add(t).cast(), val)
+        };
         let bx = patch_box(&v, width, height);
         if mask(bx.simple) == 0 {
-            store(&mut out.state, _mm256_and_si256(bx.general, three));
+            put(&mut out.state, _mm256_and_si256(bx.general, three));
             return;
         }
         let found = patch_slots(&v, &bx, width);
@@ -641,13 +704,12 @@ mod avx2 {
             three,
             _mm256_and_si256(count, _mm256_and_si256(bx.simple, three)),
         );
-        store(&mut out.state, state);
-        // SAFETY: the caller's bound.
+        put(&mut out.state, state);
         let iz: [__m256; 3] = std::array::from_fn(|i| unsafe { load_f(tris.iz[i], t) });
-        for (k, (e, index)) in found.slots.iter().enumerate() {
+        for (k, slot) in found.slot.iter().enumerate() {
             if mask(found.has[k]) != 0 {
-                store(&mut out.index[k], *index);
-                store(&mut out.depth[k], flat_depth(e, iz));
+                put(&mut out.index[k], slot.index);
+                put(&mut out.depth[k], flat_depth(&slot.e, iz));
             }
         }
     }
@@ -670,11 +732,7 @@ mod avx2 {
     #[inline]
     #[target_feature(enable = "avx2")]
     fn patch_box(v: &[P; 3], width: u32, height: u32) -> PatchBox {
-        let (ones, zero, one) = (
-            _mm256_set1_epi32(-1),
-            _mm256_setzero_si256(),
-            _mm256_set1_epi32(1),
-        );
+        let ones = _mm256_set1_epi32(-1);
         let unusable_x = _mm256_set1_epi32(i32::MIN);
         let unusable = _mm256_or_si256(
             _mm256_or_si256(
@@ -685,51 +743,29 @@ mod avx2 {
         );
         let min3 = |a, b, c| _mm256_min_epi32(_mm256_min_epi32(a, b), c);
         let max3 = |a, b, c| _mm256_max_epi32(_mm256_max_epi32(a, b), c);
-        let round_up = _mm256_set1_epi32((1 << SUB_BITS) - 1);
-        let ceil_sample =
-            |v: __m256i| _mm256_srai_epi32::<{ SUB_BITS as i32 }>(_mm256_add_epi32(v, round_up));
-        let floor_sample = |v: __m256i| _mm256_srai_epi32::<{ SUB_BITS as i32 }>(v);
-        let c0u = ceil_sample(min3(v[0].x, v[1].x, v[2].x));
-        let c1u = floor_sample(max3(v[0].x, v[1].x, v[2].x));
-        let r0u = ceil_sample(min3(v[0].y, v[1].y, v[2].y));
-        let r1u = floor_sample(max3(v[0].y, v[1].y, v[2].y));
-        let c0 = _mm256_max_epi32(c0u, zero);
-        let c1 = _mm256_min_epi32(c1u, _mm256_set1_epi32(width as i32 - 1));
-        let r0 = _mm256_max_epi32(r0u, zero);
-        let r1 = _mm256_min_epi32(r1u, _mm256_set1_epi32(height as i32 - 1));
-        let empty = _mm256_or_si256(_mm256_cmpgt_epi32(c0, c1), _mm256_cmpgt_epi32(r0, r1));
-        let big = _mm256_or_si256(
-            _mm256_cmpgt_epi32(_mm256_sub_epi32(c1u, c0u), one),
-            _mm256_cmpgt_epi32(_mm256_sub_epi32(r1u, r0u), one),
+        let bx = sample_boxes(
+            [min3(v[0].x, v[1].x, v[2].x), max3(v[0].x, v[1].x, v[2].x)],
+            [min3(v[0].y, v[1].y, v[2].y), max3(v[0].y, v[1].y, v[2].y)],
+            width,
+            height,
         );
-        let drawn = _mm256_andnot_si256(_mm256_or_si256(unusable, empty), ones);
+        let drawn = _mm256_andnot_si256(_mm256_or_si256(unusable, bx.empty), ones);
         PatchBox {
-            c0,
-            r0,
-            two_cols: _mm256_cmpgt_epi32(c1, c0),
-            two_rows: _mm256_cmpgt_epi32(r1, r0),
-            general: _mm256_and_si256(drawn, big),
-            simple: _mm256_andnot_si256(big, drawn),
+            c0: bx.c[0],
+            r0: bx.r[0],
+            two_cols: _mm256_cmpgt_epi32(bx.c[1], bx.c[0]),
+            two_rows: _mm256_cmpgt_epi32(bx.r[1], bx.r[0]),
+            general: _mm256_and_si256(drawn, bx.big),
+            simple: _mm256_andnot_si256(bx.big, drawn),
         }
-    }
-
-    /// What the edge tests of 8 patch triangles found.
-    struct PatchSlots {
-        /// Per slot (a lane's first and second covered sample in row-major order): the edge
-        /// functions and the z-buffer index.
-        slots: [([__m256i; 3], __m256i); 2],
-        /// Lanes with a sample in slot 0, slot 1.
-        has: [__m256i; 2],
-        /// Lanes with three or more (for the general path).
-        more: __m256i,
     }
 
     /// The edge tests of the box samples of the simple lanes: the scalar raster's edge
     /// functions and biases (the edge opposite each vertex), relative to the box's first
-    /// sample.
+    /// sample. (Patches are flat: the slots' `second` is unused.)
     #[inline]
     #[target_feature(enable = "avx2")]
-    fn patch_slots(v: &[P; 3], bx: &PatchBox, width: u32) -> PatchSlots {
+    fn patch_slots(v: &[P; 3], bx: &PatchBox, width: u32) -> Slots {
         let zero = _mm256_setzero_si256();
         let (ox, oy) = (
             _mm256_slli_epi32::<{ SUB_BITS as i32 }>(bx.c0),
@@ -742,8 +778,13 @@ mod avx2 {
         let b = [bias(p[1], p[2]), bias(p[2], p[0]), bias(p[0], p[1])];
         let w_vec = _mm256_set1_epi32(width as i32);
         let base = _mm256_add_epi32(_mm256_mullo_epi32(bx.r0, w_vec), bx.c0);
-        let mut found = PatchSlots {
-            slots: [([zero; 3], zero); 2],
+        let empty_slot = Slot {
+            e: [zero; 3],
+            second: zero,
+            index: zero,
+        };
+        let mut found = Slots {
+            slot: [empty_slot; 2],
             has: [zero; 2],
             more: zero,
         };
@@ -780,17 +821,7 @@ mod avx2 {
             if row == 1 {
                 index = _mm256_add_epi32(index, w_vec);
             }
-            let [has1, has2] = found.has;
-            let to0 = _mm256_andnot_si256(has1, inside);
-            let to1 = _mm256_and_si256(inside, _mm256_andnot_si256(has2, has1));
-            found.more = _mm256_or_si256(found.more, _mm256_and_si256(inside, has2));
-            found.has = [_mm256_or_si256(has1, to0), _mm256_or_si256(has2, to1)];
-            for (slot, m) in found.slots.iter_mut().zip([to0, to1]) {
-                for (se, &ee) in slot.0.iter_mut().zip(&e) {
-                    *se = sel(m, ee, *se);
-                }
-                slot.1 = sel(m, index, slot.1);
-            }
+            found.assign(e, zero, index, inside);
         }
         found
     }

@@ -2,7 +2,7 @@
 //! validity and discontinuity cut) and the boundary patches of the half-cells no triangle
 //! covers (see the module doc of [`super`]).
 
-use super::simd::{self, Chunk, LANES, Lanes, Level};
+use super::simd::{self, Chunk, LANES, Lanes, Level, PATCH_GENERAL as GENERAL, PatchSamples};
 use super::{MeshSurface, Projected, Shade, Target, UNUSABLE, View, draw_triangle};
 use crate::camera::Intrinsics;
 use crate::mesh::raster::{Fixed, SUB, SUB_BITS};
@@ -463,9 +463,10 @@ fn offset(k: &Intrinsics, p: [f32; 3], dc: f64, dr: f64) -> [f32; 3] {
     ]
 }
 
-/// The boundary patches of one frame's mesh, in the source camera frame: they do not depend
-/// on the view, so a [`super::MeshScratch`] computes them once per surface and threshold and
-/// every view only projects their points (in one pass, [`PatchCache::project`]) and draws them.
+/// What a frame's mesh has that does not depend on the view, computed once per surface and
+/// threshold by a [`super::MeshScratch`]: every interior quad's classification (`flags`) and
+/// the boundary patches in the source camera frame; every view only projects the patches
+/// ([`PatchCache::project`]) and draws them.
 #[derive(Default)]
 pub(super) struct PatchCache {
     /// The surface and threshold (bits) they were computed for.
@@ -486,21 +487,6 @@ pub(super) struct PatchCache {
     /// The triangles' samples in the last view.
     samples: PatchSamples,
 }
-
-/// What the patch triangles cover in a view, found in one pass before drawing (8 triangles
-/// at a time where the CPU has AVX2): per triangle a state, 0 (nothing: a vertex unusable or
-/// no sample in its box), 1 or 2 (that many covered samples, in row-major order, with their
-/// z-buffer index and the depth half of their key) or [`GENERAL`] (draw it through the
-/// general raster: a box larger than 2×2 samples before clipping, or three or more samples).
-#[derive(Default)]
-struct PatchSamples {
-    state: Vec<u32>,
-    index: [Vec<u32>; 2],
-    depth: [Vec<u32>; 2],
-}
-
-/// [`PatchSamples`] state: the triangle goes through the general raster.
-const GENERAL: u32 = 3;
 
 /// Points in the source camera frame, one array per coordinate.
 #[derive(Default)]
@@ -739,14 +725,8 @@ fn patch_samples(level: Level, tris: &simd::PatchTris<'_>, view: &View, out: &mu
     let (width, height) = (view.width, view.height);
     let mut t = 0;
     if level != Level::Baseline {
-        let mut lanes = simd::PatchLanes::default();
         while t + LANES <= n {
-            simd::patch_samples(level, tris, t, width, height, &mut lanes);
-            out.state[t..t + LANES].copy_from_slice(&lanes.state);
-            for k in 0..2 {
-                out.index[k][t..t + LANES].copy_from_slice(&lanes.index[k]);
-                out.depth[k][t..t + LANES].copy_from_slice(&lanes.depth[k]);
-            }
+            simd::patch_samples(level, tris, t, width, height, out);
             t += LANES;
         }
     }
@@ -765,7 +745,7 @@ fn patch_samples(level: Level, tris: &simd::PatchTris<'_>, view: &View, out: &mu
 /// One patch triangle's [`PatchSamples`] entry: state, z-buffer indices and depth halves of
 /// the keys. The edge functions are the general raster's (in i32, relative to the box's
 /// first sample: the box before clipping holds at most 2×2 samples, so they fit), and the
-/// depth is [`super::Target::sample`]'s, operation for operation.
+/// depth [`super::depth_of`].
 fn patch_sample(
     v: [(i32, i32); 3],
     iz: [f32; 3],
@@ -814,16 +794,9 @@ fn patch_sample(
                 return (GENERAL, [0; 2], [0; 2]);
             }
             let area = (e[0] + e[1] + e[2]) as f32;
-            let a = [
-                e[0] as f32 * iz[0],
-                e[1] as f32 * iz[1],
-                e[2] as f32 * iz[2],
-            ];
-            let sum = a[0] + a[1] + a[2];
-            let d = 1.0 / (sum * area);
-            let z_inv = sum * sum * d;
+            let (_, _, d) = super::depth_of([e[0] as f32, e[1] as f32, e[2] as f32], area, iz);
             index[n] = ((r0 + row) as u32) * width + (c0 + col) as u32;
-            depth[n] = u32::MAX.saturating_sub(z_inv.to_bits());
+            depth[n] = d;
             n += 1;
         }
     }
