@@ -490,9 +490,8 @@ fn project_at(level: simd::Level, surface: &MeshSurface, view: &View, scratch: &
     );
 }
 
-/// [`project_points`] compiled for `level` (the same arithmetic, so the same bits: Rust
-/// never fuses a multiply and an add).
-#[allow(unsafe_code)]
+/// [`project_points`] at `level`: the AVX2 kernel ([`simd::project`], the same bits) for
+/// groups of 8, the scalar loop for the rest.
 pub(crate) fn project_points_at(
     level: simd::Level,
     src: [&[f32]; 3],
@@ -500,17 +499,29 @@ pub(crate) fn project_points_at(
     out_xy: [&mut Vec<i32>; 2],
     out_iz: &mut Vec<f32>,
 ) {
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    fn avx2(src: [&[f32]; 3], view: &View, out_xy: [&mut Vec<i32>; 2], out_iz: &mut Vec<f32>) {
-        project_points(src, view, out_xy, out_iz)
-    }
-    match level {
-        simd::Level::Baseline => project_points(src, view, out_xy, out_iz),
-        // SAFETY: `Avx2` comes only from `simd::available()`, which checked the CPU.
+    let [out_x, out_y] = out_xy;
+    let n = src[2].len();
+    // Every entry is overwritten below: only the length needs setting.
+    out_x.resize(n, 0);
+    out_y.resize(n, 0);
+    out_iz.resize(n, 0.0);
+    let done = match level {
+        simd::Level::Baseline => 0,
         #[cfg(target_arch = "x86_64")]
-        simd::Level::Avx2 => unsafe { avx2(src, view, out_xy, out_iz) },
-    }
+        simd::Level::Avx2 => simd::project(
+            level,
+            src,
+            view,
+            [&mut out_x[..], &mut out_y[..]],
+            &mut out_iz[..],
+        ),
+    };
+    project_points(
+        src.map(|v| &v[done..]),
+        view,
+        [&mut out_x[done..], &mut out_y[done..]],
+        &mut out_iz[done..],
+    );
 }
 
 /// Projects every vertex of `surface` into `scratch.vx / vy / viz` at the baseline level.
@@ -520,21 +531,10 @@ fn project_vertices(surface: &MeshSurface, view: &View, scratch: &mut MeshScratc
 }
 
 /// Projects the points `(x, y, z)` of `src` into fixed-point x, y ([`Projected`]'s layout)
-/// and 1/z; a point with z ≤ 0 (an invalid source pixel) is unusable whatever it projects to.
-#[inline(always)]
-fn project_points(
-    src: [&[f32]; 3],
-    view: &View,
-    out_xy: [&mut Vec<i32>; 2],
-    out_iz: &mut Vec<f32>,
-) {
+/// and 1/z; a point with z ≤ 0 (an invalid source point) is unusable whatever it projects to.
+fn project_points(src: [&[f32]; 3], view: &View, out_xy: [&mut [i32]; 2], out_iz: &mut [f32]) {
     let [xs, ys, zs] = src;
     let [out_x, out_y] = out_xy;
-    let n = zs.len();
-    // Every entry is overwritten below: only the length needs setting.
-    out_x.resize(n, 0);
-    out_y.resize(n, 0);
-    out_iz.resize(n, 0.0);
     let it = xs
         .iter()
         .zip(ys)
@@ -664,6 +664,32 @@ impl Target<'_> {
             }
         };
         *slot = depth_key | u64::from(rgb);
+    }
+
+    /// [`Target::store`] for the lanes `todo` (bit i: lane i) of a kernel's slot, in lane
+    /// order.
+    #[inline(always)]
+    pub(crate) fn store_lanes(
+        &mut self,
+        mut todo: u32,
+        index: &[u32; simd::LANES],
+        depth: &[u32; simd::LANES],
+        rgb: &[u32; simd::LANES],
+    ) {
+        let keys = &mut *self.keys;
+        while todo != 0 {
+            let i = (todo.trailing_zeros() as usize) % simd::LANES;
+            todo &= todo - 1;
+            let idx = index[i] as usize;
+            #[cfg(test)]
+            {
+                self.hits[idx] += 1;
+            }
+            let slot = &mut keys[idx];
+            if u64::from(depth[i]) < *slot >> 32 {
+                *slot = u64::from(depth[i]) << 32 | u64::from(rgb[i]);
+            }
+        }
     }
 
     /// The depth test and write of [`Target::sample`] for a sample already shaded (the

@@ -75,28 +75,32 @@ pub(crate) struct Lanes {
     pub(crate) rgb: [[u32; LANES]; 2],
 }
 
-/// Runs the kernel on the quads `qc..qc + LANES` of a row; `level` must not be
-/// [`Level::Baseline`] (that level has no kernel: its caller takes the scalar path).
-/// `width`, `height`: the sample grid. Panics if the row does not hold those quads.
+/// Runs the kernel on the quads of a row in chunks of [`LANES`] from the start, while a whole
+/// chunk (and its quads' corners b and d) fits in the row's `quads` quads, handing each chunk's
+/// [`Lanes`] to `commit` with the chunk's first quad; returns the first quad not done (the
+/// caller's scalar path draws the rest). `level` must not be [`Level::Baseline`] (that level
+/// has no kernel). `width`, `height`: the sample grid. Panics if the row does not hold those
+/// quads.
 #[allow(unsafe_code)]
-pub(crate) fn quads(
+pub(crate) fn quads<F: FnMut(usize, &Lanes)>(
     level: Level,
     chunk: &Chunk<'_>,
-    qc: usize,
+    quads: usize,
     width: u32,
     height: u32,
-    out: &mut Lanes,
-) {
-    let end = chunk.top.max(chunk.bottom) + qc + LANES + 1;
+    commit: F,
+) -> usize {
+    // Corner b of the last quad is at `top + quads`.
+    let end = chunk.top.max(chunk.bottom) + quads + 1;
     let len = (chunk.flags.len().min(chunk.x.len()).min(chunk.y.len()))
         .min(chunk.iz.len().min(chunk.rgb.len()));
-    assert!(end <= len, "quads {qc}.. are outside the grid");
+    assert!(end <= len, "quads 0..{quads} are outside the grid");
     match level {
         Level::Baseline => unreachable!("the baseline level has no kernel"),
         // SAFETY: `Avx2` comes only from `available()`, which checked that this CPU has it;
         // the assertion above is the kernel's bounds precondition.
         #[cfg(target_arch = "x86_64")]
-        Level::Avx2 => unsafe { avx2::quads(chunk, qc, width, height, out) },
+        Level::Avx2 => unsafe { avx2::quads_row(chunk, quads, width, height, commit) },
     }
 }
 
@@ -123,32 +127,40 @@ pub(crate) struct PatchSamples {
 /// [`PatchSamples`] state: the triangle goes through the general raster.
 pub(crate) const PATCH_GENERAL: u32 = 3;
 
-/// The entries `t..t + 8` of `out` (the scalar `topology::patch_sample`, lane by lane, with
-/// the same operations); `level` must not be [`Level::Baseline`]. Panics if the triangles or
-/// the entries are not all there.
+/// The entries of `out` in groups of 8 from the start (the scalar `topology::patch_sample`,
+/// lane by lane, with the same operations); returns how many were done (the caller's scalar
+/// loop does the rest). `level` must not be [`Level::Baseline`]. Panics if `out` does not
+/// have an entry for every triangle.
 #[allow(unsafe_code)]
 pub(crate) fn patch_samples(
     level: Level,
     tris: &PatchTris<'_>,
-    t: usize,
     width: u32,
     height: u32,
     out: &mut PatchSamples,
-) {
+) -> usize {
     let len = (tris.x.iter().chain(&tris.y).map(|v| v.len()))
         .chain(tris.iz.iter().map(|v| v.len()))
         .chain(out.index.iter().chain(&out.depth).map(|v| v.len()))
         .min()
         .unwrap_or(0)
         .min(out.state.len());
-    assert!(t + LANES <= len, "patch triangles {t}.. are not all there");
-    match level {
-        Level::Baseline => unreachable!("the baseline level has no kernel"),
-        // SAFETY: `Avx2` comes only from `available()`, which checked that this CPU has it;
-        // the assertion above is the kernel's bounds precondition.
-        #[cfg(target_arch = "x86_64")]
-        Level::Avx2 => unsafe { avx2::patch_samples(tris, t, width, height, out) },
+    assert!(
+        len == tris.x[0].len(),
+        "patch triangles and their entries differ in number"
+    );
+    let mut t = 0;
+    while t + LANES <= len {
+        match level {
+            Level::Baseline => unreachable!("the baseline level has no kernel"),
+            // SAFETY: `Avx2` comes only from `available()`, which checked that this CPU has
+            // it; `t + 8 ≤ len`, the shortest array, is the kernel's bounds precondition.
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx2 => unsafe { avx2::patch_samples(tris, t, width, height, out) },
+        }
+        t += LANES;
     }
+    t
 }
 
 /// The resolve pass without supersampling, 8 samples at a time from the start (the
@@ -169,6 +181,37 @@ pub(crate) fn resolve_groups(
         // the assertion above is the kernel's bounds precondition.
         #[cfg(target_arch = "x86_64")]
         Level::Avx2 => unsafe { avx2::resolve_groups(keys, rgb_out, mask_out) },
+    }
+}
+
+/// The vertex projection (`super::View::project`, with an invalid source point unusable, as
+/// `super::project_points` does) for the points `src[..][i]`, 8 at a time from the start,
+/// into `out_xy` and `out_iz`; returns how many were done (the caller's scalar loop does the
+/// rest). The same f32 operations in the same order; rounding to nearest even by the CPU's
+/// conversion (the default rounding mode, which Rust never changes) gives the same integers as
+/// the scalar path's f64 trick for the |x| < 2^28 the guard band leaves. `level` must not be
+/// [`Level::Baseline`]. Panics if the arrays differ in length.
+#[allow(unsafe_code)]
+pub(crate) fn project(
+    level: Level,
+    src: [&[f32]; 3],
+    view: &super::View,
+    out_xy: [&mut [i32]; 2],
+    out_iz: &mut [f32],
+) -> usize {
+    let n = src[0].len();
+    assert!(
+        src.iter().all(|v| v.len() == n)
+            && out_xy.iter().all(|v| v.len() == n)
+            && out_iz.len() == n,
+        "points and projections differ in number"
+    );
+    match level {
+        Level::Baseline => unreachable!("the baseline level has no kernel"),
+        // SAFETY: `Avx2` comes only from `available()`, which checked that this CPU has it;
+        // the assertion above is the kernel's bounds precondition.
+        #[cfg(target_arch = "x86_64")]
+        Level::Avx2 => unsafe { avx2::project(src, &view.p, out_xy, out_iz) },
     }
 }
 
@@ -319,19 +362,39 @@ mod avx2 {
         _mm256_movemask_ps(_mm256_castsi256_ps(v)) as u32
     }
 
-    /// The kernel: see [`super::quads`].
+    /// The row loop of [`super::quads`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX2, and `max(top, bottom) + quads + 1` must not exceed the length
+    /// of any of the chunk's grids.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn quads_row<F: FnMut(usize, &Lanes)>(
+        chunk: &Chunk<'_>,
+        quads: usize,
+        width: u32,
+        height: u32,
+        mut commit: F,
+    ) -> usize {
+        let mut lanes = Lanes::default();
+        let mut qc = 0;
+        while qc + LANES <= quads {
+            // SAFETY: corner b of quad qc + 7 is at top + qc + 8 ≤ top + quads (and d the
+            // same from bottom), within the caller's bound.
+            unsafe { self::quads(chunk, qc, width, height, &mut lanes) };
+            commit(qc, &lanes);
+            qc += LANES;
+        }
+        qc
+    }
+
+    /// The kernel for the quads `qc..qc + 8`.
     ///
     /// # Safety
     /// The CPU must have AVX2, and `max(top, bottom) + qc + 9` must not exceed the length of
     /// any of the chunk's grids.
+    #[inline]
     #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn quads(
-        chunk: &Chunk<'_>,
-        qc: usize,
-        width: u32,
-        height: u32,
-        out: &mut Lanes,
-    ) {
+    unsafe fn quads(chunk: &Chunk<'_>, qc: usize, width: u32, height: u32, out: &mut Lanes) {
         let ones = _mm256_set1_epi32(-1);
         // Classification (computed once per surface).
         // SAFETY: the caller's bound covers the 8 flags at `top + qc`.
@@ -385,7 +448,12 @@ mod avx2 {
             y: [ya, yb, yc, yd],
         };
         // SAFETY: the caller's bound.
-        unsafe { samples(&boxes, chunk, qc, width, out) }
+        // SAFETY: the caller's bound.
+        unsafe {
+            if !samples::<false>(&boxes, chunk, qc, width, out) {
+                samples::<true>(&boxes, chunk, qc, width, out);
+            }
+        }
     }
 
     /// Per lane, the samples in a fixed-point bounding box: the first and last column and row
@@ -477,7 +545,13 @@ mod avx2 {
     /// # Safety
     /// As for [`quads`].
     #[target_feature(enable = "avx2")]
-    unsafe fn samples(bx: &Boxes, chunk: &Chunk<'_>, qc: usize, width: u32, out: &mut Lanes) {
+    unsafe fn samples<const EXACT: bool>(
+        bx: &Boxes,
+        chunk: &Chunk<'_>,
+        qc: usize,
+        width: u32,
+        out: &mut Lanes,
+    ) -> bool {
         let ones = _mm256_set1_epi32(-1);
         let zero = _mm256_setzero_si256();
         let one = _mm256_set1_epi32(1);
@@ -497,9 +571,6 @@ mod avx2 {
             y: _mm256_sub_epi32(y, oy),
         };
         let (pa, pb, pc, pd) = (rel(xa, ya), rel(xb, yb), rel(xc, yc), rel(xd, yd));
-        // The diagonal, directed as in the split's second triangle: a → d or c → b.
-        let (dp, dq) = (sel_p(split, pc, pa), sel_p(split, pb, pd));
-        let bias_d = bias(dp, dq);
         let not_split = _mm256_xor_si256(split, ones);
         // Edge tests for each sample of the box; a lane's first two covered samples (in
         // row-major order) go to slots 0 and 1, shaded afterwards in one pass per slot (most
@@ -510,13 +581,12 @@ mod avx2 {
             pb,
             pc,
             pd,
-            dp,
-            dq,
-            bias_d,
             split,
             not_split,
         };
-        let first = tri.test::<0, 0>(simple);
+        let Some(first) = tri.test::<0, 0, EXACT>(simple) else {
+            return false;
+        };
         let empty_slot = Slot {
             e: [zero; 3],
             second: zero,
@@ -538,20 +608,26 @@ mod avx2 {
         let mut assign = |t: Tested, index: __m256i| slots.assign(t.e, t.second, index, t.inside);
         let right = _mm256_and_si256(simple, two_cols);
         if mask(right) != 0 {
-            let t = tri.test::<1, 0>(right);
+            let Some(t) = tri.test::<1, 0, EXACT>(right) else {
+                return false;
+            };
             if mask(t.inside) != 0 {
                 assign(t, _mm256_add_epi32(base, one));
             }
         }
         let below = _mm256_and_si256(simple, two_rows);
         if mask(below) != 0 {
-            let t = tri.test::<0, 1>(below);
+            let Some(t) = tri.test::<0, 1, EXACT>(below) else {
+                return false;
+            };
             if mask(t.inside) != 0 {
                 assign(t, _mm256_add_epi32(base, w_vec));
             }
             let diagonal = _mm256_and_si256(below, two_cols);
             if mask(diagonal) != 0 {
-                let t = tri.test::<1, 1>(diagonal);
+                let Some(t) = tri.test::<1, 1, EXACT>(diagonal) else {
+                    return false;
+                };
                 if mask(t.inside) != 0 {
                     assign(t, _mm256_add_epi32(_mm256_add_epi32(base, w_vec), one));
                 }
@@ -583,6 +659,7 @@ mod avx2 {
             store(&mut out.depth[k], depth);
             store(&mut out.rgb[k], rgb);
         }
+        true
     }
 
     /// A lane's quad relative to its box's first sample, for the edge tests.
@@ -591,10 +668,6 @@ mod avx2 {
         pb: P,
         pc: P,
         pd: P,
-        /// The diagonal, directed as in the split's second triangle, and its bias.
-        dp: P,
-        dq: P,
-        bias_d: __m256i,
         split: __m256i,
         not_split: __m256i,
     }
@@ -609,19 +682,89 @@ mod avx2 {
         inside: __m256i,
     }
 
+    /// `edge(a, b, 0)`, the edge function at the origin: the cross product `a × b` (the
+    /// same integer as the scalar `edge32`, which expands to it).
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn cross(a: P, b: P) -> __m256i {
+        _mm256_sub_epi32(_mm256_mullo_epi32(a.x, b.y), _mm256_mullo_epi32(a.y, b.x))
+    }
+
     impl Tri {
-        /// The edge test of box sample (COL, ROW) in the lanes `in_box`: the scalar
-        /// `full_quad`'s, the diagonal first.
+        /// The edge test of box sample (COL, ROW) in the lanes `in_box`, with the scalar
+        /// `full_quad`'s result. The quad's five edge functions at the sample (its four sides
+        /// and the diagonal) decide it: where none is 0 the fill rule's biases cannot matter
+        /// (an edge passes exactly when its function is > 0), so the diagonal's sign picks the
+        /// triangle and two sides test it. With `EXACT`, [`Tri::exact`], the scalar test
+        /// operation for operation; without, `None` when a lane asked has a 0 (the caller
+        /// then redoes the chunk exactly).
         #[inline]
         #[target_feature(enable = "avx2")]
-        fn test<const COL: i32, const ROW: i32>(&self, in_box: __m256i) -> Tested {
+        fn test<const COL: i32, const ROW: i32, const EXACT: bool>(
+            &self,
+            in_box: __m256i,
+        ) -> Option<Tested> {
+            if EXACT {
+                return Some(self.exact::<COL, ROW>(in_box));
+            }
+            let zero = _mm256_setzero_si256();
+            let at = |p: P| P {
+                x: _mm256_sub_epi32(p.x, _mm256_set1_epi32(COL << SUB_BITS)),
+                y: _mm256_sub_epi32(p.y, _mm256_set1_epi32(ROW << SUB_BITS)),
+            };
+            let (a, b, c, d) = (at(self.pa), at(self.pb), at(self.pc), at(self.pd));
+            let split = self.split;
+            let (ab, bd, dc, ca) = (cross(a, b), cross(b, d), cross(d, c), cross(c, a));
+            // The diagonal, directed as in the split's second triangle: a → d or c → b.
+            let diag = sel(split, cross(c, b), cross(a, d));
+            let is_zero = |v| _mm256_cmpeq_epi32(v, zero);
+            let zeros = _mm256_or_si256(
+                _mm256_or_si256(_mm256_or_si256(is_zero(ab), is_zero(bd)), is_zero(dc)),
+                _mm256_or_si256(is_zero(ca), is_zero(diag)),
+            );
+            if mask(_mm256_and_si256(zeros, in_box)) != 0 {
+                return None;
+            }
+            // The sides of the first triangle besides a → b (the second's besides d → c):
+            // split a–d: b → d (c → a), split b–c: c → a (b → d).
+            let x = sel(split, ca, bd);
+            let y = sel(split, bd, ca);
+            let second = _mm256_cmpgt_epi32(diag, zero);
+            // Sign bits: a side of the triangle the diagonal picks is negative.
+            let bad = _mm256_castps_si256(_mm256_blendv_ps(
+                _mm256_castsi256_ps(_mm256_or_si256(dc, y)),
+                _mm256_castsi256_ps(_mm256_or_si256(ab, x)),
+                _mm256_castsi256_ps(diag),
+            ));
+            let inside = _mm256_andnot_si256(_mm256_srai_epi32::<31>(bad), in_box);
+            // Opposite v0, v1, v2 of TRIS[split][second]: first (a b d | a b c):
+            // [b→d | −diag, −diag | c→a, a→b]; second (a d c | b d c): [d→c, c→a | diag,
+            // diag | b→d].
+            let neg = _mm256_sub_epi32(zero, diag);
+            let e = [
+                sel(second, dc, sel(split, neg, x)),
+                sel(second, sel(split, diag, y), sel(split, x, neg)),
+                sel(second, sel(split, y, diag), ab),
+            ];
+            Some(Tested { e, second, inside })
+        }
+
+        /// [`Tri::test`] as the scalar `full_quad` computes it: the diagonal's biased edge
+        /// test picks the triangle, then its three biased edge tests.
+        #[inline]
+        #[target_feature(enable = "avx2")]
+        fn exact<const COL: i32, const ROW: i32>(&self, in_box: __m256i) -> Tested {
             let ones = _mm256_set1_epi32(-1);
             let px = _mm256_set1_epi32(COL << SUB_BITS);
             let py = _mm256_set1_epi32(ROW << SUB_BITS);
-            let (dp, dq) = (self.dp, self.dq);
+            let split = self.split;
+            let (dp, dq) = (
+                sel_p(split, self.pc, self.pa),
+                sel_p(split, self.pb, self.pd),
+            );
             let second =
-                _mm256_cmpgt_epi32(_mm256_add_epi32(edge(dp, dq, px, py), self.bias_d), ones);
-            let [m0, m1, m2] = vertex_masks(self.split, self.not_split, second);
+                _mm256_cmpgt_epi32(_mm256_add_epi32(edge(dp, dq, px, py), bias(dp, dq)), ones);
+            let [m0, m1, m2] = vertex_masks(split, self.not_split, second);
             let v0 = sel_p(m0, self.pb, self.pa);
             let v1 = sel_p(m1, self.pd, self.pb);
             let v2 = sel_p(m2, self.pd, self.pc);
@@ -839,6 +982,67 @@ mod avx2 {
         let d = _mm256_div_ps(_mm256_set1_ps(1.0), _mm256_mul_ps(sum, area));
         let z_inv = _mm256_mul_ps(_mm256_mul_ps(sum, sum), d);
         _mm256_xor_si256(_mm256_castps_si256(z_inv), _mm256_set1_epi32(-1))
+    }
+
+    /// [`super::project`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX2; every array has the length of `src[0]`.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn project(
+        src: [&[f32]; 3],
+        pm: &[[f32; 4]; 3],
+        out_xy: [&mut [i32]; 2],
+        out_iz: &mut [f32],
+    ) -> usize {
+        let m: [[__m256; 4]; 3] = pm.map(|row| row.map(|v| _mm256_set1_ps(v)));
+        let near = _mm256_set1_ps(crate::mesh::NEAR_PLANE_M as f32);
+        let guard = _mm256_set1_ps(crate::mesh::raster::GUARD_PX);
+        let sub = _mm256_set1_ps(crate::mesh::raster::SUB as f32);
+        let abs = _mm256_castsi256_ps(_mm256_set1_epi32(i32::MAX));
+        let unusable = _mm256_set1_epi32(i32::MIN);
+        let one = _mm256_set1_ps(1.0);
+        let zero = _mm256_setzero_ps();
+        let [xs, ys, zs] = src;
+        let [out_x, out_y] = out_xy;
+        let n = xs.len();
+        let mut i = 0;
+        while i + LANES <= n {
+            // SAFETY: i + 8 ≤ n, the length of every array (the caller's precondition);
+            // unaligned loads and stores.
+            unsafe {
+                let (x, y, z) = (load_f(xs, i), load_f(ys, i), load_f(zs, i));
+                let row = |r: &[__m256; 4]| {
+                    _mm256_add_ps(
+                        _mm256_add_ps(
+                            _mm256_add_ps(_mm256_mul_ps(r[0], x), _mm256_mul_ps(r[1], y)),
+                            _mm256_mul_ps(r[2], z),
+                        ),
+                        r[3],
+                    )
+                };
+                let zc = row(&m[2]);
+                let inv = _mm256_div_ps(one, zc);
+                let u = _mm256_mul_ps(row(&m[0]), inv);
+                let v = _mm256_mul_ps(row(&m[1]), inv);
+                let ok = _mm256_and_ps(
+                    _mm256_cmp_ps::<_CMP_GT_OQ>(zc, near),
+                    _mm256_and_ps(
+                        _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(u, abs), guard),
+                        _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(v, abs), guard),
+                    ),
+                );
+                let usable = _mm256_and_ps(ok, _mm256_cmp_ps::<_CMP_GT_OQ>(z, zero));
+                let px = _mm256_cvtps_epi32(_mm256_mul_ps(_mm256_and_ps(u, ok), sub));
+                let py = _mm256_cvtps_epi32(_mm256_mul_ps(_mm256_and_ps(v, ok), sub));
+                let px = _mm256_blendv_epi8(unusable, px, _mm256_castps_si256(usable));
+                _mm256_storeu_si256(out_x.as_mut_ptr().add(i).cast(), px);
+                _mm256_storeu_si256(out_y.as_mut_ptr().add(i).cast(), py);
+                _mm256_storeu_ps(out_iz.as_mut_ptr().add(i), inv);
+            }
+            i += LANES;
+        }
+        i
     }
 
     /// [`super::resolve_groups`].

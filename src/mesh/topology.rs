@@ -177,12 +177,9 @@ impl Ctx<'_> {
                 bottom,
             };
             let (vw, vh) = (self.view.width, self.view.height);
-            let mut lanes = Lanes::default();
-            while start + LANES < w {
-                simd::quads(self.level, &chunk, start, vw, vh, &mut lanes);
-                self.commit(qr, start, &lanes, target);
-                start += LANES;
-            }
+            start = simd::quads(self.level, &chunk, w - 1, vw, vh, |qc0, lanes| {
+                self.commit(qr, qc0, lanes, target)
+            });
         }
         self.interior_scalar(qr, start, target);
     }
@@ -193,16 +190,12 @@ impl Ctx<'_> {
     fn commit(&self, qr: usize, qc0: usize, lanes: &Lanes, target: &mut Target<'_>) {
         if lanes.fallback == 0 && lanes.two == 0 {
             // The common chunk: one sample per covered lane, nothing for the scalar paths.
-            let mut todo = lanes.covered;
-            while todo != 0 {
-                let i = (todo.trailing_zeros() as usize) % LANES;
-                todo &= todo - 1;
-                target.store(
-                    lanes.index[0][i] as usize,
-                    lanes.depth[0][i],
-                    lanes.rgb[0][i],
-                );
-            }
+            target.store_lanes(
+                lanes.covered,
+                &lanes.index[0],
+                &lanes.depth[0],
+                &lanes.rgb[0],
+            );
             return;
         }
         let w = self.s.width as usize;
@@ -723,13 +716,11 @@ fn patch_samples(level: Level, tris: &simd::PatchTris<'_>, view: &View, out: &mu
         v.resize(n, 0);
     }
     let (width, height) = (view.width, view.height);
-    let mut t = 0;
-    if level != Level::Baseline {
-        while t + LANES <= n {
-            simd::patch_samples(level, tris, t, width, height, out);
-            t += LANES;
-        }
-    }
+    let t = if level == Level::Baseline {
+        0
+    } else {
+        simd::patch_samples(level, tris, width, height, out)
+    };
     for t in t..n {
         let v = std::array::from_fn(|i| (tris.x[i][t], tris.y[i][t]));
         let iz = std::array::from_fn(|i| tris.iz[i][t]);
