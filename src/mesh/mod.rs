@@ -369,9 +369,10 @@ pub fn render_mesh_view(
         k_out.scaled(width, height, ws, hs)
     };
     let n_samples = n_pix * (sx * sy) as usize;
-    if !scratch.clean || scratch.keys.len() != n_samples {
+    // One spare key after the samples takes the quad kernel's writes for lanes without one.
+    if !scratch.clean || scratch.keys.len() != n_samples + 1 {
         scratch.keys.clear();
-        scratch.keys.resize(n_samples, EMPTY);
+        scratch.keys.resize(n_samples + 1, EMPTY);
     }
     #[cfg(test)]
     {
@@ -408,10 +409,15 @@ pub fn render_mesh_view(
         );
     }
     #[cfg(test)]
-    scratch.last_keys.clone_from(&scratch.keys);
+    {
+        scratch.last_keys.clear();
+        scratch
+            .last_keys
+            .extend_from_slice(&scratch.keys[..n_samples]);
+    }
     let valid = resolve_at(
         scratch.level,
-        &mut scratch.keys,
+        &mut scratch.keys[..n_samples],
         sx,
         sy,
         width,
@@ -561,6 +567,8 @@ pub(crate) enum Shade {
 
 /// Where triangles are drawn: the z-buffer (and, in tests, the coverage counts).
 pub(crate) struct Target<'a> {
+    /// The z-buffer, one key per sample, and one spare key at the end that the quad kernel
+    /// writes for its lanes without a sample (never read).
     keys: &'a mut [u64],
     #[cfg(test)]
     hits: &'a mut [u32],
@@ -664,32 +672,6 @@ impl Target<'_> {
             }
         };
         *slot = depth_key | u64::from(rgb);
-    }
-
-    /// [`Target::store`] for the lanes `todo` (bit i: lane i) of a kernel's slot, in lane
-    /// order.
-    #[inline(always)]
-    pub(crate) fn store_lanes(
-        &mut self,
-        mut todo: u32,
-        index: &[u32; simd::LANES],
-        depth: &[u32; simd::LANES],
-        rgb: &[u32; simd::LANES],
-    ) {
-        let keys = &mut *self.keys;
-        while todo != 0 {
-            let i = (todo.trailing_zeros() as usize) % simd::LANES;
-            todo &= todo - 1;
-            let idx = index[i] as usize;
-            #[cfg(test)]
-            {
-                self.hits[idx] += 1;
-            }
-            let slot = &mut keys[idx];
-            if u64::from(depth[i]) < *slot >> 32 {
-                *slot = u64::from(depth[i]) << 32 | u64::from(rgb[i]);
-            }
-        }
     }
 
     /// The depth test and write of [`Target::sample`] for a sample already shaded (the

@@ -75,32 +75,49 @@ pub(crate) struct Lanes {
     pub(crate) rgb: [[u32; LANES]; 2],
 }
 
+/// Where [`quads`] puts what it finds.
+pub(crate) trait RowSink {
+    /// The z-buffer, with one spare key at the end (never read) for the lanes without a
+    /// sample.
+    fn keys(&mut self) -> &mut [u64];
+    /// A chunk the kernel does not commit itself (a lane needs the scalar paths or writes a
+    /// second sample), its first quad `qc0`.
+    fn chunk(&mut self, qc0: usize, lanes: &Lanes);
+    /// Test builds: the samples a common chunk covers (bit i: lane i's slot 0), before the
+    /// depth test.
+    #[cfg(test)]
+    fn hits(&mut self, covered: u32, index: &[u32; LANES]);
+}
+
 /// Runs the kernel on the quads of a row in chunks of [`LANES`] from the start, while a whole
-/// chunk (and its quads' corners b and d) fits in the row's `quads` quads, handing each chunk's
-/// [`Lanes`] to `commit` with the chunk's first quad; returns the first quad not done (the
-/// caller's scalar path draws the rest). `level` must not be [`Level::Baseline`] (that level
-/// has no kernel). `width`, `height`: the sample grid. Panics if the row does not hold those
-/// quads.
+/// chunk (and its quads' corners b and d) fits in the row's `quads` quads; returns the first
+/// quad not done (the caller's scalar path draws the rest). A chunk whose covered lanes each
+/// write one sample and none needs the scalar paths (nearly all) is depth-tested and written
+/// here, lane by lane in quad order (a sample is replaced only by a strictly nearer one, as
+/// in `Target::store`); any other goes to [`RowSink::chunk`]. `level` must not be
+/// [`Level::Baseline`] (that level has no kernel). `width`, `height`: the sample grid. Panics
+/// if the row does not hold those quads or the z-buffer has no spare key.
 #[allow(unsafe_code)]
-pub(crate) fn quads<F: FnMut(usize, &Lanes)>(
+pub(crate) fn quads<S: RowSink>(
     level: Level,
     chunk: &Chunk<'_>,
     quads: usize,
     width: u32,
     height: u32,
-    commit: F,
+    sink: &mut S,
 ) -> usize {
     // Corner b of the last quad is at `top + quads`.
     let end = chunk.top.max(chunk.bottom) + quads + 1;
     let len = (chunk.flags.len().min(chunk.x.len()).min(chunk.y.len()))
         .min(chunk.iz.len().min(chunk.rgb.len()));
     assert!(end <= len, "quads 0..{quads} are outside the grid");
+    assert!(!sink.keys().is_empty(), "the z-buffer has no spare key");
     match level {
         Level::Baseline => unreachable!("the baseline level has no kernel"),
         // SAFETY: `Avx2` comes only from `available()`, which checked that this CPU has it;
         // the assertion above is the kernel's bounds precondition.
         #[cfg(target_arch = "x86_64")]
-        Level::Avx2 => unsafe { avx2::quads_row(chunk, quads, width, height, commit) },
+        Level::Avx2 => unsafe { avx2::quads_row(chunk, quads, width, height, sink) },
     }
 }
 
@@ -235,7 +252,7 @@ const SPREAD: [u64; 256] = {
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod avx2 {
-    use super::{Chunk, LANES, Lanes};
+    use super::{Chunk, LANES, Lanes, RowSink};
     use crate::mesh::raster::SUB_BITS;
     use std::arch::x86_64::*;
 
@@ -368,12 +385,12 @@ mod avx2 {
     /// The CPU must have AVX2, and `max(top, bottom) + quads + 1` must not exceed the length
     /// of any of the chunk's grids.
     #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn quads_row<F: FnMut(usize, &Lanes)>(
+    pub(super) unsafe fn quads_row<S: RowSink>(
         chunk: &Chunk<'_>,
         quads: usize,
         width: u32,
         height: u32,
-        mut commit: F,
+        sink: &mut S,
     ) -> usize {
         let mut lanes = Lanes::default();
         let mut qc = 0;
@@ -381,10 +398,87 @@ mod avx2 {
             // SAFETY: corner b of quad qc + 7 is at top + qc + 8 ≤ top + quads (and d the
             // same from bottom), within the caller's bound.
             unsafe { self::quads(chunk, qc, width, height, &mut lanes) };
-            commit(qc, &lanes);
+            if lanes.fallback | lanes.two != 0 {
+                sink.chunk(qc, &lanes);
+            } else if lanes.covered != 0 {
+                commit(sink, &lanes);
+            }
             qc += LANES;
         }
         qc
+    }
+
+    /// [`commit`] for the tests.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[cfg(test)]
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn commit_for_tests<S: RowSink>(sink: &mut S, lanes: &Lanes) {
+        commit(sink, lanes)
+    }
+
+    /// The depth test and write of a common chunk's samples (slot 0 of its covered lanes),
+    /// branch-free: every lane writes, those without a sample to the spare key, each lane
+    /// after the one before (two lanes on one sample keep the nearer, the first on a tie).
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn commit<S: RowSink>(sink: &mut S, lanes: &Lanes) {
+        #[cfg(test)]
+        sink.hits(lanes.covered, &lanes.index[0]);
+        let keys = sink.keys();
+        let spare = keys.len() - 1;
+        let bits = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+        let covered = _mm256_cmpeq_epi32(
+            _mm256_and_si256(_mm256_set1_epi32(lanes.covered as i32), bits),
+            bits,
+        );
+        // SAFETY: `Lanes` arrays hold 8 u32; unaligned loads.
+        let (index, depth, rgb) = unsafe {
+            (
+                _mm256_loadu_si256(lanes.index[0].as_ptr().cast()),
+                _mm256_loadu_si256(lanes.depth[0].as_ptr().cast()),
+                _mm256_loadu_si256(lanes.rgb[0].as_ptr().cast()),
+            )
+        };
+        let spare_v = _mm256_set1_epi32(spare as i32);
+        let index = sel(covered, index, spare_v);
+        // Every index is at most the spare's (checked here, once for the 8 stores below).
+        let in_range = _mm256_cmpeq_epi32(_mm256_max_epu32(index, spare_v), spare_v);
+        assert!(
+            spare <= i32::MAX as usize && mask(in_range) == 0xff,
+            "a kernel sample is outside the z-buffer"
+        );
+        // Keys `depth << 32 | rgb`, lanes 0–3 and 4–7.
+        let (lo, hi) = (
+            _mm256_unpacklo_epi32(rgb, depth),
+            _mm256_unpackhi_epi32(rgb, depth),
+        );
+        let mut k = [0u64; LANES];
+        let mut at = [0u32; LANES];
+        // SAFETY: `k` holds 8 u64, `at` 8 u32; unaligned stores.
+        unsafe {
+            _mm256_storeu_si256(
+                k.as_mut_ptr().cast(),
+                _mm256_permute2x128_si256::<0x20>(lo, hi),
+            );
+            _mm256_storeu_si256(
+                k.as_mut_ptr().add(4).cast(),
+                _mm256_permute2x128_si256::<0x31>(lo, hi),
+            );
+            _mm256_storeu_si256(at.as_mut_ptr().cast(), index);
+        }
+        for (&key, &i) in k.iter().zip(&at) {
+            // SAFETY: i ≤ spare < keys.len() (checked above).
+            let slot = unsafe { keys.get_unchecked_mut(i as usize) };
+            let old = *slot;
+            // `key < old's depth half` exactly when its depth is smaller (colour < 2^32).
+            *slot = if key < old & 0xffff_ffff_0000_0000 {
+                key
+            } else {
+                old
+            };
+        }
     }
 
     /// The kernel for the quads `qc..qc + 8`.
@@ -1062,10 +1156,21 @@ mod avx2 {
             0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, -1, -1, -1, -1, 0, 1, 2, 4, 5, 6, 8, 9, 10, 12,
             13, 14, -1, -1, -1, -1,
         );
-        let (mut valid, mut i) = (0u64, 0usize);
         // Each group writes 28 RGB bytes (the last 4 rewritten by the next group or the
         // caller's loop), so it stops while 32 remain.
-        while i + 8 <= keys.len() && 3 * i + 32 <= rgb_out.len() {
+        let groups = (keys.len() / 8).min(if rgb_out.len() >= 32 {
+            (rgb_out.len() - 32) / 24 + 1
+        } else {
+            0
+        });
+        // Minus the number of empty samples, per lane (at most `groups` each).
+        assert!(
+            groups <= i32::MAX as usize,
+            "too many samples to count in i32 lanes"
+        );
+        let mut empties = _mm256_setzero_si256();
+        for g in 0..groups {
+            let i = 8 * g;
             // SAFETY: i + 8 ≤ keys.len(); unaligned loads and stores.
             let (k0, k1) = unsafe {
                 let p = keys.as_mut_ptr().add(i).cast::<__m256i>();
@@ -1074,26 +1179,29 @@ mod avx2 {
                 _mm256_storeu_si256(p.add(1), empty);
                 k
             };
-            let (e0, e1) = (_mm256_cmpeq_epi64(k0, empty), _mm256_cmpeq_epi64(k1, empty));
-            let lo = _mm256_permutevar8x32_epi32(_mm256_andnot_si256(e0, k0), low_dwords);
-            let hi = _mm256_permutevar8x32_epi32(_mm256_andnot_si256(e1, k1), low_dwords);
-            let colours = _mm256_permute2x128_si256::<0x20>(lo, hi);
-            let packed = _mm256_shuffle_epi8(colours, rgb_bytes);
+            // The keys' low dwords in order. A key is empty exactly when its low dword is all
+            // ones: a colour's top byte is 0.
+            let low = _mm256_permute2x128_si256::<0x20>(
+                _mm256_permutevar8x32_epi32(k0, low_dwords),
+                _mm256_permutevar8x32_epi32(k1, low_dwords),
+            );
+            let is_empty = _mm256_cmpeq_epi32(low, empty);
+            empties = _mm256_add_epi32(empties, is_empty);
+            let packed = _mm256_shuffle_epi8(_mm256_andnot_si256(is_empty, low), rgb_bytes);
             // SAFETY: 3i + 32 ≤ rgb_out.len(); i + 8 ≤ mask_out.len() (= keys.len()).
             unsafe {
                 let out = rgb_out.as_mut_ptr().add(3 * i);
                 _mm_storeu_si128(out.cast(), _mm256_castsi256_si128(packed));
                 _mm_storeu_si128(out.add(12).cast(), _mm256_extracti128_si256::<1>(packed));
             }
-            let empty_bits = (_mm256_movemask_pd(_mm256_castsi256_pd(e0))
-                | _mm256_movemask_pd(_mm256_castsi256_pd(e1)) << 4)
-                as usize;
-            let hit_bits = !empty_bits & 0xff;
+            let hit_bits = !(mask(is_empty) as usize) & 0xff;
             mask_out[i..i + 8].copy_from_slice(&super::SPREAD[hit_bits].to_le_bytes());
-            valid += u64::from(hit_bits.count_ones());
-            i += 8;
         }
-        (valid, i)
+        let mut lanes = [0i32; LANES];
+        // SAFETY: `lanes` holds 8 i32; unaligned store.
+        unsafe { _mm256_storeu_si256(lanes.as_mut_ptr().cast(), empties) };
+        let empty_count: i64 = lanes.iter().map(|&v| i64::from(v)).sum();
+        (((8 * groups) as i64 + empty_count) as u64, 8 * groups)
     }
 
     /// Shading: the scalar `Target::sample`, operation for operation. Returns the depth half
@@ -1180,5 +1288,76 @@ mod avx2 {
             _mm256_slli_epi32::<16>(channel(2)),
         );
         (depth, rgb)
+    }
+}
+
+#[cfg(test)]
+#[allow(unsafe_code)]
+mod tests {
+    use super::*;
+
+    /// A z-buffer of 16 samples and its spare key.
+    struct Keys {
+        keys: Vec<u64>,
+        hits: Vec<u32>,
+    }
+
+    impl RowSink for Keys {
+        fn keys(&mut self) -> &mut [u64] {
+            &mut self.keys
+        }
+        fn chunk(&mut self, _: usize, _: &Lanes) {
+            unreachable!("a common chunk");
+        }
+        fn hits(&mut self, covered: u32, index: &[u32; LANES]) {
+            for (i, &idx) in index.iter().enumerate() {
+                if covered >> i & 1 != 0 {
+                    self.hits[idx as usize] += 1;
+                }
+            }
+        }
+    }
+
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn the_kernel_commit_keeps_the_nearer_sample_and_the_first_on_a_tie() {
+        if !available().contains(&Level::Avx2) {
+            return;
+        }
+        let lanes = Lanes {
+            // Lanes 0–4 covered; 5–7 not (their indices must not be written).
+            covered: 0b1_1111,
+            index: [[3, 3, 7, 7, 9, 10, 11, 12], [0; LANES]],
+            depth: [[50, 50, 60, 40, 70, 1, 1, 1], [0; LANES]],
+            // On the tie at 3 the second lane has the smaller colour (a full-key compare would
+            // keep it).
+            rgb: [[2, 1, 3, 4, 5, 6, 7, 8], [0; LANES]],
+            ..Lanes::default()
+        };
+        let mut sink = Keys {
+            keys: vec![super::super::EMPTY; 17],
+            hits: vec![0; 17],
+        };
+        // An earlier, nearer sample at 9 stays.
+        sink.keys[9] = 10 << 32 | 99;
+        // SAFETY: the CPU has AVX2 (checked above).
+        unsafe { avx2::commit_for_tests(&mut sink, &lanes) };
+        let key = |d: u64, c: u64| d << 32 | c;
+        assert_eq!(sink.keys[3], key(50, 2), "a tie keeps the first lane");
+        assert_eq!(sink.keys[7], key(40, 4), "a nearer later lane replaces");
+        assert_eq!(
+            sink.keys[9],
+            key(10, 99),
+            "a farther sample does not replace"
+        );
+        for i in [10, 11, 12] {
+            assert_eq!(
+                sink.keys[i],
+                super::super::EMPTY,
+                "lane without a sample wrote {i}"
+            );
+        }
+        assert_eq!(sink.hits[3], 2);
+        assert_eq!(sink.hits[10], 0);
     }
 }

@@ -340,7 +340,7 @@ fn every_sample_depth_is_one_of_the_two_surfaces() {
     let m = translation([0.2, -0.1, 0.1]);
     let view = View::new(&m, &kk, w, h);
     let mut scratch = MeshScratch {
-        keys: vec![EMPTY; (w * h) as usize],
+        keys: vec![EMPTY; (w * h) as usize + 1],
         hits: vec![0; (w * h) as usize],
         ..MeshScratch::default()
     };
@@ -358,7 +358,7 @@ fn every_sample_depth_is_one_of_the_two_surfaces() {
     let threshold = MeshParams::default().relative_threshold(s.focal_px());
     topology::draw(&s, &verts, &view, threshold, &mut target);
     let mut counts = [0; 2];
-    for &key in &scratch.keys {
+    for &key in &scratch.keys[..(w * h) as usize] {
         if key == EMPTY {
             continue;
         }

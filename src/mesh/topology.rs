@@ -142,6 +142,35 @@ struct Ctx<'a> {
     next_patch: std::cell::Cell<usize>,
 }
 
+/// What a row of the quad kernel writes into: the z-buffer, and the scalar paths for the
+/// chunks it does not commit itself.
+struct Sink<'c, 'a, 't> {
+    ctx: &'c Ctx<'a>,
+    qr: usize,
+    target: &'c mut Target<'t>,
+}
+
+impl simd::RowSink for Sink<'_, '_, '_> {
+    #[inline(always)]
+    fn keys(&mut self) -> &mut [u64] {
+        self.target.keys
+    }
+
+    #[inline(always)]
+    fn chunk(&mut self, qc0: usize, lanes: &Lanes) {
+        self.ctx.commit(self.qr, qc0, lanes, self.target);
+    }
+
+    #[cfg(test)]
+    fn hits(&mut self, covered: u32, index: &[u32; LANES]) {
+        for (i, &idx) in index.iter().enumerate() {
+            if covered >> i & 1 != 0 {
+                self.target.hits[idx as usize] += 1;
+            }
+        }
+    }
+}
+
 /// One quad's corners.
 struct Quad {
     qc: i64,
@@ -177,27 +206,20 @@ impl Ctx<'_> {
                 bottom,
             };
             let (vw, vh) = (self.view.width, self.view.height);
-            start = simd::quads(self.level, &chunk, w - 1, vw, vh, |qc0, lanes| {
-                self.commit(qr, qc0, lanes, target)
-            });
+            let mut sink = Sink {
+                ctx: self,
+                qr,
+                target,
+            };
+            start = simd::quads(self.level, &chunk, w - 1, vw, vh, &mut sink);
         }
         self.interior_scalar(qr, start, target);
     }
 
     /// Writes the samples [`simd::quads`] computed for the chunk of quads `(qc0.., qr)`, and
     /// draws its fallback quads through the scalar paths, in quad order.
-    #[inline(always)]
+    #[inline(never)]
     fn commit(&self, qr: usize, qc0: usize, lanes: &Lanes, target: &mut Target<'_>) {
-        if lanes.fallback == 0 && lanes.two == 0 {
-            // The common chunk: one sample per covered lane, nothing for the scalar paths.
-            target.store_lanes(
-                lanes.covered,
-                &lanes.index[0],
-                &lanes.depth[0],
-                &lanes.rgb[0],
-            );
-            return;
-        }
         let w = self.s.width as usize;
         let mut todo = lanes.fallback | lanes.covered;
         while todo != 0 {
@@ -525,30 +547,42 @@ impl PatchCache {
         if w > 0 && h > 0 {
             classify_rows_at(level, s, threshold, &mut self.flags);
             let wu = w as usize;
-            // The quads in drawing order (`draw_at`: row by row from the ring's top-left).
+            // The quads in drawing order (`draw_at`: row by row from the ring's top-left); of
+            // the interior ones only those not full can have patches.
+            let flags = std::mem::take(&mut self.flags);
             for qr in -1..h {
-                let interior_row = (0..h - 1).contains(&qr);
-                for qc in -1..w {
-                    let interior = interior_row && (0..w - 1).contains(&qc);
-                    if interior && self.flags[qr as usize * wu + qc as usize] & simd::FULL != 0 {
-                        continue;
+                if (0..h - 1).contains(&qr) {
+                    self.add_quad(s, threshold, -1, qr);
+                    let row = &flags[qr as usize * wu..qr as usize * wu + wu - 1];
+                    for qc in not_full(row) {
+                        self.add_quad(s, threshold, qc as i64, qr);
                     }
-                    let Some(q) = classify(s, threshold, qc, qr) else {
-                        continue;
-                    };
-                    if q.emitted[0] && q.emitted[1] {
-                        continue;
+                    self.add_quad(s, threshold, w - 1, qr);
+                } else {
+                    for qc in -1..w {
+                        self.add_quad(s, threshold, qc, qr);
                     }
-                    let start = self.colour.len();
-                    self.push_patches(s, threshold, &q);
-                    self.quads.push(PatchQuad {
-                        quad: q,
-                        tris: start..self.colour.len(),
-                    });
                 }
             }
+            self.flags = flags;
         }
         self.key = Some(key);
+    }
+
+    /// Classifies quad `(qc, qr)` and adds its patches, if it has any.
+    fn add_quad(&mut self, s: &MeshSurface, threshold: f32, qc: i64, qr: i64) {
+        let Some(q) = classify(s, threshold, qc, qr) else {
+            return;
+        };
+        if q.emitted[0] && q.emitted[1] {
+            return;
+        }
+        let start = self.colour.len();
+        self.push_patches(s, threshold, &q);
+        self.quads.push(PatchQuad {
+            quad: q,
+            tris: start..self.colour.len(),
+        });
     }
 
     /// Projects the patch triangles into `view` and finds those that may cover a sample
@@ -661,6 +695,25 @@ impl PatchCache {
             }
         }
     }
+}
+
+/// The positions in a row of quad flags whose quad is not [`simd::FULL`], in order (8 flags
+/// at a time: nearly every quad is full).
+fn not_full(row: &[u8]) -> impl Iterator<Item = usize> + '_ {
+    const LOW_BITS: u64 = u64::from_le_bytes([simd::FULL; 8]);
+    row.chunks(8).enumerate().flat_map(|(k, group)| {
+        let mut word = [simd::FULL; 8];
+        word[..group.len()].copy_from_slice(group);
+        // A set bit i·8: flag i of the group lacks FULL.
+        let mut missing = !u64::from_le_bytes(word) & LOW_BITS;
+        std::iter::from_fn(move || {
+            (missing != 0).then(|| {
+                let i = missing.trailing_zeros() as usize / 8;
+                missing &= missing - 1;
+                8 * k + i
+            })
+        })
+    })
 }
 
 /// [`classify_rows`] compiled for `level`.
