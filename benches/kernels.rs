@@ -171,8 +171,9 @@ fn benches(c: &mut Criterion) {
 }
 
 /// `KERNELS_ONCE=splat|mesh|setup`: builds the scene and runs the 10 views once (or not at
-/// all, for `setup`; `views` prints them as JSON) instead of the criterion benches, so an instruction counter measures one
-/// pass: `KERNELS_ONCE=mesh valgrind --tool=cachegrind target/release/deps/kernels-…`, minus
+/// all, for `setup`; `views` prints them as JSON; `ratio` times splat and mesh in interleaved
+/// rounds, `KERNELS_ROUNDS` of them, 40 by default) instead of the criterion benches, so an
+/// instruction counter measures one pass: `KERNELS_ONCE=mesh valgrind --tool=cachegrind target/release/deps/kernels-…`, minus
 /// the same with `setup`.
 fn once(which: &str) {
     let (depth, rgb, k) = scene();
@@ -221,6 +222,67 @@ fn once(which: &str) {
             }
         }
         "setup" => {}
+        "ratio" => {
+            // Interleaved timing (a VM's speed drifts): each round times the 10 views through
+            // the splat, then the mesh on a freshly filled surface (so the per-frame patch
+            // preparation counts, as in a pipeline; the fills, like the cloud's, do not;
+            // KERNELS_SAME_SURFACE=1 keeps one surface, as criterion's iterations do).
+            let rounds: usize = std::env::var("KERNELS_ROUNDS")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(40);
+            let params = MeshParams::default();
+            let mut splat_scratch = SplatScratch::default();
+            let mut mesh_scratch = MeshScratch::default();
+            let mut surface = surface;
+            let (mut splat_ms, mut mesh_ms) = (Vec::new(), Vec::new());
+            for round in 0..rounds + 2 {
+                let t = std::time::Instant::now();
+                for v in &views {
+                    valid +=
+                        splat_view(&cloud, v, &k, W, H, &mut splat_scratch, &mut out, &mut mask);
+                }
+                let splat = t.elapsed().as_secs_f64() * 1e3;
+                if std::env::var_os("KERNELS_SAME_SURFACE").is_none() {
+                    surface.fill_from_depth(&depth, &rgb, W, H, &k);
+                }
+                let t = std::time::Instant::now();
+                for v in &views {
+                    valid += render_mesh_view(
+                        &surface,
+                        v,
+                        &k,
+                        W,
+                        H,
+                        &params,
+                        &mut mesh_scratch,
+                        &mut out,
+                        &mut mask,
+                    );
+                }
+                let mesh = t.elapsed().as_secs_f64() * 1e3;
+                // The first two rounds warm the buffers up.
+                if round >= 2 {
+                    splat_ms.push(splat);
+                    mesh_ms.push(mesh);
+                }
+            }
+            let median = |v: &mut Vec<f64>| {
+                v.sort_by(f64::total_cmp);
+                v[v.len() / 2]
+            };
+            let mut ratios: Vec<f64> = mesh_ms.iter().zip(&splat_ms).map(|(m, s)| m / s).collect();
+            let (sm, mm, rm) = (
+                median(&mut splat_ms),
+                median(&mut mesh_ms),
+                median(&mut ratios),
+            );
+            println!(
+                "{rounds} interleaved rounds of 10 views 640x480, one core: splat median {sm:.2} ms (min {:.2}), mesh median {mm:.2} ms (min {:.2}), mesh/splat median of per-round ratios {rm:.2} ({valid} valid pixels in all)",
+                splat_ms[0], mesh_ms[0]
+            );
+            return;
+        }
         "views" => {
             // The 10 views and the intrinsics as JSON (scripts/bench/open3d.sh).
             let rows = |m: &nalgebra::Matrix4<f64>| {
@@ -248,7 +310,7 @@ fn once(which: &str) {
             );
             return;
         }
-        other => panic!("KERNELS_ONCE must be splat, mesh, setup or views, not {other}"),
+        other => panic!("KERNELS_ONCE must be splat, mesh, setup, views or ratio, not {other}"),
     }
     println!("{which}: {valid} valid pixels over 10 views, FNV-1a of the outputs {digest:016x}");
 }

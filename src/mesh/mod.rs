@@ -369,10 +369,10 @@ pub fn render_mesh_view(
         k_out.scaled(width, height, ws, hs)
     };
     let n_samples = n_pix * (sx * sy) as usize;
-    // One spare key after the samples takes the quad kernel's writes for lanes without one.
-    if !scratch.clean || scratch.keys.len() != n_samples + 1 {
+    // Spare keys after the samples take the quad kernel's writes for lanes without one.
+    if !scratch.clean || scratch.keys.len() != n_samples + simd::SPARE_KEYS {
         scratch.keys.clear();
-        scratch.keys.resize(n_samples + 1, EMPTY);
+        scratch.keys.resize(n_samples + simd::SPARE_KEYS, EMPTY);
     }
     #[cfg(test)]
     {
@@ -382,15 +382,16 @@ pub fn render_mesh_view(
     scratch.clean = false;
     if n_samples > 0 {
         let view = View::new(cam_k_from_cam, &k_ss, ws, hs);
-        project_at(scratch.level, surface, &view, scratch);
         let threshold = params.relative_threshold(surface.focal_px());
         scratch.patches.prepare(scratch.level, surface, threshold);
         scratch.patches.project(scratch.level, &view);
-        let verts = Projected {
-            x: &scratch.vx,
-            y: &scratch.vy,
-            iz: &scratch.viz,
-        };
+        let mut verts = VertexRows::new(
+            scratch.level,
+            surface,
+            &view,
+            [&mut scratch.vx, &mut scratch.vy],
+            &mut scratch.viz,
+        );
         let mut target = Target {
             keys: &mut scratch.keys,
             #[cfg(test)]
@@ -400,7 +401,7 @@ pub fn render_mesh_view(
         };
         topology::draw_at(
             surface,
-            &verts,
+            &mut verts,
             &view,
             threshold,
             scratch.level,
@@ -485,42 +486,83 @@ fn round_nearest(x: f32) -> i32 {
     (f64::from(x) + MAGIC).to_bits() as i32
 }
 
-/// Projects every vertex of `surface` into `scratch.vx / vy / viz`, compiled for `level`.
-fn project_at(level: simd::Level, surface: &MeshSurface, view: &View, scratch: &mut MeshScratch) {
-    project_points_at(
-        level,
-        [&surface.x, &surface.y, &surface.z],
-        view,
-        [&mut scratch.vx, &mut scratch.vy],
-        &mut scratch.viz,
-    );
+/// The projected vertices of a view, projected row by row as drawing reaches them (so the
+/// quads read them while they are still in cache).
+pub(crate) struct VertexRows<'a> {
+    level: simd::Level,
+    surface: &'a MeshSurface,
+    view: &'a View,
+    x: &'a mut [i32],
+    y: &'a mut [i32],
+    iz: &'a mut [f32],
+    /// Rows projected so far.
+    done: usize,
+}
+
+impl<'a> VertexRows<'a> {
+    /// Sizes the outputs for every vertex of `surface` (projecting none yet).
+    pub(crate) fn new(
+        level: simd::Level,
+        surface: &'a MeshSurface,
+        view: &'a View,
+        out_xy: [&'a mut Vec<i32>; 2],
+        out_iz: &'a mut Vec<f32>,
+    ) -> Self {
+        let n = surface.z.len();
+        let [out_x, out_y] = out_xy;
+        // Every entry is written before it is read: only the length needs setting.
+        out_x.resize(n, 0);
+        out_y.resize(n, 0);
+        out_iz.resize(n, 0.0);
+        VertexRows {
+            level,
+            surface,
+            view,
+            x: out_x,
+            y: out_y,
+            iz: out_iz,
+            done: 0,
+        }
+    }
+
+    /// The projections with every row up to `rows` (exclusive, at most the height) done.
+    pub(crate) fn up_to(&mut self, rows: usize) -> Projected<'_> {
+        let rows = rows.min(self.surface.height as usize);
+        if rows > self.done {
+            let w = self.surface.width as usize;
+            let r = self.done * w..rows * w;
+            let s = self.surface;
+            project_points_at(
+                self.level,
+                [&s.x[r.clone()], &s.y[r.clone()], &s.z[r.clone()]],
+                self.view,
+                [&mut self.x[r.clone()], &mut self.y[r.clone()]],
+                &mut self.iz[r],
+            );
+            self.done = rows;
+        }
+        Projected {
+            x: self.x,
+            y: self.y,
+            iz: self.iz,
+        }
+    }
 }
 
 /// [`project_points`] at `level`: the AVX2 kernel ([`simd::project`], the same bits) for
-/// groups of 8, the scalar loop for the rest.
+/// groups of 8, the scalar loop for the rest. The outputs have the length of the points.
 pub(crate) fn project_points_at(
     level: simd::Level,
     src: [&[f32]; 3],
     view: &View,
-    out_xy: [&mut Vec<i32>; 2],
-    out_iz: &mut Vec<f32>,
+    out_xy: [&mut [i32]; 2],
+    out_iz: &mut [f32],
 ) {
     let [out_x, out_y] = out_xy;
-    let n = src[2].len();
-    // Every entry is overwritten below: only the length needs setting.
-    out_x.resize(n, 0);
-    out_y.resize(n, 0);
-    out_iz.resize(n, 0.0);
     let done = match level {
         simd::Level::Baseline => 0,
         #[cfg(target_arch = "x86_64")]
-        simd::Level::Avx2 => simd::project(
-            level,
-            src,
-            view,
-            [&mut out_x[..], &mut out_y[..]],
-            &mut out_iz[..],
-        ),
+        simd::Level::Avx2 => simd::project(level, src, view, [&mut *out_x, &mut *out_y], out_iz),
     };
     project_points(
         src.map(|v| &v[done..]),
@@ -528,12 +570,6 @@ pub(crate) fn project_points_at(
         [&mut out_x[done..], &mut out_y[done..]],
         &mut out_iz[done..],
     );
-}
-
-/// Projects every vertex of `surface` into `scratch.vx / vy / viz` at the baseline level.
-#[cfg(test)]
-fn project_vertices(surface: &MeshSurface, view: &View, scratch: &mut MeshScratch) {
-    project_at(simd::Level::Baseline, surface, view, scratch);
 }
 
 /// Projects the points `(x, y, z)` of `src` into fixed-point x, y ([`Projected`]'s layout)
@@ -567,8 +603,8 @@ pub(crate) enum Shade {
 
 /// Where triangles are drawn: the z-buffer (and, in tests, the coverage counts).
 pub(crate) struct Target<'a> {
-    /// The z-buffer, one key per sample, and one spare key at the end that the quad kernel
-    /// writes for its lanes without a sample (never read).
+    /// The z-buffer, one key per sample, and [`simd::SPARE_KEYS`] spare keys at the end that
+    /// the quad kernel writes for its lanes without a sample (never read).
     keys: &'a mut [u64],
     #[cfg(test)]
     hits: &'a mut [u32],

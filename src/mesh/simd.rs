@@ -75,10 +75,14 @@ pub(crate) struct Lanes {
     pub(crate) rgb: [[u32; LANES]; 2],
 }
 
+/// Spare keys at the end of the z-buffer: lane i of the quad kernel writes the i-th when it
+/// has no sample (one per lane, so the lanes' writes never depend on each other).
+pub(crate) const SPARE_KEYS: usize = LANES;
+
 /// Where [`quads`] puts what it finds.
 pub(crate) trait RowSink {
-    /// The z-buffer, with one spare key at the end (never read) for the lanes without a
-    /// sample.
+    /// The z-buffer, with [`SPARE_KEYS`] spare keys at the end (never read) for the lanes
+    /// without a sample.
     fn keys(&mut self) -> &mut [u64];
     /// A chunk the kernel does not commit itself (a lane needs the scalar paths or writes a
     /// second sample), its first quad `qc0`.
@@ -96,7 +100,7 @@ pub(crate) trait RowSink {
 /// here, lane by lane in quad order (a sample is replaced only by a strictly nearer one, as
 /// in `Target::store`); any other goes to [`RowSink::chunk`]. `level` must not be
 /// [`Level::Baseline`] (that level has no kernel). `width`, `height`: the sample grid. Panics
-/// if the row does not hold those quads or the z-buffer has no spare key.
+/// if the row does not hold those quads or the z-buffer has no spare keys.
 #[allow(unsafe_code)]
 pub(crate) fn quads<S: RowSink>(
     level: Level,
@@ -111,7 +115,10 @@ pub(crate) fn quads<S: RowSink>(
     let len = (chunk.flags.len().min(chunk.x.len()).min(chunk.y.len()))
         .min(chunk.iz.len().min(chunk.rgb.len()));
     assert!(end <= len, "quads 0..{quads} are outside the grid");
-    assert!(!sink.keys().is_empty(), "the z-buffer has no spare key");
+    assert!(
+        sink.keys().len() >= SPARE_KEYS,
+        "the z-buffer has no spare keys"
+    );
     match level {
         Level::Baseline => unreachable!("the baseline level has no kernel"),
         // SAFETY: `Avx2` comes only from `available()`, which checked that this CPU has it;
@@ -252,7 +259,7 @@ const SPREAD: [u64; 256] = {
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod avx2 {
-    use super::{Chunk, LANES, Lanes, RowSink};
+    use super::{Chunk, LANES, Lanes, RowSink, SPARE_KEYS};
     use crate::mesh::raster::SUB_BITS;
     use std::arch::x86_64::*;
 
@@ -398,10 +405,12 @@ mod avx2 {
             // SAFETY: corner b of quad qc + 7 is at top + qc + 8 ≤ top + quads (and d the
             // same from bottom), within the caller's bound.
             unsafe { self::quads(chunk, qc, width, height, &mut lanes) };
-            if lanes.fallback | lanes.two != 0 {
+            if lanes.fallback != 0 {
                 sink.chunk(qc, &lanes);
+            } else if lanes.two != 0 {
+                commit::<2, S>(sink, &lanes);
             } else if lanes.covered != 0 {
-                commit(sink, &lanes);
+                commit::<1, S>(sink, &lanes);
             }
             qc += LANES;
         }
@@ -414,42 +423,46 @@ mod avx2 {
     /// The CPU must have AVX2.
     #[cfg(test)]
     #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn commit_for_tests<S: RowSink>(sink: &mut S, lanes: &Lanes) {
-        commit(sink, lanes)
+    pub(super) unsafe fn commit_for_tests<const SLOTS: usize, S: RowSink>(
+        sink: &mut S,
+        lanes: &Lanes,
+    ) {
+        commit::<SLOTS, S>(sink, lanes)
     }
 
-    /// The depth test and write of a common chunk's samples (slot 0 of its covered lanes),
-    /// branch-free: every lane writes, those without a sample to the spare key, each lane
-    /// after the one before (two lanes on one sample keep the nearer, the first on a tie).
+    /// The keys `depth << 32 | rgb` of a slot's 8 lanes and their z-buffer indices, a lane
+    /// not in `lanes` at its spare key (`spares`).
     #[inline]
     #[target_feature(enable = "avx2")]
-    fn commit<S: RowSink>(sink: &mut S, lanes: &Lanes) {
-        #[cfg(test)]
-        sink.hits(lanes.covered, &lanes.index[0]);
-        let keys = sink.keys();
-        let spare = keys.len() - 1;
+    fn slot_keys(
+        lanes: u32,
+        index: &[u32; LANES],
+        depth: &[u32; LANES],
+        rgb: &[u32; LANES],
+        spares: __m256i,
+        last: __m256i,
+    ) -> ([u64; LANES], [u32; LANES]) {
         let bits = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
-        let covered = _mm256_cmpeq_epi32(
-            _mm256_and_si256(_mm256_set1_epi32(lanes.covered as i32), bits),
+        let used = _mm256_cmpeq_epi32(
+            _mm256_and_si256(_mm256_set1_epi32(lanes as i32), bits),
             bits,
         );
-        // SAFETY: `Lanes` arrays hold 8 u32; unaligned loads.
+        // SAFETY: the arrays hold 8 u32; unaligned loads.
         let (index, depth, rgb) = unsafe {
             (
-                _mm256_loadu_si256(lanes.index[0].as_ptr().cast()),
-                _mm256_loadu_si256(lanes.depth[0].as_ptr().cast()),
-                _mm256_loadu_si256(lanes.rgb[0].as_ptr().cast()),
+                _mm256_loadu_si256(index.as_ptr().cast()),
+                _mm256_loadu_si256(depth.as_ptr().cast()),
+                _mm256_loadu_si256(rgb.as_ptr().cast()),
             )
         };
-        let spare_v = _mm256_set1_epi32(spare as i32);
-        let index = sel(covered, index, spare_v);
-        // Every index is at most the spare's (checked here, once for the 8 stores below).
-        let in_range = _mm256_cmpeq_epi32(_mm256_max_epu32(index, spare_v), spare_v);
+        let index = sel(used, index, spares);
+        // Every index is within the z-buffer (checked here, once for the stores).
+        let in_range = _mm256_cmpeq_epi32(_mm256_max_epu32(index, last), last);
         assert!(
-            spare <= i32::MAX as usize && mask(in_range) == 0xff,
+            mask(in_range) == 0xff,
             "a kernel sample is outside the z-buffer"
         );
-        // Keys `depth << 32 | rgb`, lanes 0–3 and 4–7.
+        // Lanes 0, 1, 4, 5 and 2, 3, 6, 7.
         let (lo, hi) = (
             _mm256_unpacklo_epi32(rgb, depth),
             _mm256_unpackhi_epi32(rgb, depth),
@@ -468,8 +481,48 @@ mod avx2 {
             );
             _mm256_storeu_si256(at.as_mut_ptr().cast(), index);
         }
-        for (&key, &i) in k.iter().zip(&at) {
-            // SAFETY: i ≤ spare < keys.len() (checked above).
+        (k, at)
+    }
+
+    /// The depth test and write of a chunk's samples when no lane needs the scalar paths:
+    /// slot 0 of its covered lanes and, with `SLOTS` = 2, slot 1 of those with two, lane by
+    /// lane in quad order (a lane's slot 0, then its slot 1). Branch-free: every lane
+    /// writes each slot, a slot without a sample to the lane's spare key; a sample is
+    /// replaced only by a strictly nearer one, so two lanes on one sample keep the nearer and
+    /// the first on a tie, as `Target::store` in quad order.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn commit<const SLOTS: usize, S: RowSink>(sink: &mut S, lanes: &Lanes) {
+        #[cfg(test)]
+        {
+            sink.hits(lanes.covered, &lanes.index[0]);
+            if SLOTS == 2 {
+                sink.hits(lanes.two, &lanes.index[1]);
+            }
+        }
+        let keys = sink.keys();
+        assert!(
+            keys.len() >= SPARE_KEYS && keys.len() <= i32::MAX as usize,
+            "the z-buffer has no spare keys or is too large"
+        );
+        let spares = _mm256_add_epi32(
+            _mm256_set1_epi32((keys.len() - SPARE_KEYS) as i32),
+            _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+        );
+        let last = _mm256_set1_epi32((keys.len() - 1) as i32);
+        let used = [lanes.covered, lanes.two];
+        let slot = |s: usize| {
+            let l = lanes;
+            slot_keys(used[s], &l.index[s], &l.depth[s], &l.rgb[s], spares, last)
+        };
+        let (k0, at0) = slot(0);
+        let (k1, at1) = if SLOTS == 2 {
+            slot(1)
+        } else {
+            ([0; LANES], [0; LANES])
+        };
+        let mut write = |key: u64, i: u32| {
+            // SAFETY: i < keys.len() (checked in `slot_keys`).
             let slot = unsafe { keys.get_unchecked_mut(i as usize) };
             let old = *slot;
             // `key < old's depth half` exactly when its depth is smaller (colour < 2^32).
@@ -478,6 +531,12 @@ mod avx2 {
             } else {
                 old
             };
+        };
+        for i in 0..LANES {
+            write(k0[i], at0[i]);
+            if SLOTS == 2 {
+                write(k1[i], at1[i]);
+            }
         }
     }
 
@@ -1296,7 +1355,7 @@ mod avx2 {
 mod tests {
     use super::*;
 
-    /// A z-buffer of 16 samples and its spare key.
+    /// A z-buffer of 16 samples and its spare keys.
     struct Keys {
         keys: Vec<u64>,
         hits: Vec<u32>,
@@ -1335,13 +1394,13 @@ mod tests {
             ..Lanes::default()
         };
         let mut sink = Keys {
-            keys: vec![super::super::EMPTY; 17],
-            hits: vec![0; 17],
+            keys: vec![super::super::EMPTY; 16 + SPARE_KEYS],
+            hits: vec![0; 16 + SPARE_KEYS],
         };
         // An earlier, nearer sample at 9 stays.
         sink.keys[9] = 10 << 32 | 99;
         // SAFETY: the CPU has AVX2 (checked above).
-        unsafe { avx2::commit_for_tests(&mut sink, &lanes) };
+        unsafe { avx2::commit_for_tests::<1, _>(&mut sink, &lanes) };
         let key = |d: u64, c: u64| d << 32 | c;
         assert_eq!(sink.keys[3], key(50, 2), "a tie keeps the first lane");
         assert_eq!(sink.keys[7], key(40, 4), "a nearer later lane replaces");

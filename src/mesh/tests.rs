@@ -340,23 +340,24 @@ fn every_sample_depth_is_one_of_the_two_surfaces() {
     let m = translation([0.2, -0.1, 0.1]);
     let view = View::new(&m, &kk, w, h);
     let mut scratch = MeshScratch {
-        keys: vec![EMPTY; (w * h) as usize + 1],
+        keys: vec![EMPTY; (w * h) as usize + simd::SPARE_KEYS],
         hits: vec![0; (w * h) as usize],
         ..MeshScratch::default()
     };
-    project_vertices(&s, &view, &mut scratch);
-    let verts = Projected {
-        x: &scratch.vx,
-        y: &scratch.vy,
-        iz: &scratch.viz,
-    };
+    let mut verts = VertexRows::new(
+        simd::Level::Baseline,
+        &s,
+        &view,
+        [&mut scratch.vx, &mut scratch.vy],
+        &mut scratch.viz,
+    );
     let mut target = Target {
         keys: &mut scratch.keys,
         hits: &mut scratch.hits,
         general_only: false,
     };
     let threshold = MeshParams::default().relative_threshold(s.focal_px());
-    topology::draw(&s, &verts, &view, threshold, &mut target);
+    topology::draw(&s, &mut verts, &view, threshold, &mut target);
     let mut counts = [0; 2];
     for &key in &scratch.keys[..(w * h) as usize] {
         if key == EMPTY {

@@ -3,7 +3,7 @@
 //! covers (see the module doc of [`super`]).
 
 use super::simd::{self, Chunk, LANES, Lanes, Level, PATCH_GENERAL as GENERAL, PatchSamples};
-use super::{MeshSurface, Projected, Shade, Target, UNUSABLE, View, draw_triangle};
+use super::{MeshSurface, Projected, Shade, Target, UNUSABLE, VertexRows, View, draw_triangle};
 use crate::camera::Intrinsics;
 use crate::mesh::raster::{Fixed, SUB, SUB_BITS};
 
@@ -74,7 +74,7 @@ fn mid(p: [f32; 3], q: [f32; 3]) -> [f32; 3] {
 #[cfg(test)]
 pub(super) fn draw(
     surface: &MeshSurface,
-    verts: &Projected<'_>,
+    verts: &mut VertexRows<'_>,
     view: &View,
     threshold: f32,
     target: &mut Target<'_>,
@@ -93,12 +93,13 @@ pub(super) fn draw(
     );
 }
 
-/// Draws the whole mesh of `surface` into `target`, interior quads at `level`; `patches`
-/// must be prepared for `surface` and `threshold` and projected into `view`.
+/// Draws the whole mesh of `surface` into `target`, interior quads at `level`, projecting
+/// the vertex rows as the quad rows reach them; `patches` must be prepared for `surface` and
+/// `threshold` and projected into `view`.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn draw_at(
     surface: &MeshSurface,
-    verts: &Projected<'_>,
+    verts: &mut VertexRows<'_>,
     view: &View,
     threshold: f32,
     level: Level,
@@ -109,16 +110,19 @@ pub(super) fn draw_at(
     if w == 0 || h == 0 {
         return;
     }
-    let ctx = Ctx {
-        s: surface,
-        verts,
-        view,
-        threshold,
-        level,
-        patches,
-        next_patch: std::cell::Cell::new(0),
-    };
+    let mut next_patch = 0;
     for qr in -1..h {
+        // Quad row qr has its corners in vertex rows qr and qr + 1.
+        let projected = verts.up_to((qr + 2) as usize);
+        let ctx = Ctx {
+            s: surface,
+            verts: &projected,
+            view,
+            threshold,
+            level,
+            patches,
+            next_patch: std::cell::Cell::new(next_patch),
+        };
         if qr < 0 || qr >= h - 1 {
             for qc in -1..w {
                 ctx.quad(qc, qr, target);
@@ -128,6 +132,7 @@ pub(super) fn draw_at(
             ctx.interior_row(qr as usize, target);
             ctx.quad(w - 1, qr, target);
         }
+        next_patch = ctx.next_patch.get();
     }
 }
 
@@ -589,6 +594,10 @@ impl PatchCache {
     /// (every view, before drawing).
     pub(super) fn project(&mut self, level: Level, view: &View) {
         for (src, out) in self.src.iter().zip(&mut self.projected) {
+            let n = src.z.len();
+            out.x.resize(n, 0);
+            out.y.resize(n, 0);
+            out.iz.resize(n, 0.0);
             super::project_points_at(
                 level,
                 [&src.x, &src.y, &src.z],
