@@ -144,6 +144,9 @@ pub(crate) struct PatchTris<'a> {
 #[derive(Default)]
 pub(crate) struct PatchSamples {
     pub(crate) state: Vec<u32>,
+    /// Bit t % 8 of byte t / 8: triangle t's state is not 0 (and a byte to spare at the end,
+    /// so two bytes can be read from any triangle's).
+    pub(crate) nonzero: Vec<u8>,
     pub(crate) index: [Vec<u32>; 2],
     pub(crate) depth: [Vec<u32>; 2],
 }
@@ -168,7 +171,8 @@ pub(crate) fn patch_samples(
         .chain(out.index.iter().chain(&out.depth).map(|v| v.len()))
         .min()
         .unwrap_or(0)
-        .min(out.state.len());
+        .min(out.state.len())
+        .min(8 * out.nonzero.len());
     assert!(
         len == tris.x[0].len(),
         "patch triangles and their entries differ in number"
@@ -990,6 +994,7 @@ mod avx2 {
         let bx = patch_box(&v, width, height);
         if mask(bx.simple) == 0 {
             put(&mut out.state, _mm256_and_si256(bx.general, three));
+            out.nonzero[t / LANES] = mask(bx.general) as u8;
             return;
         }
         let found = patch_slots(&v, &bx, width);
@@ -1001,6 +1006,7 @@ mod avx2 {
             _mm256_and_si256(count, _mm256_and_si256(bx.simple, three)),
         );
         put(&mut out.state, state);
+        out.nonzero[t / LANES] = mask(_mm256_cmpgt_epi32(state, zero)) as u8;
         let iz: [__m256; 3] = std::array::from_fn(|i| unsafe { load_f(tris.iz[i], t) });
         for (k, slot) in found.slot.iter().enumerate() {
             if mask(found.has[k]) != 0 {

@@ -409,11 +409,17 @@ impl Ctx<'_> {
         );
         let patches = self.patches;
         let found = &patches.samples;
-        for t in entry.tris.clone() {
+        // The quad's triangles (at most 8) whose state is not 0, as bits from its first.
+        let first = entry.tris.start;
+        let count = entry.tris.len();
+        assert!(count <= 8, "more than 8 patch triangles in a quad");
+        let at = first / LANES;
+        let pair = u16::from_le_bytes([found.nonzero[at], found.nonzero[at + 1]]);
+        let mut todo = (pair >> (first % LANES)) & ((1u16 << count) - 1);
+        while todo != 0 {
+            let t = first + todo.trailing_zeros() as usize;
+            todo &= todo - 1;
             let state = found.state[t];
-            if state == 0 {
-                continue;
-            }
             #[cfg(test)]
             let state = if target.general_only { GENERAL } else { state };
             let colour = patches.colour[t];
@@ -774,6 +780,8 @@ fn classify_rows(s: &MeshSurface, threshold: f32, flags: &mut [u8]) {
 fn patch_samples(level: Level, tris: &simd::PatchTris<'_>, view: &View, out: &mut PatchSamples) {
     let n = tris.x[0].len();
     out.state.resize(n, 0);
+    out.nonzero.clear();
+    out.nonzero.resize(n / LANES + 2, 0);
     for v in out.index.iter_mut().chain(&mut out.depth) {
         v.resize(n, 0);
     }
@@ -788,6 +796,7 @@ fn patch_samples(level: Level, tris: &simd::PatchTris<'_>, view: &View, out: &mu
         let iz = std::array::from_fn(|i| tris.iz[i][t]);
         let (state, index, depth) = patch_sample(v, iz, width, height);
         out.state[t] = state;
+        out.nonzero[t / LANES] |= u8::from(state != 0) << (t % LANES);
         for k in 0..2 {
             out.index[k][t] = index[k];
             out.depth[k][t] = depth[k];
