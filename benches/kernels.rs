@@ -277,9 +277,12 @@ fn once(which: &str) {
                 median(&mut mesh_ms),
                 median(&mut ratios),
             );
+            // Noise only ever adds time: the minimum is the estimate least disturbed by it.
             println!(
-                "{rounds} interleaved rounds of 10 views 640x480, one core: splat median {sm:.2} ms (min {:.2}), mesh median {mm:.2} ms (min {:.2}), mesh/splat median of per-round ratios {rm:.2} ({valid} valid pixels in all)",
-                splat_ms[0], mesh_ms[0]
+                "{rounds} interleaved rounds of 10 views 640x480, one core: splat min {:.2} ms (median {sm:.2}), mesh min {:.2} ms (median {mm:.2}); mesh/splat: of the minima {:.2}, median of the per-round ratios {rm:.2} ({valid} valid pixels in all)",
+                splat_ms[0],
+                mesh_ms[0],
+                mesh_ms[0] / splat_ms[0]
             );
             return;
         }
