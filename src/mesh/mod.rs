@@ -62,11 +62,13 @@
 //! its subsamples are covered, and its colour is the rounded mean of the covered subsamples.
 //!
 //! The hot loop allocates nothing in steady state: the projected vertices and the z-buffer
-//! live in a [`MeshScratch`] that a worker reuses across views. What does not depend on the
-//! view is computed once per surface and threshold: every quad's classification (all corners
-//! valid and connected, which diagonal) and the boundary patches (their points, and the quads
-//! that have them, classified). Where the CPU has AVX2 ([`simd`], detected at run time)
-//! interior quads run 8 at a time, the patch triangles' samples are found 8 at a time before
+//! live in a [`MeshScratch`] that a worker reuses across views; the vertex rows are projected
+//! as the quad rows reach them. What does not depend on the view is computed once per
+//! surface and threshold: every quad's classification (all corners valid and connected, which
+//! diagonal) and the boundary patches (their points, and the quads that have them,
+//! classified). Where the CPU has AVX2 ([`simd`], detected at run time) the vertices are
+//! projected and interior quads run 8 at a time (the kernel writes the z-buffer itself for a
+//! chunk without a fallback quad), the patch triangles' samples are found 8 at a time before
 //! drawing, and the resolve pass takes 8 samples at a time, all with the same bytes as the
 //! scalar path (and the same z-buffer: the tests compare it).
 

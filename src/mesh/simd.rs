@@ -1,8 +1,10 @@
 //! The quad fast path for 8 quads at once (AVX2, detected at run time): the same
 //! classification, sample box, edge functions and shading as the scalar path of
 //! [`super::topology`], lane by lane, with the same f32 operations in the same order, so the
-//! bytes do not depend on the level (a property test compares them). The kernel only
-//! computes: every z-buffer write happens afterwards, in quad order, in the caller.
+//! bytes do not depend on the level (a property test compares them). The z-buffer writes
+//! happen after a chunk's shading, in quad order: by the kernel for a chunk without a fallback
+//! quad, by the caller's scalar paths ([`RowSink::chunk`]) for any other. Also here: the
+//! vertex projection, the patch triangles' samples and the resolve pass, 8 at a time.
 
 /// Instruction-set level of the quad fast path.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
