@@ -488,8 +488,9 @@ fn round_nearest(x: f32) -> i32 {
     (f64::from(x) + MAGIC).to_bits() as i32
 }
 
-/// The projected vertices of a view, projected row by row as drawing reaches them (so the
-/// quads read them while they are still in cache).
+/// The projected vertices of a view, projected row by row as drawing reaches them into a ring
+/// of two rows (vertex row r in slot r % 2), so the quads read them from cache and the
+/// projections never travel to memory.
 pub(crate) struct VertexRows<'a> {
     level: simd::Level,
     surface: &'a MeshSurface,
@@ -502,7 +503,7 @@ pub(crate) struct VertexRows<'a> {
 }
 
 impl<'a> VertexRows<'a> {
-    /// Sizes the outputs for every vertex of `surface` (projecting none yet).
+    /// Sizes the ring for `surface`'s rows (projecting none yet).
     pub(crate) fn new(
         level: simd::Level,
         surface: &'a MeshSurface,
@@ -510,7 +511,7 @@ impl<'a> VertexRows<'a> {
         out_xy: [&'a mut Vec<i32>; 2],
         out_iz: &'a mut Vec<f32>,
     ) -> Self {
-        let n = surface.z.len();
+        let n = 2 * surface.width as usize;
         let [out_x, out_y] = out_xy;
         // Every entry is written before it is read: only the length needs setting.
         out_x.resize(n, 0);
@@ -527,26 +528,35 @@ impl<'a> VertexRows<'a> {
         }
     }
 
-    /// The projections with every row up to `rows` (exclusive, at most the height) done.
-    pub(crate) fn up_to(&mut self, rows: usize) -> Projected<'_> {
-        let rows = rows.min(self.surface.height as usize);
-        if rows > self.done {
-            let w = self.surface.width as usize;
-            let r = self.done * w..rows * w;
+    /// The projections of quad row `qr`'s corners: vertex rows `qr` and `qr + 1` (those in
+    /// the image; −1 ≤ qr < height), projecting them if they are not yet. Rows go in order:
+    /// a row projected overwrites the one two above.
+    pub(crate) fn quad_row(&mut self, qr: i64) -> Projected<'_> {
+        let (w, h) = (self.surface.width as usize, self.surface.height as usize);
+        let rows = ((qr + 2).max(0) as usize).min(h);
+        while self.done < rows {
+            let r = self.done;
+            let (src, slot) = (r * w..r * w + w, (r % 2) * w..(r % 2) * w + w);
             let s = self.surface;
             project_points_at(
                 self.level,
-                [&s.x[r.clone()], &s.y[r.clone()], &s.z[r.clone()]],
+                [&s.x[src.clone()], &s.y[src.clone()], &s.z[src]],
                 self.view,
-                [&mut self.x[r.clone()], &mut self.y[r.clone()]],
-                &mut self.iz[r],
+                [&mut self.x[slot.clone()], &mut self.y[slot.clone()]],
+                &mut self.iz[slot],
             );
-            self.done = rows;
+            self.done += 1;
         }
+        let top = qr.max(0) as usize;
+        let bottom = (qr + 1) as usize;
         Projected {
             x: self.x,
             y: self.y,
             iz: self.iz,
+            top_start: top * w,
+            top_slot: (top % 2) * w,
+            bottom_start: bottom * w,
+            bottom_slot: (bottom % 2) * w,
         }
     }
 }
@@ -615,18 +625,38 @@ pub(crate) struct Target<'a> {
 }
 
 /// The projected vertices of a view.
+///
+/// They are a ring of two vertex rows ([`VertexRows`]): the top and bottom row of one quad
+/// row, at `top_slot` and `bottom_slot`; [`Projected::slot`] maps a surface index to them.
 pub(crate) struct Projected<'a> {
     x: &'a [i32],
     y: &'a [i32],
     iz: &'a [f32],
+    /// Surface index of the first vertex of the top row, and its place in the ring.
+    top_start: usize,
+    top_slot: usize,
+    /// The same for the bottom row.
+    bottom_start: usize,
+    bottom_slot: usize,
 }
 
 impl Projected<'_> {
-    /// Vertex `i` in fixed point with its 1/z, or `None` when unusable.
+    /// The ring index of surface vertex `i` (in the top or bottom row of the quad row).
+    #[inline(always)]
+    pub(crate) fn slot(&self, i: usize) -> usize {
+        if i >= self.bottom_start {
+            i - self.bottom_start + self.bottom_slot
+        } else {
+            i - self.top_start + self.top_slot
+        }
+    }
+
+    /// Surface vertex `i` in fixed point with its 1/z, or `None` when unusable.
     #[inline(always)]
     pub(crate) fn get(&self, i: usize) -> Option<(Fixed, f32)> {
-        let x = self.x[i];
-        (x != UNUSABLE).then(|| ((i64::from(x), i64::from(self.y[i])), self.iz[i]))
+        let j = self.slot(i);
+        let x = self.x[j];
+        (x != UNUSABLE).then(|| ((i64::from(x), i64::from(self.y[j])), self.iz[j]))
     }
 }
 

@@ -41,9 +41,10 @@ pub(crate) const SPLIT_BC: u8 = 2;
 pub(crate) const LANES: usize = 8;
 
 /// The inputs of the kernel for one row of quads: the quads' classification
-/// ([`FULL`], [`SPLIT_BC`], at each quad's corner a), projected vertices and colours, each the
-/// whole grid; corner `a` of the quad in column `qc` is at `top + qc`, `b` at `top + qc + 1`,
-/// `c` and `d` the same from `bottom`.
+/// ([`FULL`], [`SPLIT_BC`], at each quad's corner a) and colours, each the whole grid, and the
+/// projected vertices of the quad row's two vertex rows; in the grids corner `a` of the quad
+/// in column `qc` is at `top + qc`, `b` at `top + qc + 1`, `c` and `d` the same from
+/// `bottom`; in the projections the same from `vtop` and `vbottom`.
 pub(crate) struct Chunk<'a> {
     pub(crate) flags: &'a [u8],
     pub(crate) x: &'a [i32],
@@ -52,6 +53,8 @@ pub(crate) struct Chunk<'a> {
     pub(crate) rgb: &'a [u32],
     pub(crate) top: usize,
     pub(crate) bottom: usize,
+    pub(crate) vtop: usize,
+    pub(crate) vbottom: usize,
 }
 
 /// What the kernel found for each lane.
@@ -112,11 +115,15 @@ pub(crate) fn quads<S: RowSink>(
     height: u32,
     sink: &mut S,
 ) -> usize {
-    // Corner b of the last quad is at `top + quads`.
+    // Corner b of the last quad is at `top + quads` (and `vtop + quads`).
     let end = chunk.top.max(chunk.bottom) + quads + 1;
-    let len = (chunk.flags.len().min(chunk.x.len()).min(chunk.y.len()))
-        .min(chunk.iz.len().min(chunk.rgb.len()));
-    assert!(end <= len, "quads 0..{quads} are outside the grid");
+    let vend = chunk.vtop.max(chunk.vbottom) + quads + 1;
+    let len = chunk.flags.len().min(chunk.rgb.len());
+    let vlen = chunk.x.len().min(chunk.y.len()).min(chunk.iz.len());
+    assert!(
+        end <= len && vend <= vlen,
+        "quads 0..{quads} are outside the grid"
+    );
     assert!(
         sink.keys().len() >= SPARE_KEYS,
         "the z-buffer has no spare keys"
@@ -300,14 +307,15 @@ mod avx2 {
         unsafe { _mm256_storeu_si256(dst.as_mut_ptr().cast(), v) }
     }
 
-    /// Corners a, b, c, d of the quads `qc..qc + 8` in one of the chunk's grids.
+    /// Corners a, b, c, d of the quads `qc..qc + 8` in one of the chunk's grids (rows at
+    /// `top`, `bottom`).
     ///
     /// # Safety
     /// `max(top, bottom) + qc + 9 ≤ grid.len()`.
     #[inline]
     #[target_feature(enable = "avx2")]
-    unsafe fn corners_i<T: Copy>(c: &Chunk<'_>, grid: &[T], qc: usize) -> [__m256i; 4] {
-        let (t, b) = (c.top + qc, c.bottom + qc);
+    unsafe fn corners_i<T: Copy>([top, bottom]: [usize; 2], grid: &[T], qc: usize) -> [__m256i; 4] {
+        let (t, b) = (top + qc, bottom + qc);
         // SAFETY: the caller's bound covers all four loads.
         unsafe {
             [
@@ -325,8 +333,8 @@ mod avx2 {
     /// As for [`corners_i`].
     #[inline]
     #[target_feature(enable = "avx2")]
-    unsafe fn corners_f(c: &Chunk<'_>, grid: &[f32], qc: usize) -> [__m256; 4] {
-        let (t, b) = (c.top + qc, c.bottom + qc);
+    unsafe fn corners_f([top, bottom]: [usize; 2], grid: &[f32], qc: usize) -> [__m256; 4] {
+        let (t, b) = (top + qc, bottom + qc);
         // SAFETY: the caller's bound covers all four loads.
         unsafe {
             [
@@ -396,7 +404,8 @@ mod avx2 {
     ///
     /// # Safety
     /// The CPU must have AVX2, and `max(top, bottom) + quads + 1` must not exceed the length
-    /// of any of the chunk's grids.
+    /// of the chunk's flags and colours, `max(vtop, vbottom) + quads + 1` that of its
+    /// projections.
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn quads_row<S: RowSink>(
         chunk: &Chunk<'_>,
@@ -550,7 +559,7 @@ mod avx2 {
     ///
     /// # Safety
     /// The CPU must have AVX2, and `max(top, bottom) + qc + 9` must not exceed the length of
-    /// any of the chunk's grids.
+    /// the chunk's flags and colours, `max(vtop, vbottom) + qc + 9` that of its projections.
     #[inline]
     #[target_feature(enable = "avx2")]
     unsafe fn quads(chunk: &Chunk<'_>, qc: usize, width: u32, height: u32, out: &mut Lanes) {
@@ -567,8 +576,9 @@ mod avx2 {
         let (full, split) = (flag(super::FULL), flag(super::SPLIT_BC));
         // The scalar `full_quad`'s box.
         // SAFETY (every `corners_*` call): the caller's bound.
-        let [xa, xb, xc, xd] = unsafe { corners_i(chunk, chunk.x, qc) };
-        let [ya, yb, yc, yd] = unsafe { corners_i(chunk, chunk.y, qc) };
+        let rows = [chunk.vtop, chunk.vbottom];
+        let [xa, xb, xc, xd] = unsafe { corners_i(rows, chunk.x, qc) };
+        let [ya, yb, yc, yd] = unsafe { corners_i(rows, chunk.y, qc) };
         // An unusable vertex (x = i32::MIN) needs no test of its own: with a usable one its
         // box is far larger than 2×2 (`big`), with none it is empty.
         let min4 = |a, b, c, d| _mm256_min_epi32(_mm256_min_epi32(a, b), _mm256_min_epi32(c, d));
@@ -801,8 +811,9 @@ mod avx2 {
         out.fallback |= mask(more);
         out.covered = mask(covered);
         out.two = mask(_mm256_andnot_si256(more, has2));
-        let [iza, izb, izc, izd] = unsafe { corners_f(chunk, chunk.iz, qc) };
-        let [ca, cb, cc, cd] = unsafe { corners_i(chunk, chunk.rgb, qc) };
+        let vrows = [chunk.vtop, chunk.vbottom];
+        let [iza, izb, izc, izd] = unsafe { corners_f(vrows, chunk.iz, qc) };
+        let [ca, cb, cc, cd] = unsafe { corners_i([chunk.top, chunk.bottom], chunk.rgb, qc) };
         for (k, slot) in slots.iter().enumerate() {
             if mask(if k == 0 { covered } else { has2 }) == 0 {
                 continue;

@@ -113,7 +113,7 @@ pub(super) fn draw_at(
     let mut next_patch = 0;
     for qr in -1..h {
         // Quad row qr has its corners in vertex rows qr and qr + 1.
-        let projected = verts.up_to((qr + 2) as usize);
+        let projected = verts.quad_row(qr);
         let ctx = Ctx {
             s: surface,
             verts: &projected,
@@ -209,6 +209,8 @@ impl Ctx<'_> {
                 rgb: &s.rgb,
                 top,
                 bottom,
+                vtop: v.slot(top),
+                vbottom: v.slot(bottom),
             };
             let (vw, vh) = (self.view.width, self.view.height);
             let mut sink = Sink {
@@ -280,8 +282,9 @@ impl Ctx<'_> {
     #[inline(always)]
     fn full_quad(&self, idx: &[usize; 4], split: usize, target: &mut Target<'_>) {
         let (vx, vy) = (self.verts.x, self.verts.y);
-        let xs = [vx[idx[0]], vx[idx[1]], vx[idx[2]], vx[idx[3]]];
-        let ys = [vy[idx[0]], vy[idx[1]], vy[idx[2]], vy[idx[3]]];
+        let v = idx.map(|i| self.verts.slot(i));
+        let xs = [vx[v[0]], vx[v[1]], vx[v[2]], vx[v[3]]];
+        let ys = [vy[v[0]], vy[v[1]], vy[v[2]], vy[v[3]]];
         if xs.contains(&UNUSABLE) {
             // Near plane or guard band: each triangle is culled on its own vertices.
             for tri in &TRIS[split] {
@@ -341,7 +344,7 @@ impl Ctx<'_> {
                         (r0 + row) as usize * w + (c0 + col) as usize,
                         [e[0] as f32, e[1] as f32, e[2] as f32],
                         (e[0] + e[1] + e[2]) as f32,
-                        [iz[ia], iz[ib], iz[ic]],
+                        [iz[v[tri[0]]], iz[v[tri[1]]], iz[v[tri[2]]]],
                         Shade::Smooth([rgb[ia], rgb[ib], rgb[ic]]),
                     );
                 }
