@@ -137,12 +137,12 @@ pub(crate) fn quads<S: RowSink>(
     }
 }
 
-/// The patch triangles of a view (vertex i of triangle t at `x[i][t], y[i][t]`, fixed point or
-/// [`super::UNUSABLE`], with 1/z `iz[i][t]`).
+/// The patch triangles in the source camera frame (vertex i of triangle t at
+/// `x[i][t], y[i][t], z[i][t]`), projected into a view by the kernel that finds their samples.
 pub(crate) struct PatchTris<'a> {
-    pub(crate) x: [&'a [i32]; 3],
-    pub(crate) y: [&'a [i32]; 3],
-    pub(crate) iz: [&'a [f32]; 3],
+    pub(crate) x: [&'a [f32]; 3],
+    pub(crate) y: [&'a [f32]; 3],
+    pub(crate) z: [&'a [f32]; 3],
 }
 
 /// What the patch triangles cover in a view, found in one pass before drawing: per triangle
@@ -171,12 +171,11 @@ pub(crate) const PATCH_GENERAL: u32 = 3;
 pub(crate) fn patch_samples(
     level: Level,
     tris: &PatchTris<'_>,
-    width: u32,
-    height: u32,
+    view: &super::View,
     out: &mut PatchSamples,
 ) -> usize {
-    let len = (tris.x.iter().chain(&tris.y).map(|v| v.len()))
-        .chain(tris.iz.iter().map(|v| v.len()))
+    let (width, height) = (view.width, view.height);
+    let len = (tris.x.iter().chain(&tris.y).chain(&tris.z).map(|v| v.len()))
         .chain(out.index.iter().chain(&out.depth).map(|v| v.len()))
         .min()
         .unwrap_or(0)
@@ -193,7 +192,7 @@ pub(crate) fn patch_samples(
             // SAFETY: `Avx2` comes only from `available()`, which checked that this CPU has
             // it; `t + 8 ≤ len`, the shortest array, is the kernel's bounds precondition.
             #[cfg(target_arch = "x86_64")]
-            Level::Avx2 => unsafe { avx2::patch_samples(tris, t, width, height, out) },
+            Level::Avx2 => unsafe { avx2::patch_samples(tris, t, &view.p, [width, height], out) },
         }
         t += LANES;
     }
@@ -988,19 +987,22 @@ mod avx2 {
     pub(super) unsafe fn patch_samples(
         tris: &super::PatchTris<'_>,
         t: usize,
-        width: u32,
-        height: u32,
+        pm: &[[f32; 4]; 3],
+        [width, height]: [u32; 2],
         out: &mut super::PatchSamples,
     ) {
         let zero = _mm256_setzero_si256();
         let three = _mm256_set1_epi32(3);
+        let projector = Projector::new(pm);
         // SAFETY (every load and store): the caller's bound; unaligned.
-        let v: [P; 3] = std::array::from_fn(|i| unsafe {
-            P {
-                x: load_i(tris.x[i], t),
-                y: load_i(tris.y[i], t),
-            }
+        let projected: [(__m256i, __m256i, __m256); 3] = std::array::from_fn(|i| unsafe {
+            projector.project(
+                load_f(tris.x[i], t),
+                load_f(tris.y[i], t),
+                load_f(tris.z[i], t),
+            )
         });
+        let v: [P; 3] = projected.map(|(x, y, _)| P { x, y });
         let put = |dst: &mut [u32], val: __m256i| unsafe {
             _mm256_storeu_si256(dst.as_mut_ptr().add(t).cast(), val)
         };
@@ -1020,7 +1022,7 @@ mod avx2 {
         );
         put(&mut out.state, state);
         out.nonzero[t / LANES] = mask(_mm256_cmpgt_epi32(state, zero)) as u8;
-        let iz: [__m256; 3] = std::array::from_fn(|i| unsafe { load_f(tris.iz[i], t) });
+        let iz: [__m256; 3] = projected.map(|(_, _, iz)| iz);
         for (k, slot) in found.slot.iter().enumerate() {
             if mask(found.has[k]) != 0 {
                 put(&mut out.index[k], slot.index);
@@ -1156,6 +1158,65 @@ mod avx2 {
         _mm256_xor_si256(_mm256_castps_si256(z_inv), _mm256_set1_epi32(-1))
     }
 
+    /// The constants of the vertex projection for a view matrix `pm` (`super::View::p`).
+    #[derive(Clone, Copy)]
+    pub(super) struct Projector {
+        m: [[__m256; 4]; 3],
+    }
+
+    impl Projector {
+        #[inline]
+        #[target_feature(enable = "avx2")]
+        pub(super) fn new(pm: &[[f32; 4]; 3]) -> Self {
+            Projector {
+                m: pm.map(|row| row.map(|v| _mm256_set1_ps(v))),
+            }
+        }
+
+        /// `super::View::project` of 8 points, with a point of z ≤ 0 unusable (as
+        /// `super::super::project_points`): fixed-point x (or `UNUSABLE`), y, and 1/z.
+        #[inline]
+        #[target_feature(enable = "avx2")]
+        pub(super) fn project(
+            &self,
+            x: __m256,
+            y: __m256,
+            z: __m256,
+        ) -> (__m256i, __m256i, __m256) {
+            let near = _mm256_set1_ps(crate::mesh::NEAR_PLANE_M as f32);
+            let guard = _mm256_set1_ps(crate::mesh::raster::GUARD_PX);
+            let sub = _mm256_set1_ps(crate::mesh::raster::SUB as f32);
+            let abs = _mm256_castsi256_ps(_mm256_set1_epi32(i32::MAX));
+            let row = |r: &[__m256; 4]| {
+                _mm256_add_ps(
+                    _mm256_add_ps(
+                        _mm256_add_ps(_mm256_mul_ps(r[0], x), _mm256_mul_ps(r[1], y)),
+                        _mm256_mul_ps(r[2], z),
+                    ),
+                    r[3],
+                )
+            };
+            let m = &self.m;
+            let zc = row(&m[2]);
+            let inv = _mm256_div_ps(_mm256_set1_ps(1.0), zc);
+            let u = _mm256_mul_ps(row(&m[0]), inv);
+            let v = _mm256_mul_ps(row(&m[1]), inv);
+            let ok = _mm256_and_ps(
+                _mm256_cmp_ps::<_CMP_GT_OQ>(zc, near),
+                _mm256_and_ps(
+                    _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(u, abs), guard),
+                    _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(v, abs), guard),
+                ),
+            );
+            let usable = _mm256_and_ps(ok, _mm256_cmp_ps::<_CMP_GT_OQ>(z, _mm256_setzero_ps()));
+            let px = _mm256_cvtps_epi32(_mm256_mul_ps(_mm256_and_ps(u, ok), sub));
+            let py = _mm256_cvtps_epi32(_mm256_mul_ps(_mm256_and_ps(v, ok), sub));
+            let px =
+                _mm256_blendv_epi8(_mm256_set1_epi32(i32::MIN), px, _mm256_castps_si256(usable));
+            (px, py, inv)
+        }
+    }
+
     /// [`super::project`].
     ///
     /// # Safety
@@ -1167,14 +1228,7 @@ mod avx2 {
         out_xy: [&mut [i32]; 2],
         out_iz: &mut [f32],
     ) -> usize {
-        let m: [[__m256; 4]; 3] = pm.map(|row| row.map(|v| _mm256_set1_ps(v)));
-        let near = _mm256_set1_ps(crate::mesh::NEAR_PLANE_M as f32);
-        let guard = _mm256_set1_ps(crate::mesh::raster::GUARD_PX);
-        let sub = _mm256_set1_ps(crate::mesh::raster::SUB as f32);
-        let abs = _mm256_castsi256_ps(_mm256_set1_epi32(i32::MAX));
-        let unusable = _mm256_set1_epi32(i32::MIN);
-        let one = _mm256_set1_ps(1.0);
-        let zero = _mm256_setzero_ps();
+        let projector = Projector::new(pm);
         let [xs, ys, zs] = src;
         let [out_x, out_y] = out_xy;
         let n = xs.len();
@@ -1184,30 +1238,7 @@ mod avx2 {
             // unaligned loads and stores.
             unsafe {
                 let (x, y, z) = (load_f(xs, i), load_f(ys, i), load_f(zs, i));
-                let row = |r: &[__m256; 4]| {
-                    _mm256_add_ps(
-                        _mm256_add_ps(
-                            _mm256_add_ps(_mm256_mul_ps(r[0], x), _mm256_mul_ps(r[1], y)),
-                            _mm256_mul_ps(r[2], z),
-                        ),
-                        r[3],
-                    )
-                };
-                let zc = row(&m[2]);
-                let inv = _mm256_div_ps(one, zc);
-                let u = _mm256_mul_ps(row(&m[0]), inv);
-                let v = _mm256_mul_ps(row(&m[1]), inv);
-                let ok = _mm256_and_ps(
-                    _mm256_cmp_ps::<_CMP_GT_OQ>(zc, near),
-                    _mm256_and_ps(
-                        _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(u, abs), guard),
-                        _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(v, abs), guard),
-                    ),
-                );
-                let usable = _mm256_and_ps(ok, _mm256_cmp_ps::<_CMP_GT_OQ>(z, zero));
-                let px = _mm256_cvtps_epi32(_mm256_mul_ps(_mm256_and_ps(u, ok), sub));
-                let py = _mm256_cvtps_epi32(_mm256_mul_ps(_mm256_and_ps(v, ok), sub));
-                let px = _mm256_blendv_epi8(unusable, px, _mm256_castps_si256(usable));
+                let (px, py, inv) = projector.project(x, y, z);
                 _mm256_storeu_si256(out_x.as_mut_ptr().add(i).cast(), px);
                 _mm256_storeu_si256(out_y.as_mut_ptr().add(i).cast(), py);
                 _mm256_storeu_ps(out_iz.as_mut_ptr().add(i), inv);

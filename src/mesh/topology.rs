@@ -5,7 +5,7 @@
 use super::simd::{self, Chunk, LANES, Lanes, Level, PATCH_GENERAL as GENERAL, PatchSamples};
 use super::{MeshSurface, Projected, Shade, Target, UNUSABLE, VertexRows, View, draw_triangle};
 use crate::camera::Intrinsics;
-use crate::mesh::raster::{Fixed, SUB, SUB_BITS};
+use crate::mesh::raster::{SUB, SUB_BITS};
 
 /// Corner offsets (col, row) within a quad: a (top-left), b (top-right), c (bottom-left),
 /// d (bottom-right).
@@ -427,7 +427,9 @@ impl Ctx<'_> {
             let state = if target.general_only { GENERAL } else { state };
             let colour = patches.colour[t];
             if state == GENERAL {
-                let (v, iz) = patches.triangle(t);
+                // Its state is not 0, so its vertices are usable.
+                let (v, iz) = patches.triangle(t, self.view);
+                let v = v.map(|(x, y)| (i64::from(x), i64::from(y)));
                 draw_triangle(target, self.view, &v, iz, Shade::Flat(colour));
                 continue;
             }
@@ -511,8 +513,6 @@ pub(super) struct PatchCache {
     colour: Vec<u32>,
     /// Vertex i of every triangle, source frame.
     src: [Points; 3],
-    /// Vertex i of every triangle projected into the last view ([`Projected`]'s layout).
-    projected: [ProjectedPoints; 3],
     /// The triangles' samples in the last view.
     samples: PatchSamples,
 }
@@ -523,14 +523,6 @@ struct Points {
     x: Vec<f32>,
     y: Vec<f32>,
     z: Vec<f32>,
-}
-
-/// Projected points ([`Projected`]'s layout).
-#[derive(Default)]
-struct ProjectedPoints {
-    x: Vec<i32>,
-    y: Vec<i32>,
-    iz: Vec<f32>,
 }
 
 struct PatchQuad {
@@ -599,36 +591,30 @@ impl PatchCache {
         });
     }
 
-    /// Projects the patch triangles into `view` and finds those that may cover a sample
+    /// Finds the samples the patch triangles may cover in `view`, projecting them on the way
     /// (every view, before drawing).
     pub(super) fn project(&mut self, level: Level, view: &View) {
-        for (src, out) in self.src.iter().zip(&mut self.projected) {
-            let n = src.z.len();
-            out.x.resize(n, 0);
-            out.y.resize(n, 0);
-            out.iz.resize(n, 0.0);
-            super::project_points_at(
-                level,
-                [&src.x, &src.y, &src.z],
-                view,
-                [&mut out.x, &mut out.y],
-                &mut out.iz,
-            );
-        }
-        let [p0, p1, p2] = &self.projected;
+        let [p0, p1, p2] = &self.src;
         let tris = simd::PatchTris {
             x: [&p0.x, &p1.x, &p2.x],
             y: [&p0.y, &p1.y, &p2.y],
-            iz: [&p0.iz, &p1.iz, &p2.iz],
+            z: [&p0.z, &p1.z, &p2.z],
         };
         patch_samples(level, &tris, view, &mut self.samples);
     }
 
-    /// Patch triangle `t` as [`PatchCache::project`] left it: fixed-point vertices and 1/z.
-    fn triangle(&self, t: usize) -> ([Fixed; 3], [f32; 3]) {
-        let p = &self.projected;
-        let v = |i: usize| (i64::from(p[i].x[t]), i64::from(p[i].y[t]));
-        ([v(0), v(1), v(2)], [p[0].iz[t], p[1].iz[t], p[2].iz[t]])
+    /// Patch triangle `t` projected into `view`: fixed-point vertices (x [`UNUSABLE`] when
+    /// unusable) and 1/z.
+    fn triangle(&self, t: usize, view: &View) -> ([(i32, i32); 3], [f32; 3]) {
+        let s = &self.src;
+        project_triangle(
+            [
+                [s[0].x[t], s[0].y[t], s[0].z[t]],
+                [s[1].x[t], s[1].y[t], s[1].z[t]],
+                [s[2].x[t], s[2].y[t], s[2].z[t]],
+            ],
+            view,
+        )
     }
 
     /// Adds a patch triangle.
@@ -792,11 +778,11 @@ fn patch_samples(level: Level, tris: &simd::PatchTris<'_>, view: &View, out: &mu
     let t = if level == Level::Baseline {
         0
     } else {
-        simd::patch_samples(level, tris, width, height, out)
+        simd::patch_samples(level, tris, view, out)
     };
     for t in t..n {
-        let v = std::array::from_fn(|i| (tris.x[i][t], tris.y[i][t]));
-        let iz = std::array::from_fn(|i| tris.iz[i][t]);
+        let p = std::array::from_fn(|i| [tris.x[i][t], tris.y[i][t], tris.z[i][t]]);
+        let (v, iz) = project_triangle(p, view);
         let (state, index, depth) = patch_sample(v, iz, width, height);
         out.state[t] = state;
         out.nonzero[t / LANES] |= u8::from(state != 0) << (t % LANES);
@@ -805,6 +791,16 @@ fn patch_samples(level: Level, tris: &simd::PatchTris<'_>, view: &View, out: &mu
             out.depth[k][t] = depth[k];
         }
     }
+}
+
+/// A triangle's three source points projected into `view` as the vertex pass projects points
+/// (`super::project_points`: a point with z ≤ 0 is unusable).
+fn project_triangle(p: [[f32; 3]; 3], view: &View) -> ([(i32, i32); 3], [f32; 3]) {
+    let q = p.map(|p| {
+        let (x, y, iz) = view.project(p);
+        (if p[2] > 0.0 { x } else { UNUSABLE }, y, iz)
+    });
+    (q.map(|(x, y, _)| (x, y)), q.map(|(_, _, iz)| iz))
 }
 
 /// One patch triangle's [`PatchSamples`] entry: state, z-buffer indices and depth halves of
