@@ -81,6 +81,7 @@ mod tests;
 
 use crate::camera::Intrinsics;
 use nalgebra::Matrix4;
+pub use raster::NEAR_PLANE_M;
 use raster::{Fixed, GUARD_PX, SUB};
 
 /// Parameters of the mesh (recorded in the bank config).
@@ -101,8 +102,6 @@ pub const DEFAULT_DEPTH_RTOL: f32 = 0.04;
 /// Default k, MVE's footprint factor 5 (docs/FIDELITY.md): it binds only for source focal
 /// lengths below k / τ = 125 px, where it keeps surfaces up to about 79° incidence connected.
 pub const DEFAULT_FOOTPRINT_K: f32 = 5.0;
-/// Triangles with a vertex at or in front of this view depth (metres) are dropped.
-pub const NEAR_PLANE_M: f64 = 1e-3;
 /// Largest supersampling factor per axis.
 pub const MAX_SUPERSAMPLING: u32 = 4;
 
@@ -574,7 +573,7 @@ pub(crate) fn project_points_at(
     let done = match level {
         simd::Level::Baseline => 0,
         #[cfg(target_arch = "x86_64")]
-        simd::Level::Avx2 => simd::project(level, src, view, [&mut *out_x, &mut *out_y], out_iz),
+        simd::Level::Avx2 => simd::project(level, src, &view.p, [&mut *out_x, &mut *out_y], out_iz),
     };
     project_points(
         src.map(|v| &v[done..]),

@@ -22,6 +22,8 @@
 pub(crate) const SUB_BITS: u32 = 8;
 /// One pixel in fixed point.
 pub(crate) const SUB: i64 = 1 << SUB_BITS;
+/// Triangles with a vertex at or in front of this view depth (metres) are dropped.
+pub const NEAR_PLANE_M: f64 = 1e-3;
 /// Largest |projected coordinate| (pixels) a vertex may have; beyond it the vertex is unusable
 /// and its triangles are culled (only triangles within millimetres of the camera get there).
 pub(crate) const GUARD_PX: f32 = (1u64 << 20) as f32;

@@ -164,17 +164,18 @@ pub(crate) struct PatchSamples {
 pub(crate) const PATCH_GENERAL: u32 = 3;
 
 /// The entries of `out` in groups of 8 from the start (the scalar `topology::patch_sample`,
-/// lane by lane, with the same operations); returns how many were done (the caller's scalar
-/// loop does the rest). `level` must not be [`Level::Baseline`]. Panics if `out` does not
-/// have an entry for every triangle.
+/// lane by lane, with the same operations), the triangles projected with the view's
+/// `P = K · [R | t]` (`view_p`) onto its `width × height` grid; returns how many were done (the
+/// caller's scalar loop does the rest). `level` must not be [`Level::Baseline`]. Panics if
+/// `out` does not have an entry for every triangle.
 #[allow(unsafe_code)]
 pub(crate) fn patch_samples(
     level: Level,
     tris: &PatchTris<'_>,
-    view: &super::View,
+    view_p: &[[f32; 4]; 3],
+    [width, height]: [u32; 2],
     out: &mut PatchSamples,
 ) -> usize {
-    let (width, height) = (view.width, view.height);
     let len = (tris.x.iter().chain(&tris.y).chain(&tris.z).map(|v| v.len()))
         .chain(out.index.iter().chain(&out.depth).map(|v| v.len()))
         .min()
@@ -192,7 +193,7 @@ pub(crate) fn patch_samples(
             // SAFETY: `Avx2` comes only from `available()`, which checked that this CPU has
             // it; `t + 8 ≤ len`, the shortest array, is the kernel's bounds precondition.
             #[cfg(target_arch = "x86_64")]
-            Level::Avx2 => unsafe { avx2::patch_samples(tris, t, &view.p, [width, height], out) },
+            Level::Avx2 => unsafe { avx2::patch_samples(tris, t, view_p, [width, height], out) },
         }
         t += LANES;
     }
@@ -225,13 +226,14 @@ pub(crate) fn resolve_groups(
 /// into `out_xy` and `out_iz`; returns how many were done (the caller's scalar loop does the
 /// rest). The same f32 operations in the same order; rounding to nearest even by the CPU's
 /// conversion (the default rounding mode, which Rust never changes) gives the same integers as
-/// the scalar path's f64 trick for the |x| < 2^28 the guard band leaves. `level` must not be
-/// [`Level::Baseline`]. Panics if the arrays differ in length.
+/// the scalar path's f64 trick for the |x| < 2^28 the guard band leaves. `view_p` is the view's
+/// `P = K · [R | t]` (`super::View`'s). `level` must not be [`Level::Baseline`]. Panics if the
+/// arrays differ in length.
 #[allow(unsafe_code)]
 pub(crate) fn project(
     level: Level,
     src: [&[f32]; 3],
-    view: &super::View,
+    view_p: &[[f32; 4]; 3],
     out_xy: [&mut [i32]; 2],
     out_iz: &mut [f32],
 ) -> usize {
@@ -247,7 +249,7 @@ pub(crate) fn project(
         // SAFETY: `Avx2` comes only from `available()`, which checked that this CPU has it;
         // the assertion above is the kernel's bounds precondition.
         #[cfg(target_arch = "x86_64")]
-        Level::Avx2 => unsafe { avx2::project(src, &view.p, out_xy, out_iz) },
+        Level::Avx2 => unsafe { avx2::project(src, view_p, out_xy, out_iz) },
     }
 }
 
@@ -1183,7 +1185,7 @@ mod avx2 {
             y: __m256,
             z: __m256,
         ) -> (__m256i, __m256i, __m256) {
-            let near = _mm256_set1_ps(crate::mesh::NEAR_PLANE_M as f32);
+            let near = _mm256_set1_ps(crate::mesh::raster::NEAR_PLANE_M as f32);
             let guard = _mm256_set1_ps(crate::mesh::raster::GUARD_PX);
             let sub = _mm256_set1_ps(crate::mesh::raster::SUB as f32);
             let abs = _mm256_castsi256_ps(_mm256_set1_epi32(i32::MAX));

@@ -778,7 +778,7 @@ fn patch_samples(level: Level, tris: &simd::PatchTris<'_>, view: &View, out: &mu
     let t = if level == Level::Baseline {
         0
     } else {
-        simd::patch_samples(level, tris, view, out)
+        simd::patch_samples(level, tris, &view.p, [width, height], out)
     };
     for t in t..n {
         let p = std::array::from_fn(|i| [tris.x[i][t], tris.y[i][t], tris.z[i][t]]);
