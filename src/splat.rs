@@ -268,7 +268,17 @@ pub fn splat_view(
         }
     }
 
-    // Resolve, branch-free: an empty pixel's key masks to black. Each key is reset on the way.
+    let valid = resolve_keys(keys, rgb_out, mask_out);
+    scratch.clean = true;
+    valid
+}
+
+/// The resolve pass over z-buffer keys `depth << 32 | rgb` ([`u64::MAX`] empty), one key a
+/// pixel, branch-free: writes each pixel's RGB (an empty pixel's key masks to black) and mask
+/// (1 valid, 0 empty), resets every key to empty and returns the number of valid pixels. The
+/// mesh renderer's z-buffer has the same layout and resolves through this too.
+#[inline(always)]
+pub(crate) fn resolve_keys(keys: &mut [u64], rgb_out: &mut [u8], mask_out: &mut [u8]) -> u64 {
     let mut valid = 0u64;
     for ((slot, rgb), m) in keys
         .iter_mut()
@@ -282,7 +292,6 @@ pub fn splat_view(
         *m = u8::from(hit);
         valid += u64::from(hit);
     }
-    scratch.clean = true;
     valid
 }
 

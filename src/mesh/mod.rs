@@ -80,6 +80,7 @@ mod topology;
 mod tests;
 
 use crate::camera::Intrinsics;
+use crate::splat::resolve_keys;
 use nalgebra::Matrix4;
 pub use raster::NEAR_PLANE_M;
 use raster::{Fixed, GUARD_PX, SUB};
@@ -799,7 +800,7 @@ fn resolve_at(
         }
         let (valid, done) = simd::resolve_groups(simd::Level::Avx2, keys, rgb_out, mask_out);
         valid
-            + resolve_samples(
+            + resolve_keys(
                 &mut keys[done..],
                 &mut rgb_out[3 * done..],
                 &mut mask_out[done..],
@@ -826,7 +827,7 @@ fn resolve(
     mask_out: &mut [u8],
 ) -> u64 {
     if (sx, sy) == (1, 1) {
-        return resolve_samples(keys, rgb_out, mask_out);
+        return resolve_keys(keys, rgb_out, mask_out);
     }
     let mut valid = 0u64;
     let (w, sx, sy) = (width as usize, sx as usize, sy as usize);
@@ -861,25 +862,6 @@ fn resolve(
             mask_out[pix] = u8::from(hit);
             valid += u64::from(hit);
         }
-    }
-    valid
-}
-
-/// [`resolve`] without supersampling: one sample a pixel.
-#[inline(always)]
-fn resolve_samples(keys: &mut [u64], rgb_out: &mut [u8], mask_out: &mut [u8]) -> u64 {
-    let mut valid = 0u64;
-    for ((slot, rgb), m) in keys
-        .iter_mut()
-        .zip(rgb_out.chunks_exact_mut(3))
-        .zip(mask_out.iter_mut())
-    {
-        let key = std::mem::replace(slot, EMPTY);
-        let hit = key != EMPTY;
-        let c = (key as u32) & 0u32.wrapping_sub(u32::from(hit));
-        rgb.copy_from_slice(&c.to_le_bytes()[..3]);
-        *m = u8::from(hit);
-        valid += u64::from(hit);
     }
     valid
 }
