@@ -198,28 +198,13 @@ fn once(which: &str) {
     match which {
         "splat" => {
             let mut scratch = SplatScratch::default();
-            for v in &views {
-                valid += splat_view(&cloud, v, &k, W, H, &mut scratch, &mut out, &mut mask);
-                fold(&out, &mask);
-            }
+            let images = (&mut out[..], &mut mask[..]);
+            valid += splat_views(&cloud, &views, &k, &mut scratch, images, &mut fold);
         }
         "mesh" => {
-            let params = MeshParams::default();
             let mut scratch = MeshScratch::default();
-            for v in &views {
-                valid += render_mesh_view(
-                    &surface,
-                    v,
-                    &k,
-                    W,
-                    H,
-                    &params,
-                    &mut scratch,
-                    &mut out,
-                    &mut mask,
-                );
-                fold(&out, &mask);
-            }
+            let images = (&mut out[..], &mut mask[..]);
+            valid += mesh_views(&surface, &views, &k, &mut scratch, images, &mut fold);
         }
         "setup" => {}
         "ratio" => {
@@ -231,35 +216,21 @@ fn once(which: &str) {
                 .ok()
                 .and_then(|v| v.parse().ok())
                 .unwrap_or(40);
-            let params = MeshParams::default();
             let mut splat_scratch = SplatScratch::default();
             let mut mesh_scratch = MeshScratch::default();
             let mut surface = surface;
             let (mut splat_ms, mut mesh_ms) = (Vec::new(), Vec::new());
             for round in 0..rounds + 2 {
                 let t = std::time::Instant::now();
-                for v in &views {
-                    valid +=
-                        splat_view(&cloud, v, &k, W, H, &mut splat_scratch, &mut out, &mut mask);
-                }
+                let images = (&mut out[..], &mut mask[..]);
+                valid += splat_views(&cloud, &views, &k, &mut splat_scratch, images, |_, _| {});
                 let splat = t.elapsed().as_secs_f64() * 1e3;
                 if std::env::var_os("KERNELS_SAME_SURFACE").is_none() {
                     surface.fill_from_depth(&depth, &rgb, W, H, &k);
                 }
                 let t = std::time::Instant::now();
-                for v in &views {
-                    valid += render_mesh_view(
-                        &surface,
-                        v,
-                        &k,
-                        W,
-                        H,
-                        &params,
-                        &mut mesh_scratch,
-                        &mut out,
-                        &mut mask,
-                    );
-                }
+                let images = (&mut out[..], &mut mask[..]);
+                valid += mesh_views(&surface, &views, &k, &mut mesh_scratch, images, |_, _| {});
                 let mesh = t.elapsed().as_secs_f64() * 1e3;
                 // The first two rounds warm the buffers up.
                 if round >= 2 {
@@ -316,6 +287,42 @@ fn once(which: &str) {
         other => panic!("KERNELS_ONCE must be splat, mesh, setup, views or ratio, not {other}"),
     }
     println!("{which}: {valid} valid pixels over 10 views, FNV-1a of the outputs {digest:016x}");
+}
+
+/// The views through the splat into `images` (RGB, mask), `after` called on each view's
+/// output; returns the valid pixels of all.
+fn splat_views(
+    cloud: &PointCloud,
+    views: &[nalgebra::Matrix4<f64>],
+    k: &Intrinsics,
+    scratch: &mut SplatScratch,
+    (out, mask): (&mut [u8], &mut [u8]),
+    mut after: impl FnMut(&[u8], &[u8]),
+) -> u64 {
+    let mut valid = 0;
+    for v in views {
+        valid += splat_view(cloud, v, k, W, H, scratch, out, mask);
+        after(out, mask);
+    }
+    valid
+}
+
+/// [`splat_views`] through the mesh renderer (default parameters).
+fn mesh_views(
+    surface: &MeshSurface,
+    views: &[nalgebra::Matrix4<f64>],
+    k: &Intrinsics,
+    scratch: &mut MeshScratch,
+    (out, mask): (&mut [u8], &mut [u8]),
+    mut after: impl FnMut(&[u8], &[u8]),
+) -> u64 {
+    let params = MeshParams::default();
+    let mut valid = 0;
+    for v in views {
+        valid += render_mesh_view(surface, v, k, W, H, &params, scratch, out, mask);
+        after(out, mask);
+    }
+    valid
 }
 
 criterion_group!(kernels, benches);
