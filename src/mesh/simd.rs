@@ -105,7 +105,7 @@ pub(crate) trait RowSink {
 /// here, lane by lane in quad order (a sample is replaced only by a strictly nearer one, as
 /// in `Target::store`); any other goes to [`RowSink::chunk`]. `level` must not be
 /// [`Level::Baseline`] (that level has no kernel). `width`, `height`: the sample grid. Panics
-/// if the row does not hold those quads or the z-buffer has no spare keys.
+/// if the row does not hold those quads, or the z-buffer has no spare keys or more than `i32::MAX`.
 #[allow(unsafe_code)]
 pub(crate) fn quads<S: RowSink>(
     level: Level,
@@ -124,9 +124,10 @@ pub(crate) fn quads<S: RowSink>(
         end <= len && vend <= vlen,
         "quads 0..{quads} are outside the grid"
     );
+    let keys = sink.keys().len();
     assert!(
-        sink.keys().len() >= SPARE_KEYS,
-        "the z-buffer has no spare keys"
+        (SPARE_KEYS..=i32::MAX as usize).contains(&keys),
+        "the z-buffer has no spare keys or is too large for i32 lane indices"
     );
     match level {
         Level::Baseline => unreachable!("the baseline level has no kernel"),
@@ -516,11 +517,9 @@ mod avx2 {
                 sink.hits(lanes.two, &lanes.index[1]);
             }
         }
+        // Its length was checked once per row ([`super::quads`]); every index is checked
+        // against it in `slot_keys`.
         let keys = sink.keys();
-        assert!(
-            keys.len() >= SPARE_KEYS && keys.len() <= i32::MAX as usize,
-            "the z-buffer has no spare keys or is too large"
-        );
         let spares = _mm256_add_epi32(
             _mm256_set1_epi32((keys.len() - SPARE_KEYS) as i32),
             _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
